@@ -1,0 +1,216 @@
+"""Pinhole camera with OpenCV distortion, placed in the site frame (x east, y north, z up, m).
+
+Camera frame is OpenCV's: x right, y down, z forward. Depth means camera-frame z (planar depth),
+the convention of z-buffers and of depth networks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Image size, focal lengths and principal point in pixels, OpenCV distortion coefficients
+    (k1, k2, p1, p2[, k3[, k4, k5, k6]]); an empty tuple means no distortion."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, ...] = ()
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def dist_array(self) -> np.ndarray:
+        """Distortion as the 8-vector OpenCV accepts (zeros where not given)."""
+        d = np.zeros(8)
+        d[: len(self.dist)] = self.dist
+        return d
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(abs(c) > 0 for c in self.dist)
+
+    def distort(self, xn: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised undistorted coordinates -> normalised distorted ones (OpenCV model)."""
+        if not self.has_distortion:
+            return xn, yn
+        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist_array
+        r2 = xn * xn + yn * yn
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+        yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        return xd, yd
+
+    def undistort(self, xd: np.ndarray, yd: np.ndarray, iterations: int = 60,
+                  tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse of ``distort`` by fixed-point iteration (converges for lens models of
+        surveillance cameras; stops early once every point moved less than ``tol``)."""
+        if not self.has_distortion:
+            return xd, yd
+        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist_array
+        x, y = xd.copy(), yd.copy()
+        for _ in range(iterations):
+            r2 = x * x + y * y
+            radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            x_new = (xd - dx) / radial
+            y_new = (yd - dy) / radial
+            step = max(float(np.max(np.abs(x_new - x), initial=0.0)),
+                       float(np.max(np.abs(y_new - y), initial=0.0)))
+            x, y = x_new, y_new
+            if step < tol:
+                break
+        return x, y
+
+
+def rotation_from_angles(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """Camera-to-site rotation (columns: camera x right, y down, z forward in site axes).
+
+    yaw: azimuth of the optical axis, degrees clockwise from north (east = 90);
+    pitch: elevation of the optical axis, degrees, positive up; roll: about the optical axis,
+    degrees, positive turns the image clockwise as seen by the camera.
+    """
+    yaw, pitch, roll = np.radians([yaw_deg, pitch_deg, roll_deg])
+    forward = np.array([np.sin(yaw) * np.cos(pitch), np.cos(yaw) * np.cos(pitch), np.sin(pitch)])
+    right0 = np.array([np.cos(yaw), -np.sin(yaw), 0.0])
+    down0 = np.cross(forward, right0)
+    right = np.cos(roll) * right0 + np.sin(roll) * down0
+    down = np.cross(forward, right)
+    return np.stack([right, down, forward], axis=1)
+
+
+def angles_from_rotation(R_cw: np.ndarray) -> tuple[float, float, float]:
+    """Inverse of ``rotation_from_angles``: (yaw, pitch, roll) in degrees."""
+    forward = R_cw[:, 2]
+    right = R_cw[:, 0]
+    pitch = np.degrees(np.arcsin(np.clip(forward[2], -1.0, 1.0)))
+    yaw = np.degrees(np.arctan2(forward[0], forward[1])) % 360.0
+    yr = np.radians(yaw)
+    right0 = np.array([np.cos(yr), -np.sin(yr), 0.0])
+    down0 = np.cross(forward, right0)
+    roll = np.degrees(np.arctan2(right @ down0, right @ right0))
+    return float(yaw), float(pitch), float(roll)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Camera centre in the site frame and its orientation angles (see rotation_from_angles)."""
+
+    position: tuple[float, float, float]
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float = 0.0
+    R_cw: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "R_cw",
+                           rotation_from_angles(self.yaw_deg, self.pitch_deg, self.roll_deg))
+
+    @property
+    def R_wc(self) -> np.ndarray:
+        return self.R_cw.T
+
+    @property
+    def centre(self) -> np.ndarray:
+        return np.asarray(self.position, dtype=float)
+
+    def rvec_tvec(self) -> tuple[np.ndarray, np.ndarray]:
+        """OpenCV's world-to-camera (rvec, tvec)."""
+        import cv2
+
+        rvec, _ = cv2.Rodrigues(self.R_wc)
+        return rvec.reshape(3), -self.R_wc @ self.centre
+
+    @classmethod
+    def from_rvec_tvec(cls, rvec: np.ndarray, tvec: np.ndarray) -> "Pose":
+        import cv2
+
+        R_wc, _ = cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3, 1))
+        centre = -R_wc.T @ np.asarray(tvec, dtype=float).reshape(3)
+        yaw, pitch, roll = angles_from_rotation(R_wc.T)
+        return cls(tuple(float(c) for c in centre), yaw, pitch, roll)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics + pose; all methods take and return arrays of points (vectorised)."""
+
+    intrinsics: Intrinsics
+    pose: Pose
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.intrinsics.width, self.intrinsics.height
+
+    def world_to_camera(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=float)
+        return (p - self.pose.centre) @ self.pose.R_cw
+
+    def camera_to_world(self, points_cam: np.ndarray) -> np.ndarray:
+        return np.asarray(points_cam, dtype=float) @ self.pose.R_wc + self.pose.centre
+
+    def project_camera(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points (N, 3) -> pixels (N, 2) and depth (N,). Points at or behind the
+        camera plane get NaN pixels."""
+        pc = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = np.where(z > 1e-9, pc[:, 0] / z, np.nan)
+            yn = np.where(z > 1e-9, pc[:, 1] / z, np.nan)
+        xd, yd = self.intrinsics.distort(xn, yn)
+        k = self.intrinsics
+        uv = np.stack([k.fx * xd + k.cx, k.fy * yd + k.cy], axis=1)
+        return uv, z
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Site-frame points (N, 3) -> pixels (N, 2) and depth (N,)."""
+        return self.project_camera(self.world_to_camera(points))
+
+    def normalised(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2), i.e. x/z, y/z."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        k = self.intrinsics
+        xd = (uv[:, 0] - k.cx) / k.fx
+        yd = (uv[:, 1] - k.cy) / k.fy
+        x, y = k.undistort(xd, yd)
+        return np.stack([x, y], axis=1)
+
+    def unproject_camera(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) with planar depth (N,) -> camera-frame points (N, 3)."""
+        xy = self.normalised(uv)
+        z = np.asarray(depth, dtype=float).reshape(-1)
+        return np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1)
+
+    def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) with planar depth (N,) -> site-frame points (N, 3)."""
+        return self.camera_to_world(self.unproject_camera(uv, depth))
+
+    def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) -> ray origin (3,) and unit directions (N, 3) in the site frame."""
+        xy = self.normalised(uv)
+        d_cam = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+        return self.pose.centre.copy(), d_cam @ self.pose.R_wc
+
+    def pixel_grid(self, step: int = 1) -> np.ndarray:
+        """Pixel centres of the whole image (H/step * W/step, 2), row-major."""
+        w, h = self.size
+        us, vs = np.meshgrid(np.arange(0, w, step, dtype=float), np.arange(0, h, step, dtype=float))
+        return np.stack([us.ravel(), vs.ravel()], axis=1)
+
+    def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        w, h = self.size
+        u, v = uv[:, 0], uv[:, 1]
+        return (u >= -0.5 + margin) & (u <= w - 0.5 - margin) & (v >= -0.5 + margin) & (v <= h - 0.5 - margin)
+
+    def with_pose(self, pose: Pose) -> "Camera":
+        return Camera(self.intrinsics, pose)
