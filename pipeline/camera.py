@@ -34,6 +34,13 @@ class Intrinsics:
         d[: len(self.dist)] = self.dist
         return d
 
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        """The same lens at another output size (a resized image: focal lengths and principal
+        point scale, distortion coefficients stay)."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(width, height, self.fx * sx, self.fy * sy,
+                          (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.dist)
+
     @property
     def has_distortion(self) -> bool:
         return any(abs(c) > 0 for c in self.dist)

@@ -1,0 +1,82 @@
+"""`towerwatch bench`: measured speed on this machine. Numbers for notes and the README; no test
+asserts them."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from comms.config_store import load_site_file
+
+import config as config_pkg
+
+DEFAULT_SITE = Path(config_pkg.__file__).resolve().parent / "sites" / "span_110kv.toml"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="measure speed and memory on this machine")
+    p.add_argument("--site", default=str(DEFAULT_SITE), help="site file for the geometry figures")
+    p.add_argument("--repeat", type=int, default=7, help="timed repetitions per figure")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=run)
+
+
+def timed(fn: Callable[[], object], repeat: int) -> dict[str, float]:
+    fn()  # warm-up: caches, lazy imports
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000.0)
+    times.sort()
+    return {"median": statistics.median(times), "p90": times[min(len(times) - 1, int(0.9 * len(times)))],
+            "min": times[0]}
+
+
+def geometry_figures(site_path: str, repeat: int) -> dict[str, dict[str, float]]:
+    site = load_site_file(site_path)
+    rng = np.random.default_rng(0)
+    lo = np.array([-60.0, -20.0, 0.0])
+    hi = np.array([60.0, 340.0, 40.0])
+    points = rng.uniform(lo, hi, (100_000, 3))
+    distances = site.distances
+    cam = site.camera
+    pixels = cam.pixel_grid(step=2)
+    origin, dirs = cam.rays(pixels)
+    figures = {
+        "distance_100k_points_ms": timed(lambda: distances.query(points), repeat),
+        "distance_512_points_ms": timed(lambda: distances.query(points[:512]), repeat * 5),
+        "project_100k_points_ms": timed(lambda: cam.project(points), repeat),
+        "unproject_100k_pixels_ms": timed(lambda: cam.unproject(pixels[:100_000], np.full(100_000, 50.0)), repeat),
+        f"ground_intersect_{len(pixels)}_rays_ms": timed(lambda: site.ground.intersect(origin, dirs), repeat),
+    }
+    figures["_elements"] = {"conductors": len(site.conductors), "towers": len(site.towers),
+                            "keepouts": len(site.keepouts)}
+    return figures
+
+
+def run(args: argparse.Namespace) -> int:
+    result = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "processor": platform.machine()},
+        "geometry": geometry_figures(args.site, args.repeat),
+    }
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"towerwatch bench — {result['machine']['cpus']} CPUs, Python {result['machine']['python']}")
+    for name, fig in result["geometry"].items():
+        if name.startswith("_"):
+            continue
+        print(f"  {name:<36} median {fig['median']:9.2f} ms   p90 {fig['p90']:9.2f} ms")
+    print(f"  peak RSS {result['peak_rss_mb']:.0f} MB")
+    return 0
