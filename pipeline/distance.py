@@ -1,0 +1,302 @@
+"""Clearance of object points to the site's conductors, towers and keep-out volumes.
+
+Conductors are sampled polylines (several per phase for a sag envelope); the point-to-segment
+search is exact and vectorised, pruned by a tree of bounding boxes over spatially sorted
+segments so that large point clouds against thousands of segments stay fast and memory-bounded.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from pipeline.catenary import Catenary
+from pipeline.structures import KeepOut, Tower
+
+_BLOCK = 16
+_BOUND_ELEMS = 1 << 20
+
+ElementKind = Literal["conductor", "tower", "keepout"]
+
+
+class _SegmentSet:
+    """Segments a→b prepared for repeated nearest-segment queries.
+
+    Re-centred for precision, sorted along their principal axis, and grouped in a tree of
+    axis-aligned boxes: leaves hold _BLOCK segments (the last padded with copies of a segment),
+    each upper node _BLOCK children (padded with empty boxes). A query walks the tree
+    level by level for a chunk of points at once, keeping only boxes that could hold a segment
+    nearer than a point already known to lie on some segment.
+    """
+
+    def __init__(self, a, b) -> None:
+        a = np.asarray(a, dtype=float).reshape(-1, 3)
+        b = np.asarray(b, dtype=float).reshape(-1, 3)
+        if a.shape != b.shape:
+            raise ValueError(f"segment ends differ in shape: {a.shape} vs {b.shape}")
+        if len(a) == 0:
+            raise ValueError("need at least one segment")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            raise ValueError("segment ends must be finite")
+        m = len(a)
+        self.centre = 0.5 * (a.mean(axis=0) + b.mean(axis=0))
+        a, b = a - self.centre, b - self.centre
+        order = np.arange(m)
+        if m > _BLOCK:
+            mid = 0.5 * (a + b)
+            mid = mid - mid.mean(axis=0)
+            axis = np.linalg.eigh(mid.T @ mid)[1][:, -1]
+            order = np.argsort(mid @ axis, kind="stable")
+        n = -(-m // _BLOCK)
+        slot = np.concatenate([order, np.full(n * _BLOCK - m, order[-1])]).reshape(n, _BLOCK)
+        ab = b - a
+        ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+        self.index, self.a, self.ab, self.ab2 = slot, a[slot], ab[slot], ab2[slot]
+        self.n_leaves = n
+        ends = np.concatenate([self.a, self.a + self.ab], axis=1)
+        lo, hi, rep = ends.min(axis=1), ends.max(axis=1), self.a[:, _BLOCK // 2]
+        levels = []
+        while n > 1:
+            extra = -n % _BLOCK
+            kids = [np.concatenate([arr, np.full((extra, 3), fill)]).reshape(-1, _BLOCK, 3)
+                    for arr, fill in ((lo, np.inf), (hi, -np.inf), (rep, np.inf))]
+            levels.append(kids)
+            lo, hi = kids[0].min(axis=1), kids[1].max(axis=1)
+            rep = kids[2][:, 0]
+            n = len(lo)
+        self.levels = levels[::-1]
+
+    def _descend(self, q: np.ndarray, ub_overall: float = math.nan):
+        """Walk the tree for the points q; returns candidate (point row, leaf block) pairs and
+        their squared segment distances (pairs, _BLOCK). Per-point pruning by default; with a
+        finite-or-inf ub_overall, pruning against the best distance over all points instead."""
+        n = len(q)
+        overall = not math.isnan(ub_overall)
+        pp = np.arange(n)
+        nodes = np.zeros(n, dtype=np.intp)
+        ub = np.full(n, np.inf)
+        for lo, hi, rep in self.levels:
+            c = q[pp][:, None, :]
+            gap = np.maximum(np.maximum(lo[nodes] - c, c - hi[nodes]), 0.0)
+            lb2 = np.einsum("pkj,pkj->pk", gap, gap)
+            r = c - rep[nodes]
+            ub2 = np.einsum("pkj,pkj->pk", r, r).min(axis=1)
+            if overall:
+                ub_overall = min(ub_overall, float(ub2.min(initial=np.inf)))
+                bound = ub_overall * (1 + 1e-9) + 1e-12
+            else:
+                starts = np.flatnonzero(np.r_[True, pp[1:] != pp[:-1]])
+                owner = pp[starts]
+                ub[owner] = np.minimum(ub[owner], np.minimum.reduceat(ub2, starts))
+                bound = ub[pp, None] * (1 + 1e-9) + 1e-12
+            rows, cols = np.nonzero(lb2 <= bound)
+            pp, nodes = pp[rows], nodes[rows] * _BLOCK + cols
+        r = q[pp][:, None, :] - self.a[nodes]
+        ab = self.ab[nodes]
+        t = np.clip(np.einsum("pkj,pkj->pk", r, ab) / self.ab2[nodes], 0.0, 1.0)
+        r -= t[..., None] * ab
+        return pp, nodes, np.einsum("pkj,pkj->pk", r, r)
+
+    def _nearest(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(leaf block, lane) of the nearest segment for each re-centred finite point of q."""
+        pp, nodes, d2 = self._descend(q)
+        lane = np.argmin(d2, axis=1)
+        dmin = d2[np.arange(len(pp)), lane]
+        starts = np.flatnonzero(np.r_[True, pp[1:] != pp[:-1]])
+        counts = np.diff(np.r_[starts, len(pp)])
+        hit = np.flatnonzero(dmin == np.repeat(np.minimum.reduceat(dmin, starts), counts))
+        hit = hit[np.r_[True, pp[hit][1:] != pp[hit][:-1]]]
+        return nodes[hit], lane[hit]
+
+    def _chunk(self) -> int:
+        return max(64, _BOUND_ELEMS // (_BLOCK * self.n_leaves))
+
+    def closest_pair(self, points) -> tuple[int, float, np.ndarray]:
+        """The point nearest to any segment: (row in points, distance, closest segment point);
+        (−1, inf, NaN) when no point is finite. Prunes with the best distance found so far over
+        all points, so far points cost little."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+        if idx.size == 0:
+            return -1, math.inf, np.full(3, np.nan)
+        q = p[idx] - self.centre
+        reps = self.levels[0][2][0] if self.levels else self.a[0, _BLOCK // 2][None]
+        diff = q[:, None, :] - reps
+        bound = float(np.einsum("ikj,ikj->ik", diff, diff).min())
+        best = (math.inf, -1, 0, 0)
+        chunk = self._chunk()
+        for s in range(0, len(q), chunk):
+            rows = np.arange(s, min(s + chunk, len(q)))
+            pp, nodes, d2 = self._descend(q[rows], min(bound, best[0]))
+            if len(pp) == 0:
+                continue
+            k = int(np.argmin(d2))
+            i, lane = divmod(k, _BLOCK)
+            if d2[i, lane] < best[0]:
+                best = (float(d2[i, lane]), int(rows[pp[i]]), int(nodes[i]), int(lane))
+        _, row, blk, lane = best
+        a, ab = self.a[blk, lane], self.ab[blk, lane]
+        t = min(max(float((q[row] - a) @ ab) / self.ab2[blk, lane], 0.0), 1.0)
+        c = a + t * ab
+        return int(idx[row]), float(np.linalg.norm(q[row] - c)), c + self.centre
+
+    def query(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(distance (N,), original segment index (N,), closest point (N, 3)); NaN / −1 rows
+        for non-finite points."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        n = len(p)
+        d = np.full(n, np.nan)
+        seg = np.full(n, -1, dtype=np.intp)
+        closest = np.full((n, 3), np.nan)
+        idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+        if idx.size == 0:
+            return d, seg, closest
+        q = p[idx] - self.centre
+        chunk = self._chunk()
+        parts = [self._nearest(q[s:s + chunk]) for s in range(0, len(q), chunk)]
+        blk = np.concatenate([x[0] for x in parts])
+        lane = np.concatenate([x[1] for x in parts])
+        a, ab = self.a[blk, lane], self.ab[blk, lane]
+        t = np.clip(np.einsum("ij,ij->i", q - a, ab) / self.ab2[blk, lane], 0.0, 1.0)
+        c = a + t[:, None] * ab
+        d[idx] = np.linalg.norm(q - c, axis=1)
+        seg[idx] = self.index[blk, lane]
+        closest[idx] = c + self.centre
+        return d, seg, closest
+
+
+def point_segment_distance(points, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance from each point (N, 3) to the nearest of the segments a[i]→b[i] (M, 3).
+
+    Returns (d (N,), seg_index (N,), closest (N, 3)). Non-finite points give NaN, −1, NaN.
+    Work is chunked over points, so memory stays bounded (well under 200 MB) for any N and M.
+    """
+    return _SegmentSet(a, b).query(points)
+
+
+def _polyline_segments(polyline) -> tuple[np.ndarray, np.ndarray]:
+    poly = np.asarray(polyline, dtype=float).reshape(-1, 3)
+    if len(poly) == 0:
+        raise ValueError("empty polyline")
+    if len(poly) == 1:
+        return poly, poly
+    return poly[:-1], poly[1:]
+
+
+def polyline_distance(points, polyline) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """point_segment_distance to the segments polyline[i]→polyline[i+1] (seg_index = i)."""
+    a, b = _polyline_segments(polyline)
+    return point_segment_distance(points, a, b)
+
+
+def conductor_envelope_polylines(p1, p2, c_min: float, c_max: float, n_curves: int = 5,
+                                 max_spacing: float = 0.5) -> list[np.ndarray]:
+    """Sampled catenaries through p1, p2 for n_curves values of C from c_min to c_max inclusive.
+
+    The values are evenly spaced in 1/C, i.e. in sag, so the curves spread evenly through the
+    sag envelope; with one curve, c_min (largest sag) is used.
+    """
+    if not (0 < c_min <= c_max and math.isfinite(c_max)):
+        raise ValueError(f"need 0 < c_min <= c_max, got {c_min}, {c_max}")
+    if n_curves < 1:
+        raise ValueError("n_curves must be at least 1")
+    cs = 1.0 / np.linspace(1.0 / c_min, 1.0 / c_max, int(n_curves))
+    return [Catenary(p1, p2, float(c)).sample(max_spacing) for c in cs]
+
+
+@dataclass
+class ElementDistance:
+    """Nearest approach of an object's points to one site element.
+
+    horizontal and vertical split the closest pair (vertical = element z − object z, positive
+    when the element is above the object). With no finite object points: distance and
+    horizontal are inf, point_index is −1 and the points and vertical are NaN.
+    """
+
+    element_id: str
+    kind: ElementKind
+    distance: float
+    point_index: int
+    point_object: np.ndarray
+    point_element: np.ndarray
+    horizontal: float
+    vertical: float
+
+
+@dataclass
+class DistanceReport:
+    """One ElementDistance per site element, in the order the site lists them."""
+
+    elements: list[ElementDistance] = field(default_factory=list)
+
+    @property
+    def nearest(self) -> ElementDistance | None:
+        if not self.elements:
+            return None
+        return min(self.elements, key=lambda e: e.distance)
+
+    @property
+    def min_distance(self) -> float:
+        e = self.nearest
+        return math.inf if e is None else e.distance
+
+    def by_id(self, element_id: str) -> ElementDistance:
+        for e in self.elements:
+            if e.element_id == element_id:
+                return e
+        raise KeyError(f"no site element {element_id!r}")
+
+
+class SiteDistances:
+    """Distance queries against a site's conductors (min over each phase's envelope polylines,
+    i.e. the worst case), towers and keep-out volumes. Element ids must be unique."""
+
+    def __init__(self, conductors=(), towers=(), keepouts=()) -> None:
+        self._elements: list[tuple[str, ElementKind, object]] = []
+        for cid, polylines in conductors:
+            if isinstance(polylines, np.ndarray) and polylines.ndim == 2:
+                polylines = [polylines]
+            segs = [_polyline_segments(p) for p in polylines]
+            if not segs:
+                raise ValueError(f"conductor {cid!r} has no polylines")
+            sset = _SegmentSet(np.concatenate([s[0] for s in segs]),
+                               np.concatenate([s[1] for s in segs]))
+            self._elements.append((str(cid), "conductor", sset))
+        for tower in towers:
+            self._elements.append((tower.id, "tower", tower))
+        for keepout in keepouts:
+            self._elements.append((keepout.name, "keepout", keepout))
+        ids = [e[0] for e in self._elements]
+        dupes = sorted({i for i in ids if ids.count(i) > 1})
+        if dupes:
+            raise ValueError(f"duplicate site element ids: {dupes}")
+
+    @property
+    def element_ids(self) -> list[str]:
+        return [e[0] for e in self._elements]
+
+    def query(self, points) -> DistanceReport:
+        """Nearest approach of the points (N, 3) to every element; non-finite points are ignored."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+        q = p[idx]
+        report = DistanceReport()
+        for eid, kind, element in self._elements:
+            if idx.size == 0:
+                nan3 = np.full(3, np.nan)
+                report.elements.append(ElementDistance(eid, kind, math.inf, -1, nan3, nan3.copy(),
+                                                       math.inf, math.nan))
+                continue
+            if kind == "conductor":
+                k, dist, elem = element.closest_pair(q)
+            else:
+                d, closest = element.distance(q)
+                k = int(np.argmin(d))
+                dist, elem = float(d[k]), closest[k].copy()
+            obj = q[k].copy()
+            report.elements.append(ElementDistance(
+                eid, kind, dist, int(idx[k]), obj, elem,
+                float(np.hypot(*(elem[:2] - obj[:2]))), float(elem[2] - obj[2])))
+        return report

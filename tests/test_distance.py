@@ -1,0 +1,331 @@
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from pipeline.catenary import Catenary
+from pipeline.distance import (DistanceReport, ElementDistance, SiteDistances,
+                               conductor_envelope_polylines, point_segment_distance,
+                               polyline_distance)
+from pipeline.structures import KeepOut, Prism, Tower
+
+P1 = np.array([20.0, -10.0, 32.0])
+P2 = np.array([20.0 + 240.0, -10.0 + 180.0, 51.0])
+
+
+def _brute_segments(points, a, b):
+    ab = b - a
+    r = points[:, None, :] - a[None]
+    t = np.clip(np.einsum("nmk,mk->nm", r, ab) / np.maximum(np.einsum("mk,mk->m", ab, ab), 1e-300),
+                0, 1)
+    return np.linalg.norm(r - t[..., None] * ab, axis=-1)
+
+
+def _dense_catenary_distance(cat: Catenary, points):
+    """Reference: 10 cm search along the span, then 1 mm sampling around the best sample."""
+    s = np.arange(0.0, cat.span + 0.1, 0.1)
+    s[-1] = cat.span
+    curve = cat.points(s)
+    best = np.empty(len(points))
+    for i in range(0, len(points), 100):
+        blk = points[i:i + 100]
+        d = np.linalg.norm(blk[:, None, :] - curve[None], axis=-1)
+        s_best = s[np.argmin(d, axis=1)]
+        fine = np.clip(s_best[:, None] + np.arange(-0.2, 0.2001, 0.001), 0.0, cat.span)
+        pts = cat.points(fine.ravel()).reshape(fine.shape + (3,))
+        best[i:i + 100] = np.linalg.norm(pts - blk[:, None, :], axis=-1).min(axis=1)
+    return best
+
+
+def _points_around(cat: Catenary, n, seed):
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-30.0, cat.span + 30.0, n)
+    base = cat.points(np.clip(s, 0, cat.span))
+    u = (cat.p2[:2] - cat.p1[:2]) / cat.span
+    side = np.array([-u[1], u[0]])
+    pts = base.copy()
+    pts[:, :2] += (s - np.clip(s, 0, cat.span))[:, None] * u
+    pts[:, :2] += rng.uniform(-25, 25, n)[:, None] * side
+    pts[:, 2] += rng.uniform(-30, 25, n)
+    return pts
+
+
+# ---- point to segment ------------------------------------------------------------------------
+
+def test_conductor_distance_matches_dense_reference():
+    cat = Catenary(P1, P2, 1200.0)
+    assert cat.span == pytest.approx(300.0)
+    pts = _points_around(cat, 500, seed=0)
+    ref = _dense_catenary_distance(cat, pts)
+    d, seg, closest = polyline_distance(pts, cat.sample(0.5))
+    assert np.abs(d - ref).max() < 0.01
+    assert np.allclose(np.linalg.norm(pts - closest, axis=1), d, atol=1e-9)
+    s_closest = np.hypot(*(closest[:, :2] - P1[:2]).T)
+    assert np.abs(closest[:, 2] - cat.z_at(s_closest)).max() < 0.01
+    assert seg.min() >= 0 and seg.max() < len(cat.sample(0.5)) - 1
+
+    site = SiteDistances(conductors=[("A", [cat.sample(0.5)])])
+    e = site.query(pts).by_id("A")
+    assert e.distance == pytest.approx(ref.min(), abs=0.01)
+    assert e.point_index == int(np.argmin(ref))
+    assert np.linalg.norm(e.point_object - e.point_element) == pytest.approx(e.distance)
+    assert e.horizontal**2 + e.vertical**2 == pytest.approx(e.distance**2)
+
+
+@pytest.mark.parametrize("m", [1, 5, 16, 17, 300, 2500])
+def test_point_segment_distance_equals_brute_force(m):
+    rng = np.random.default_rng(m)
+    a = rng.uniform(-100, 100, (m, 3))
+    b = a + rng.normal(0, 10, (m, 3))
+    b[::7] = a[::7]
+    pts = rng.uniform(-150, 150, (400, 3))
+    pts[:20] = a[rng.integers(0, m, 20)]
+    d, seg, closest = point_segment_distance(pts, a, b)
+    brute = _brute_segments(pts, a, b)
+    assert np.allclose(d, brute.min(axis=1), atol=1e-9)
+    assert np.allclose(brute[np.arange(len(pts)), seg], d, atol=1e-9)
+    assert np.allclose(np.linalg.norm(pts - closest, axis=1), d, atol=1e-9)
+    assert np.allclose(d[:20], 0.0, atol=1e-9)
+
+
+def test_point_segment_distance_far_coordinates_and_clusters():
+    rng = np.random.default_rng(3)
+    offset = np.array([4.5e5, 4.4e6, 120.0])
+    a = offset + np.repeat(rng.uniform(-50, 50, (4, 3)), 100, axis=0) + rng.normal(0, 1, (400, 3))
+    b = a + rng.normal(0, 0.5, (400, 3))
+    pts = offset + rng.uniform(-80, 80, (1000, 3))
+    d, _, _ = point_segment_distance(pts, a, b)
+    assert np.allclose(d, _brute_segments(pts, a, b).min(axis=1), atol=1e-8)
+
+
+def test_point_segment_distance_nan_and_empty_points():
+    a, b = np.zeros((3, 3)), np.ones((3, 3))
+    pts = np.array([[np.nan, 0, 0], [1.0, 1.0, 2.0], [0, np.inf, 0]])
+    d, seg, closest = point_segment_distance(pts, a, b)
+    assert np.isnan(d[[0, 2]]).all() and (seg[[0, 2]] == -1).all() and np.isnan(closest[[0, 2]]).all()
+    assert d[1] == pytest.approx(1.0)
+    d, seg, closest = point_segment_distance(np.zeros((0, 3)), a, b)
+    assert d.shape == (0,) and seg.shape == (0,) and closest.shape == (0, 3)
+    with pytest.raises(ValueError):
+        point_segment_distance(pts, np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+def test_point_segment_distance_memory_stays_bounded():
+    rng = np.random.default_rng(5)
+    poly = Catenary(P1, P2, 1200.0).sample(0.15)
+    assert len(poly) > 2000
+    pts = _points_around(Catenary(P1, P2, 1200.0), 100_000, seed=5)
+    tracemalloc.start()
+    try:
+        d, seg, _ = polyline_distance(pts, poly)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 200e6
+    check = rng.integers(0, len(pts), 200)
+    ref = _brute_segments(pts[check], poly[:-1], poly[1:]).min(axis=1)
+    assert np.allclose(d[check], ref, atol=1e-9)
+
+
+# ---- prisms and towers -----------------------------------------------------------------------
+
+def _box_distance(points, lo, hi):
+    gap = np.maximum(np.maximum(lo - points, points - hi), 0.0)
+    return np.linalg.norm(gap, axis=1)
+
+
+def test_nonconvex_prism_distance_is_exact_including_inside():
+    l_shape = Prism([(0, 0), (10, 0), (10, 4), (4, 4), (4, 12), (0, 12)], 2.0, 9.0)
+    boxes = [((0, 0, 2.0), (10, 4, 9.0)), ((0, 0, 2.0), (4, 12, 9.0))]
+    rng = np.random.default_rng(11)
+    pts = rng.uniform([-6, -6, -4], [16, 18, 15], (3000, 3))
+    ref = np.min([_box_distance(pts, np.array(lo), np.array(hi)) for lo, hi in boxes], axis=0)
+    d, closest = l_shape.distance(pts)
+    assert (ref == 0).sum() > 100
+    assert np.allclose(d, ref, atol=1e-9)
+    assert np.allclose(np.linalg.norm(pts - closest, axis=1), d, atol=1e-9)
+    assert np.allclose(l_shape.distance(closest)[0], 0.0, atol=1e-9)
+    inside = ref == 0
+    assert np.array_equal(closest[inside], pts[inside])
+    assert np.array_equal(l_shape.contains(pts), inside)
+
+
+def test_prism_accepts_closed_ring_and_rejects_bad_input():
+    ring = Prism([(0, 0), (2, 0), (2, 2), (0, 2), (0, 0)], 0, 1)
+    assert ring.footprint.shape == (4, 2)
+    with pytest.raises(ValueError):
+        Prism([(0, 0), (1, 1)], 0, 1)
+    with pytest.raises(ValueError):
+        Prism([(0, 0), (1, 0), (0, 1)], 5, 1)
+    d, c = ring.distance(np.array([[np.nan, 0, 0]]))
+    assert np.isnan(d).all() and np.isnan(c).all()
+
+
+def test_default_tower_body_tapers_and_encloses_the_taper():
+    t = Tower.default_body("T1", (100.0, 50.0, 10.0), 40.0, base_width=8.0, top_width=2.0)
+    assert t.top == pytest.approx(50.0)
+    assert [p.z_min for p in t.body] == pytest.approx([10, 20, 30, 40])
+    widths = [np.ptp(p.footprint[:, 0]) for p in t.body]
+    assert widths == pytest.approx([8.0, 6.5, 5.0, 3.5])
+    z = np.linspace(10.0, 50.0, 41)
+    half = (8.0 + (2.0 - 8.0) * (z - 10.0) / 40.0) / 2
+    surface = np.column_stack([100.0 + half, np.full_like(z, 50.0), z])
+    assert np.allclose(t.distance(surface)[0], 0.0)
+    pts = np.array([[100.0 + 14.0, 50.0, 11.0], [100.0, 50.0, 53.0], [100.0, 50.0, 30.0]])
+    d, _ = t.distance(pts)
+    assert d == pytest.approx([10.0, 3.0, 0.0])
+
+
+@pytest.mark.parametrize("heading", [0.0, 30.0, 45.0, 117.0])
+def test_tower_heading_is_a_compass_rotation(heading):
+    t = Tower.default_body("T", (0.0, 0.0, 0.0), 20.0, base_width=6.0, top_width=6.0,
+                           heading_deg=heading, sections=1)
+    rng = np.random.default_rng(int(heading))
+    pts = rng.uniform([-12, -12, -5], [12, 12, 25], (2000, 3))
+    th = math.radians(heading)
+    right = np.array([math.cos(th), -math.sin(th)])
+    fwd = np.array([math.sin(th), math.cos(th)])
+    local = np.column_stack([pts[:, :2] @ right, pts[:, :2] @ fwd, pts[:, 2]])
+    ref = _box_distance(local, np.array([-3, -3, 0.0]), np.array([3, 3, 20.0]))
+    assert np.allclose(t.distance(pts)[0], ref, atol=1e-9)
+
+
+def test_keepout_distance_uses_its_prism():
+    k = KeepOut("road", Prism([(0, 0), (10, 0), (10, 10), (0, 10)], 0.0, 5.0))
+    d, c = k.distance(np.array([[5.0, 5.0, 8.0], [13.0, 14.0, 2.0]]))
+    assert d == pytest.approx([3.0, 5.0])
+    assert np.allclose(c, [[5, 5, 5], [10, 10, 2]])
+
+
+# ---- site distances --------------------------------------------------------------------------
+
+def _site(n_curves=5):
+    phases = []
+    for k, dy in enumerate((-6.0, 0.0, 6.0)):
+        q1, q2 = P1 + (0, dy, 0), P2 + (0, dy, 0)
+        phases.append((f"phase-{k}", conductor_envelope_polylines(q1, q2, 1000.0, 1600.0, n_curves)))
+    towers = [Tower.default_body("T1", (P1[0], P1[1], 0.0), 34.0),
+              Tower.default_body("T2", (P2[0], P2[1], 5.0), 48.0)]
+    keepouts = [KeepOut("substation", Prism([(100, 0), (130, 0), (130, 30), (100, 30)], 0.0, 8.0))]
+    return SiteDistances(phases, towers, keepouts)
+
+
+def test_envelope_curves_span_the_configured_sags():
+    curves = conductor_envelope_polylines((0, 0, 40.0), (300.0, 0, 40.0), 1000.0, 1600.0, 5)
+    assert len(curves) == 5
+    mid_z = np.array([np.interp(150.0, c[:, 0], c[:, 2]) for c in curves])
+    sags = 40.0 - mid_z
+    expect = [Catenary((0, 0, 40.0), (300.0, 0, 40.0), c).sag for c in (1000.0, 1600.0)]
+    assert sags[0] == pytest.approx(expect[0], abs=1e-3)
+    assert sags[-1] == pytest.approx(expect[1], abs=1e-3)
+    assert np.allclose(np.diff(sags), np.diff(sags)[0], atol=0.02)
+    for c in curves:
+        assert np.linalg.norm(np.diff(c, axis=0), axis=1).max() <= 0.5
+    one = conductor_envelope_polylines((0, 0, 40.0), (300.0, 0, 40.0), 1000.0, 1600.0, 1)
+    assert np.allclose(one[0], curves[0])
+    with pytest.raises(ValueError):
+        conductor_envelope_polylines((0, 0, 40.0), (300.0, 0, 40.0), 1600.0, 1000.0)
+
+
+def test_envelope_worst_case_below_and_above_the_line():
+    p1, p2 = (0, 0, 40.0), (300.0, 0, 40.0)
+    low = Catenary(p1, p2, 1000.0)
+    high = Catenary(p1, p2, 1600.0)
+    site = SiteDistances([("L", conductor_envelope_polylines(p1, p2, 1000.0, 1600.0, 5))])
+    below = site.query(np.array([[150.0, 0.0, 40.0 - low.sag - 10.0]])).by_id("L")
+    assert below.distance == pytest.approx(10.0, abs=1e-3)
+    assert below.vertical == pytest.approx(10.0, abs=1e-3)
+    assert below.point_element[2] == pytest.approx(40.0 - low.sag, abs=1e-3)
+    above = site.query(np.array([[150.0, 0.0, 40.0 - high.sag + 6.0]])).by_id("L")
+    assert above.distance == pytest.approx(6.0, abs=1e-3)
+    assert above.vertical == pytest.approx(-6.0, abs=1e-3)
+
+
+def test_report_fields_are_consistent_and_match_per_element_references():
+    site = _site()
+    rng = np.random.default_rng(8)
+    pts = rng.uniform([30, -40, 0], [250, 180, 60], (3000, 3))
+    pts[7] = np.nan
+    report = site.query(pts)
+    assert [e.element_id for e in report.elements] == site.element_ids
+    assert [e.kind for e in report.elements] == ["conductor"] * 3 + ["tower"] * 2 + ["keepout"]
+    for e in report.elements:
+        assert e.point_index != 7
+        assert np.array_equal(e.point_object, pts[e.point_index])
+        assert np.linalg.norm(e.point_object - e.point_element) == pytest.approx(e.distance, abs=1e-9)
+        assert e.horizontal**2 + e.vertical**2 == pytest.approx(e.distance**2, abs=1e-9)
+        assert e.vertical == pytest.approx(e.point_element[2] - e.point_object[2])
+    finite = np.isfinite(pts).all(axis=1)
+    for k in range(3):
+        polys = conductor_envelope_polylines(P1 + (0, (-6.0, 0.0, 6.0)[k], 0),
+                                             P2 + (0, (-6.0, 0.0, 6.0)[k], 0), 1000.0, 1600.0)
+        ref = min(polyline_distance(pts[finite], p)[0].min() for p in polys)
+        assert report.by_id(f"phase-{k}").distance == pytest.approx(ref, abs=1e-9)
+    t2 = Tower.default_body("T2", (P2[0], P2[1], 5.0), 48.0)
+    assert report.by_id("T2").distance == pytest.approx(np.nanmin(t2.distance(pts)[0]))
+    assert report.nearest.distance == report.min_distance
+    assert report.min_distance == min(e.distance for e in report.elements)
+    with pytest.raises(KeyError):
+        report.by_id("nope")
+
+
+def test_object_under_the_line_reports_element_above():
+    site = _site()
+    cat = Catenary(P1, P2, 1000.0)
+    assert 0 < cat.s0 < cat.span
+    mid = cat.lowest_point
+    report = site.query(np.array([mid - (0, 0, 12.0), mid - (0, 0, 20.0)]))
+    e = report.by_id("phase-1")
+    assert e.point_index == 0
+    assert e.distance == pytest.approx(12.0, abs=1e-3)
+    assert e.vertical == pytest.approx(12.0, abs=1e-3) and e.horizontal < 0.01
+    assert report.nearest.element_id == "phase-1"
+
+
+@pytest.mark.parametrize("pts", [np.zeros((0, 3)), np.full((4, 3), np.nan)])
+def test_empty_or_all_nan_points_give_defined_report(pts):
+    report = _site().query(pts)
+    assert len(report.elements) == 6
+    for e in report.elements:
+        assert e.distance == math.inf and e.point_index == -1 and e.horizontal == math.inf
+        assert np.isnan(e.point_object).all() and np.isnan(e.point_element).all()
+    assert report.min_distance == math.inf
+    assert report.nearest is not None
+
+
+def test_empty_site_and_empty_report():
+    report = SiteDistances().query(np.zeros((3, 3)))
+    assert report.elements == [] and report.nearest is None and report.min_distance == math.inf
+    assert DistanceReport().nearest is None
+    e = ElementDistance("x", "tower", 1.0, 0, np.zeros(3), np.ones(3), 1.0, 1.0)
+    assert DistanceReport([e]).by_id("x") is e
+
+
+def test_duplicate_element_ids_rejected():
+    line = [np.array([[0, 0, 10.0], [10, 0, 10.0]])]
+    with pytest.raises(ValueError, match="duplicate"):
+        SiteDistances([("T1", line)], [Tower.default_body("T1", (0, 0, 0), 30.0)])
+
+
+def test_single_point_and_single_polyline_array_inputs():
+    line = np.array([[0, 0, 10.0], [10, 0, 10.0]])
+    site = SiteDistances([("L", line)])
+    e = site.query(np.array([5.0, 3.0, 6.0])).by_id("L")
+    assert e.distance == pytest.approx(5.0)
+    assert e.horizontal == pytest.approx(3.0) and e.vertical == pytest.approx(4.0)
+
+
+def test_query_of_100k_points():
+    site = _site()
+    rng = np.random.default_rng(9)
+    pts = rng.uniform([0, -50, 0], [300, 200, 70], (100_000, 3))
+    report = site.query(pts)
+    assert len(report.elements) == 6
+    for e in report.elements:
+        assert 0 <= e.point_index < len(pts)
+        assert np.isfinite(e.distance) and e.point_element.shape == (3,)
+    sub = pts[:5000]
+    sub_report = site.query(sub)
+    for e, f in zip(report.elements, sub_report.elements):
+        assert e.distance <= f.distance
