@@ -1,7 +1,7 @@
-"""Conductor shape between two attachment points: the catenary z = z_low + C·(cosh((s − s0)/C) − 1).
+"""Conductor shape between two attachment points: z = z_low + C·(cosh((s − s0)/C) − 1).
 
-C = H/w (horizontal tension over weight per metre), or σ0/γ in Chinese design tables. The curve lies
-in the vertical plane through the two attachment points; s is the horizontal distance from p1.
+C = H/w (horizontal tension over weight per metre), or σ0/γ in Chinese design tables. The curve
+lies in the vertical plane through the two attachment points; s is the horizontal distance from p1.
 Differences of cosh are written as products of sinh so that stiff spans (large C) keep full
 precision.
 """
@@ -14,7 +14,8 @@ import numpy as np
 
 
 def sag_from_tension(span_m: float, sigma0_mpa: float, gamma_n_per_m_mm2: float) -> float:
-    """Exact level-span sag C·(cosh(L/2C) − 1) in metres with C = σ0/γ (σ0 in N/mm², γ in N/(m·mm²))."""
+    """Exact level-span sag C·(cosh(L/2C) − 1) in metres, C = σ0/γ (σ0 in N/mm² = MPa, γ in
+    N/(m·mm²), so C is in metres)."""
     if sigma0_mpa <= 0 or gamma_n_per_m_mm2 <= 0:
         raise ValueError("sigma0 and gamma must be positive")
     c = sigma0_mpa / gamma_n_per_m_mm2

@@ -126,8 +126,9 @@ class HeightmapGround:
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
         i, j, tx, ty = self._cell(x, y)
         h = self.heights
-        gx = ((1 - ty) * (h[j, i + 1] - h[j, i]) + ty * (h[j + 1, i + 1] - h[j + 1, i])) / self.spacing[0]
-        gy = ((1 - tx) * (h[j + 1, i] - h[j, i]) + tx * (h[j + 1, i + 1] - h[j, i + 1])) / self.spacing[1]
+        dx, dy = self.spacing
+        gx = ((1 - ty) * (h[j, i + 1] - h[j, i]) + ty * (h[j + 1, i + 1] - h[j + 1, i])) / dx
+        gy = ((1 - tx) * (h[j + 1, i] - h[j, i]) + tx * (h[j + 1, i + 1] - h[j, i + 1])) / dy
         x0, x1, y0, y1 = self.extent
         gx = np.where((x < x0) | (x > x1), 0.0, gx)
         gy = np.where((y < y0) | (y > y1), 0.0, gy)
