@@ -125,14 +125,15 @@ class Tower:
         """Tower with a stack of `sections` square prisms tapering from base_width to top_width.
 
         Each section is as wide as the taper at its lower end, so the stack encloses the tapered
-        body and distances err toward safety. heading_deg is a compass bearing (clockwise from
-        north) of the square's sides; 0 aligns them with x and y.
+        body and distances err toward safety. heading_deg turns the square counter-clockwise
+        about +z (seen from above, like the site loader's explicit bodies); 0 aligns its sides
+        with x and y.
         """
         if sections < 1 or base_width <= 0 or top_width <= 0:
             raise ValueError("need sections >= 1 and positive widths")
         x, y, z = (float(v) for v in np.asarray(position, dtype=float).reshape(3))
         th = math.radians(heading_deg)
-        rot = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]])
+        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
         unit = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) @ rot.T
         body = []
         for k in range(sections):

@@ -178,17 +178,19 @@ def test_default_tower_body_tapers_and_encloses_the_taper():
 
 
 @pytest.mark.parametrize("heading", [0.0, 30.0, 45.0, 117.0])
-def test_tower_heading_is_a_compass_rotation(heading):
+def test_tower_heading_turns_counter_clockwise(heading):
     t = Tower.default_body("T", (0.0, 0.0, 0.0), 20.0, base_width=6.0, top_width=6.0,
                            heading_deg=heading, sections=1)
     rng = np.random.default_rng(int(heading))
     pts = rng.uniform([-12, -12, -5], [12, 12, 25], (2000, 3))
     th = math.radians(heading)
-    right = np.array([math.cos(th), -math.sin(th)])
-    fwd = np.array([math.sin(th), math.cos(th)])
+    right = np.array([math.cos(th), math.sin(th)])
+    fwd = np.array([-math.sin(th), math.cos(th)])
     local = np.column_stack([pts[:, :2] @ right, pts[:, :2] @ fwd, pts[:, 2]])
     ref = _box_distance(local, np.array([-3, -3, 0.0]), np.array([3, 3, 20.0]))
     assert np.allclose(t.distance(pts)[0], ref, atol=1e-9)
+    corner = 3.0 * np.array([math.cos(th) - math.sin(th), math.sin(th) + math.cos(th)])
+    assert np.isclose(t.body[0].footprint, corner).all(axis=1).any()
 
 
 def test_keepout_distance_uses_its_prism():
