@@ -1,0 +1,66 @@
+"""`towerwatch config check|show` as an operator runs it."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from firmware_host import cli
+
+from conftest import CONFIG_DIR
+
+
+def write_config(tmp_path: Path, **replace: str) -> Path:
+    text = (CONFIG_DIR / "default.toml").read_text()
+    text = text.replace('site = "sites/span_110kv.toml"', f'site = "{CONFIG_DIR / "sites/span_110kv.toml"}"')
+    text = text.replace('state_dir = "/var/lib/towerwatch"', f'state_dir = "{tmp_path / "state"}"')
+    for old, new in replace.items():
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path / "unit.toml"
+    path.write_text(text)
+    return path
+
+
+def test_check_ok(tmp_path, capsys):
+    assert cli.main(["config", "check", "--config", str(write_config(tmp_path))]) == 0
+    out = capsys.readouterr().out
+    assert "config OK" in out and "demo-110/cam01, 110 kV, 2 towers, 4 conductors" in out
+
+
+def test_check_names_the_bad_key_and_exits_nonzero(tmp_path, capsys):
+    path = write_config(tmp_path, **{"raise_s = 0.5": "raise_s = -1"})
+    assert cli.main(["config", "check", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "alarm.raise_s: expected a number in [0, 60] seconds, got -1" in err
+
+
+def test_check_reports_a_bad_site(tmp_path, capsys):
+    site = tmp_path / "site.toml"
+    site.write_text((CONFIG_DIR / "sites/span_110kv.toml").read_text().replace("height = 29.0", "height = -3", 1))
+    path = write_config(tmp_path)
+    path.write_text(path.read_text().replace(str(CONFIG_DIR / "sites/span_110kv.toml"), str(site)))
+    assert cli.main(["config", "check", "--config", str(path)]) == 2
+    assert "towers[0].height: expected a positive number of metres, got -3" in capsys.readouterr().err
+
+
+def test_show_marks_where_values_came_from(tmp_path, capsys):
+    path = write_config(tmp_path)
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "overrides.json").write_text(json.dumps({"alarm": {"clear_s": 5.0}}))
+    assert cli.main(["config", "show", "--config", str(path)]) == 0
+    lines = {line.split("=")[0].strip(): line for line in capsys.readouterr().out.splitlines() if "=" in line}
+    assert "5.0" in lines["alarm.clear_s"] and "# override" in lines["alarm.clear_s"]
+    assert "# file" in lines["alarm.raise_s"]
+    assert "# default" in lines["alarm.thresholds.alarm_m"]
+
+
+def test_console_script_runs(tmp_path):
+    exe = Path(sys.executable).with_name("towerwatch")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "firmware_host.cli"]
+    out = subprocess.run(cmd + ["config", "check", "--json", "--config", str(write_config(tmp_path))],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["site"]["site_id"] == "demo-110"
