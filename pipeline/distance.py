@@ -249,13 +249,45 @@ class DistanceReport:
         raise KeyError(f"no site element {element_id!r}")
 
 
+def band_distance(points: np.ndarray, loose: Catenary, tight: Catenary) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the inside of a sag envelope: the vertical sheet between the most-sagged
+    (``loose``) and least-sagged (``tight``) curve through the same attachment points.
+
+    Only points whose projection onto the sheet falls between the two curves get a finite
+    distance (their horizontal offset from the sheet); the rest are nearer to a boundary curve,
+    which the polyline query covers. Together they give the exact worst case over the envelope.
+    """
+    p1 = np.asarray(loose.p1, dtype=float)
+    u = (np.asarray(loose.p2, dtype=float) - p1)[:2]
+    u = u / np.linalg.norm(u)
+    rel = points[:, :2] - p1[:2]
+    s = rel @ u
+    offset = rel[:, 0] * -u[1] + rel[:, 1] * u[0]
+    inside = (s >= 0) & (s <= loose.span)
+    s_c = np.clip(s, 0.0, loose.span)
+    z = points[:, 2]
+    inside &= (z >= loose.z_at(s_c)) & (z <= tight.z_at(s_c))
+    d = np.where(inside, np.abs(offset), np.inf)
+    closest = np.column_stack([p1[0] + s_c * u[0], p1[1] + s_c * u[1], z])
+    return d, closest
+
+
 class SiteDistances:
-    """Distance queries against a site's conductors (min over each phase's envelope polylines,
-    i.e. the worst case), towers and keep-out volumes. Element ids must be unique."""
+    """Distance queries against a site's conductors (the worst case over each phase's sag
+    envelope), towers and keep-out volumes. Element ids must be unique.
+
+    A conductor is ``(id, polylines)`` or ``(id, polylines, (loose, tight))``: the sampled curves,
+    and optionally the envelope's extreme catenaries so points inside the envelope's sheet are
+    measured exactly rather than to the nearest sampled curve.
+    """
 
     def __init__(self, conductors=(), towers=(), keepouts=()) -> None:
         self._elements: list[tuple[str, ElementKind, object]] = []
-        for cid, polylines in conductors:
+        self._bands: dict[str, tuple[Catenary, Catenary]] = {}
+        for entry in conductors:
+            cid, polylines = entry[0], entry[1]
+            if len(entry) > 2 and entry[2] is not None:
+                self._bands[str(cid)] = entry[2]
             if isinstance(polylines, np.ndarray) and polylines.ndim == 2:
                 polylines = [polylines]
             segs = [_polyline_segments(p) for p in polylines]
@@ -291,6 +323,11 @@ class SiteDistances:
                 continue
             if kind == "conductor":
                 k, dist, elem = element.closest_pair(q)
+                if eid in self._bands:
+                    d_band, closest = band_distance(q, *self._bands[eid])
+                    j = int(np.argmin(d_band))
+                    if d_band[j] < dist:
+                        k, dist, elem = j, float(d_band[j]), closest[j].copy()
             else:
                 d, closest = element.distance(q)
                 k = int(np.argmin(d))

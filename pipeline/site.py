@@ -43,6 +43,12 @@ class Conductor:
     def p2(self) -> np.ndarray:
         return np.asarray(self.curve.p2, dtype=float)
 
+    def envelope_extremes(self) -> tuple[Catenary, Catenary] | None:
+        """(most sagged, least sagged) curves, or None without an envelope."""
+        if self.c_min == self.c_max:
+            return None
+        return Catenary(self.p1, self.p2, self.c_min), Catenary(self.p1, self.p2, self.c_max)
+
     def envelope_polylines(self, max_spacing: float = 0.5, n_curves: int = 5) -> list[np.ndarray]:
         if self.c_min == self.c_max:
             return [self.curve.sample(max_spacing)]
@@ -69,7 +75,7 @@ class Site:
     def distances(self) -> SiteDistances:
         """Distance queries against every element, conductors at their sag-envelope worst case."""
         return SiteDistances(
-            conductors=[(c.id, c.envelope_polylines()) for c in self.conductors],
+            conductors=[(c.id, c.envelope_polylines(), c.envelope_extremes()) for c in self.conductors],
             towers=list(self.towers),
             keepouts=list(self.keepouts),
         )

@@ -187,3 +187,16 @@ def test_heightmap_site_ground():
     site = load_site_text((SITES_DIR / "span_220kv.toml").read_text())
     assert site.ground.kind == "heightmap"
     assert site.ground.height(np.array([0.0]), np.array([0.0]))[0] == pytest.approx(0.5)
+
+
+def test_point_inside_the_envelope_sheet_is_measured_exactly():
+    """Between two sampled curves the distance is the offset from the sheet, not the gap."""
+    site = site_from_dict(BASE)
+    a = site.conductor("A")
+    loose, tight = a.envelope_extremes()
+    s = np.array([a.curve.span * 0.4])
+    z_mid = 0.5 * (loose.z_at(s)[0] + tight.z_at(s)[0])
+    on_sheet = np.array([[a.p1[0], a.p1[1] + s[0], z_mid]])
+    assert site.distances.query(on_sheet).by_id("A").distance == pytest.approx(0.0, abs=1e-9)
+    beside = on_sheet + np.array([[-0.3, 0.0, 0.0]])  # 0.3 m west of phase A, away from B
+    assert site.distances.query(beside).by_id("A").distance == pytest.approx(0.3, abs=1e-6)
