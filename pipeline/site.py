@@ -227,13 +227,8 @@ def _tower(node: Node) -> Tower | None:
     body_nodes = node.tables("body")
     prisms_local = []
     for b in body_nodes:
-        footprint = b.matrix("footprint", 2, min_rows=3)
-        z = b.vector("z", 2)
-        if z is not None and not z[0] < z[1]:
-            b.fail("z", "[z_min, z_max] relative to the tower base with z_min < z_max", z)
-            z = None
+        prisms_local.append(_prism_fields(b, "relative to the tower base"))
         b.finish()
-        prisms_local.append((footprint, z))
     node.finish()
     if None in (ident, position, height, base_width, top_width, heading):
         return None
@@ -315,13 +310,19 @@ def _conductor(node: Node, warnings: list[str]) -> Conductor | None:
     return Conductor(ident, kind, circuit, curve, c_lo, c_hi, ref_temp)
 
 
-def _keepout(node: Node) -> KeepOut | None:
-    name = node.string("name")
+def _prism_fields(node: Node, frame: str) -> tuple[list[list[float]] | None, list[float] | None]:
+    """``footprint`` polygon and ``z = [z_min, z_max]`` of a vertical prism."""
     footprint = node.matrix("footprint", 2, min_rows=3)
     z = node.vector("z", 2)
     if z is not None and not z[0] < z[1]:
-        node.fail("z", "[z_min, z_max] in metres with z_min < z_max", z)
+        node.fail("z", f"[z_min, z_max] in metres {frame} with z_min < z_max", z)
         z = None
+    return footprint, z
+
+
+def _keepout(node: Node) -> KeepOut | None:
+    name = node.string("name")
+    footprint, z = _prism_fields(node, "in the site frame")
     node.finish()
     if None in (name, footprint, z):
         return None
