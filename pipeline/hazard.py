@@ -1,0 +1,99 @@
+"""Hazard distance of one object to every site element, with its uncertainty.
+
+The object's range is the least certain part of a monocular measurement, so σ of each distance
+comes from moving the whole object along its viewing rays by ±σ_z (its fused depth σ) and seeing
+how much the distance changes; alarms use d_low = d − k·σ, which errs toward safety.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .distance import DistanceReport, SiteDistances
+
+
+@dataclass(frozen=True)
+class ElementClearance:
+    element_id: str
+    kind: str
+    distance_m: float
+    sigma_m: float
+    d_low_m: float
+    point_object: np.ndarray
+    point_element: np.ndarray
+    horizontal_m: float
+    vertical_m: float
+
+    def as_dict(self) -> dict:
+        return {"element": self.element_id, "kind": self.kind, "distance_m": _num(self.distance_m),
+                "sigma_m": _num(self.sigma_m), "d_low_m": _num(self.d_low_m),
+                "point_object": [_num(v) for v in self.point_object],
+                "point_element": [_num(v) for v in self.point_element],
+                "horizontal_m": _num(self.horizontal_m), "vertical_m": _num(self.vertical_m)}
+
+
+@dataclass(frozen=True)
+class HazardMeasurement:
+    """Per-element clearances; ``nearest`` is the element with the smallest d_low."""
+
+    elements: tuple[ElementClearance, ...] = field(default=())
+
+    @property
+    def nearest(self) -> ElementClearance | None:
+        finite = [e for e in self.elements if np.isfinite(e.d_low_m)]
+        return min(finite, key=lambda e: e.d_low_m) if finite else None
+
+    def by_id(self, element_id: str) -> ElementClearance:
+        for e in self.elements:
+            if e.element_id == element_id:
+                return e
+        raise KeyError(element_id)
+
+
+def _num(v: float) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> np.ndarray:
+    """Move points along their rays from the camera centre: planar depth times ``factor``."""
+    return centre + (points - centre) * factor
+
+
+def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndarray,
+            depth_m: float, depth_sigma_m: float, k_sigma: float = 2.0,
+            min_sigma_m: float = 0.05) -> HazardMeasurement:
+    """Clearance of ``points`` (the object's refined cloud plus its box corners, site frame) to
+    every element. ``depth_m``/``depth_sigma_m``: the object's fused planar depth and its σ.
+
+    σ per element = the larger distance change when the object moves to depth ± σ (a linear
+    estimate fails when the object could pass the conductor within that range), floored at
+    ``min_sigma_m`` for the calibration and geometry errors a depth σ does not carry."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    centre = np.asarray(camera_centre, dtype=float)
+    base = distances.query(pts)
+    if len(pts) == 0 or not np.isfinite(depth_m) or depth_m <= 0:
+        return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
+    sig = float(depth_sigma_m) if np.isfinite(depth_sigma_m) and depth_sigma_m >= 0 else np.inf
+    if np.isinf(sig):
+        return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
+    near = distances.query(scale_along_rays(pts, centre, max(depth_m - sig, 0.1 * depth_m) / depth_m))
+    far = distances.query(scale_along_rays(pts, centre, (depth_m + sig) / depth_m))
+    out = []
+    for e, en, ef in zip(base.elements, near.elements, far.elements):
+        s = max(abs(en.distance - e.distance), abs(ef.distance - e.distance), min_sigma_m)
+        out.append(_clearance(e, s, k_sigma))
+    return HazardMeasurement(tuple(out))
+
+
+def _clearance(e, sigma: float, k_sigma: float) -> ElementClearance:
+    d_low = max(e.distance - k_sigma * sigma, 0.0) if np.isfinite(sigma) else (0.0 if np.isfinite(e.distance) else np.inf)
+    return ElementClearance(e.element_id, e.kind, e.distance, sigma, d_low, e.point_object,
+                            e.point_element, e.horizontal, e.vertical)
+
+
+def report_to_clearances(report: DistanceReport) -> HazardMeasurement:
+    """Exact distances (truth, oracle evaluation): σ = 0."""
+    return HazardMeasurement(tuple(_clearance(e, 0.0, 0.0) for e in report.elements))

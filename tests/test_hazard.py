@@ -1,0 +1,87 @@
+"""3D boxes and hazard distances with σ from the depth uncertainty."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.box3d import fit_box, highest_point
+from pipeline.hazard import measure, scale_along_rays
+from pipeline.site import load_site_text
+
+from conftest import SITES_DIR
+
+
+@pytest.fixture(scope="module")
+def site():
+    return load_site_text((SITES_DIR / "span_110kv.toml").read_text())
+
+
+def test_box_fits_a_rotated_block():
+    rng = np.random.default_rng(0)
+    local = rng.uniform([-5, -1.25, 0], [5, 1.25, 3.5], (2000, 3))
+    yaw = np.radians(30)
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    pts = local.copy()
+    pts[:, :2] = local[:, :2] @ R.T + [20, 50]
+    box = fit_box(pts, ground_z=0.0)
+    assert box.size == pytest.approx([10, 2.5, 3.5], abs=0.1)
+    assert box.yaw_deg % 180 == pytest.approx(30, abs=1.0)
+    assert box.center == pytest.approx([20, 50, 1.75], abs=0.1)
+    c = box.corners()
+    assert c.shape == (8, 3) and c[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+    assert highest_point(pts)[2] == pytest.approx(pts[:, 2].max())
+
+
+def test_box_of_too_few_points_is_none():
+    assert fit_box(np.zeros((2, 3))) is None
+    assert fit_box(np.full((5, 3), np.nan)) is None
+    assert highest_point(np.empty((0, 3))) is None
+
+
+def test_scale_along_rays_keeps_direction():
+    c = np.array([1.0, 2.0, 3.0])
+    p = np.array([[11.0, 2.0, 3.0]])
+    assert scale_along_rays(p, c, 1.5)[0] == pytest.approx([16.0, 2.0, 3.0])
+
+
+def test_sigma_grows_with_depth_sigma_and_d_low_errs_safe(site):
+    cam = site.camera
+    a = site.conductor("A")
+    loosest, _ = a.envelope_extremes()
+    target = loosest.points(np.array([60.0]))[0] - np.array([0.0, 0.0, 4.0])  # 4 m under the hottest sag
+    depth = float(cam.world_to_camera(target[None])[0, 2])
+    exact = measure(site.distances, target[None], cam.pose.centre, depth, 0.0)
+    assert exact.by_id("A").distance_m == pytest.approx(4.0, abs=0.02)
+    assert exact.by_id("A").sigma_m == pytest.approx(0.05)  # the floor
+    loose = measure(site.distances, target[None], cam.pose.centre, depth, 0.05 * depth)
+    tight = measure(site.distances, target[None], cam.pose.centre, depth, 0.01 * depth)
+    assert loose.by_id("A").sigma_m > tight.by_id("A").sigma_m > 0.05
+    assert loose.by_id("A").d_low_m == pytest.approx(
+        max(0.0, loose.by_id("A").distance_m - 2 * loose.by_id("A").sigma_m))
+    assert loose.nearest.element_id in {"A", "B", "C", "OPGW"}
+
+
+def test_sigma_covers_the_distance_at_the_perturbed_depth(site):
+    """Moving the object by its depth σ never takes the true distance below d − σ."""
+    cam = site.camera
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        p = np.array([rng.uniform(-20, 20), rng.uniform(10, 120), rng.uniform(0, 15)])
+        depth = float(cam.world_to_camera(p[None])[0, 2])
+        s = 0.03 * depth
+        m = measure(site.distances, p[None], cam.pose.centre, depth, s)
+        for f in (1 - 0.03, 1 + 0.03):
+            moved = site.distances.query(scale_along_rays(p[None], cam.pose.centre, f))
+            for e in moved.elements:
+                c = m.by_id(e.element_id)
+                assert e.distance >= c.distance_m - c.sigma_m - 1e-6
+
+
+def test_undefined_inputs_give_defined_results(site):
+    c = site.camera.pose.centre
+    empty = measure(site.distances, np.empty((0, 3)), c, 50.0, 1.0)
+    assert empty.nearest is None
+    nan_depth = measure(site.distances, np.array([[0, 50, 2.0]]), c, float("nan"), 1.0)
+    assert nan_depth.nearest.d_low_m == 0.0  # unknown range: treated as at the line
+    inf_sigma = measure(site.distances, np.array([[0, 50, 2.0]]), c, 60.0, float("inf"))
+    assert inf_sigma.nearest.d_low_m == 0.0
