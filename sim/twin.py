@@ -1,0 +1,206 @@
+"""The twin: a scenario brought to life frame by frame — camera pose, actor poses, the rendered
+picture, depth, instance mask and truth — and written as a recording.
+
+The static scene is rendered once per camera pose (cached), so a fixed camera only pays for its
+actors each frame; a swaying camera re-renders the scene.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pipeline.camera import Camera, Pose
+from pipeline.site import load_site_text
+
+from . import actors as A
+from .mesh import Lines, Mesh
+from .raster import Rasterizer
+from .recording import RecordingWriter
+from .scenario import Scenario
+from .scene import StaticLayer, StaticScene
+from .truth import Clearance, object_truth
+from .variation import camera_offsets, lighting, post_process
+
+DEPTH_UNIT_M = 0.01
+
+
+@dataclass
+class RenderedFrame:
+    index: int
+    t: float
+    image: np.ndarray          # uint8 BGR
+    depth: np.ndarray          # float32 planar metres (inf = sky)
+    ids: np.ndarray            # uint16 instance ids
+    truth: dict
+
+
+@dataclass
+class PlacedActor:
+    spec: object
+    cls: str
+    ident: int
+    heading: float
+    geom: A.Geometry
+    key: tuple = ()
+
+
+class Twin:
+    def __init__(self, scenario: Scenario, seed: int = 0, size: tuple[int, int] | None = None) -> None:
+        self.scenario = scenario
+        self.seed = int(seed)
+        self.size = tuple(size or scenario.size)
+        self.site = load_site_text(scenario.site_text, str(scenario.site_path))
+        # actors keep scenery away from their paths
+        sc = scenario.scenery
+        for a in scenario.actors:
+            if a.cls not in A.FLYING:
+                sc.keep_clear.append(a.path.rows[:, 1:3])
+        self.scene = StaticScene(self.site, sc, self.seed)
+        self.light, self.sky = lighting(scenario.conditions)
+        self.clearance = Clearance(self.site, self.scene.curves)
+        rng = np.random.default_rng([self.seed, 3])
+        self.styles = {a.ident: A.style_for(a.cls, rng, a.style) for a in scenario.actors}
+        intr = self.site.camera.intrinsics.scaled(*self.size)
+        self.intrinsics = intr
+        self._static: dict[tuple, tuple[Rasterizer, StaticLayer]] = {}
+        self._dist_cache: dict[tuple, dict] = {}
+
+    @property
+    def n_frames(self) -> int:
+        return self.scenario.n_frames
+
+    def time_of(self, index: int) -> float:
+        return index / self.scenario.fps
+
+    # ---------------------------------------------------------------------------- state
+    def camera_at(self, t: float) -> Camera:
+        p = self.site.camera.pose
+        dy, dp, dr = camera_offsets(self.scenario.conditions, self.scenario.bumps, t, self.seed)
+        pose = Pose(p.position, p.yaw_deg + dy, p.pitch_deg + dp, p.roll_deg + dr)
+        return Camera(self.intrinsics, pose)
+
+    def actors_at(self, t: float) -> list[PlacedActor]:
+        out = []
+        for a in self.scenario.actors:
+            if not (a.appear_s <= t < a.leave_s):
+                continue
+            x, y, h, travelled = a.path.at(t)
+            joints = {k: s(t) for k, s in a.joints.items()}
+            if a.cls == "person" and "walk" not in joints:
+                joints["walk"] = travelled / 1.5 + a.phase
+            if a.cls == "bird" and "flap" not in joints:
+                joints["flap"] = t * 3.5 + a.phase
+            z = float(self.site.ground.height(x, y))
+            if a.cls in A.FLYING:
+                z += a.altitude(t)
+            geom = A.build(a.cls, joints, self.styles[a.ident])
+            geom = A.place(geom, x, y, z, h, a.ident)
+            key = (a.ident, round(x, 6), round(y, 6), round(z, 6), round(h, 6),
+                   tuple(sorted((k, round(v, 6)) for k, v in joints.items())))
+            out.append(PlacedActor(a, a.cls, a.ident, h, geom, key))
+        return out
+
+    def clearance_of(self, pa: PlacedActor) -> dict:
+        c = self._dist_cache.get(pa.key)
+        if c is None:
+            c = self.clearance.distances(pa.geom)
+            if len(self._dist_cache) > 4096:
+                self._dist_cache.clear()
+            self._dist_cache[pa.key] = c
+        return c
+
+    def truth_at(self, t: float, ids: np.ndarray | None = None, placed=None) -> dict:
+        placed = self.actors_at(t) if placed is None else placed
+        objs = [object_truth(p.ident, p.cls, p.geom, p.heading, self.clearance_of(p), ids) for p in placed]
+        return {"t": round(t, 6), "objects": objs}
+
+    # ---------------------------------------------------------------------------- render
+    def _static_for(self, cam: Camera) -> tuple[Rasterizer, StaticLayer]:
+        p = cam.pose
+        key = (round(p.yaw_deg, 9), round(p.pitch_deg, 9), round(p.roll_deg, 9))
+        hit = self._static.get(key)
+        if hit is None:
+            r = Rasterizer(cam)
+            hit = (r, self.scene.render(r, self.light, self.sky))
+            if len(self._static) > 8:
+                self._static.clear()
+            self._static[key] = hit
+        return hit
+
+    def render(self, index: int, with_truth: bool = True) -> RenderedFrame:
+        t = self.time_of(index)
+        cam = self.camera_at(t)
+        r, layer = self._static_for(cam)
+        fb = layer.fb.copy()
+        placed = self.actors_at(t)
+        if placed:
+            mesh = Mesh.concat([p.geom.mesh for p in placed])
+            lines = Lines.concat([p.geom.lines for p in placed])
+            L = self.light
+            if L.sun_dir[2] > 0.03 and float(np.max(L.sun_rgb)) > 0.05:
+                cov = r.coverage(self.scene.shadow_mesh(mesh, L.sun_dir))
+                if lines.n:
+                    lc = r.line_coverage(self.scene.shadow_lines(lines, L.sun_dir)) * 0.8
+                    shadow = np.maximum(cov.astype(np.float32), lc)
+                else:
+                    shadow = cov.astype(np.float32)
+                fb.rgb -= layer.ground_direct * shadow[..., None]
+            r.draw_mesh(fb, mesh, L)
+            r.draw_lines(fb, lines, L)
+        rng = np.random.default_rng([self.seed, index, 17])
+        image = post_process(fb.rgb, fb.depth, self.scenario.conditions, rng)
+        truth = self.truth_at(t, fb.ids, placed) if with_truth else {}
+        if with_truth:
+            truth["camera"] = {"yaw_deg": round(cam.pose.yaw_deg, 6), "pitch_deg": round(cam.pose.pitch_deg, 6),
+                               "roll_deg": round(cam.pose.roll_deg, 6)}
+        return RenderedFrame(index, t, image, fb.depth, fb.ids, truth)
+
+    # ---------------------------------------------------------------------------- output
+    def write(self, out: str | Path, frames: int | None = None, with_depth: bool = False,
+              with_masks: bool = False, overwrite: bool = True, t0: float = 1.7e9,
+              progress: Callable[[int, int], None] | None = None,
+              keep: Callable[[RenderedFrame], None] | None = None) -> dict:
+        n = self.n_frames if frames is None else min(int(frames), self.n_frames) if frames > 0 else self.n_frames
+        sc = self.scenario
+        source = {"kind": "twin", "scenario": sc.name, "seed": self.seed, "size": list(self.size)}
+        start = time.perf_counter()
+        with RecordingWriter(out, fps=sc.fps, width=self.size[0], height=self.size[1],
+                             site_text=self._site_text_for_size(), source=source,
+                             depth_unit_m=DEPTH_UNIT_M, jpeg_quality=int(sc.conditions.jpeg_quality),
+                             overwrite=overwrite) as w:
+            for i in range(n):
+                f = self.render(i)
+                w.write(f.image, t0 + f.t, depth=f.depth if with_depth else None,
+                        mask=f.ids if with_masks else None, truth=f.truth)
+                if keep is not None:
+                    keep(f)
+                if progress is not None:
+                    progress(i + 1, n)
+        return {"frames": n, "seconds": time.perf_counter() - start}
+
+    def _site_text_for_size(self) -> str:
+        """The site file, with the camera block rescaled to the rendered size when it differs."""
+        text = self.scenario.site_text
+        k = self.site.camera.intrinsics
+        if (k.width, k.height) == tuple(self.size):
+            return text
+        s = self.intrinsics
+        import re
+        repl = {"width": str(s.width), "height": str(s.height), "fx": repr(s.fx), "fy": repr(s.fy),
+                "cx": repr(s.cx), "cy": repr(s.cy)}
+        lines = text.splitlines()
+        in_cam = False
+        for i, line in enumerate(lines):
+            st = line.strip()
+            if st.startswith("["):
+                in_cam = st == "[camera]"
+                continue
+            m = re.match(r"^(\s*)(width|height|fx|fy|cx|cy)(\s*=\s*)([^#]*)(#.*)?$", line)
+            if in_cam and m:
+                lines[i] = f"{m.group(1)}{m.group(2)}{m.group(3)}{repl[m.group(2)]}"
+        return "\n".join(lines) + "\n"
