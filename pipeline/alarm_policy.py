@@ -1,0 +1,275 @@
+"""Graded alarm levels per track and for the unit, from per-frame distances (DESIGN §2.5).
+
+Every level change, and only a level change, is an AlarmEvent with the next unit-unique sequence
+number. Time is the frames' capture time, passed in; nothing here reads a clock.
+
+Rules, per track, on ``d_low = d − k·σ`` against the thresholds of its hazard class:
+
+* a level is entered when d_low stays under its threshold for ``raise_s``; several levels may be
+  entered at once (straight to ALARM when under the ALARM threshold for raise_s);
+* the level is left when d_low stays over its threshold + ``hysteresis_m`` for ``clear_s`` of
+  continuous measurements; the track then falls to the highest level not itself cleared;
+* a frame in which a track is not measured is no evidence either way: it does not interrupt a
+  rising run (a hazard seen under the threshold before and after a one-frame miss is still under
+  it) but it does restart the clearing run (clearing needs clear_s of uninterrupted evidence);
+* a track not measured for ``lost timeout`` = max(lost_s, clear_s) — max(lost_stationary_s,
+  clear_s) when it was last stationary — is dropped with a "lost" event. Until then it keeps its
+  level and holds the unit level up: a crane hidden behind a tree for a few seconds keeps its
+  ALARM, and a parked crane the detector misses for a while is not cleared and re-alarmed. The
+  safe error is a level held a little too long after a hazard really left, never an early clear;
+  the lost timeout is never shorter than clear_s, so losing sight never clears faster than seeing
+  the hazard leave;
+* time is counted on the frames analysed: a step between frames counts at most ``max_gap_s``
+  (a camera outage or a clock step neither raises, clears nor loses anything by itself), and a
+  longer step restarts every clearing run. Call ``update`` only for frames actually analysed.
+
+A measurement with a non-finite distance is ignored (not measured); one with a non-finite or
+negative σ is used with σ = 0 and reported with ``sigma_m = None``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+from .clearance import Thresholds
+from .events import AlarmEvent, EventSequence, Level
+from .unit_config import AlarmSection
+
+GRADES = (Level.NOTICE, Level.WARNING, Level.ALARM)
+ThresholdsFn = Callable[[AlarmSection, "str | None"], Thresholds]
+
+
+@dataclass(frozen=True)
+class TrackMeasurement:
+    """One track's distance this frame: to ``element`` (nearest conductor / tower / keep-out id)."""
+
+    track_id: int
+    hazard_class: str
+    distance_m: float
+    sigma_m: float
+    element: str | None = None
+    stationary: bool = False
+
+
+@dataclass
+class _Track:
+    track_id: int
+    hazard_class: str
+    thresholds: Thresholds
+    last_seen: float
+    level: Level = Level.NONE
+    below_since: dict[Level, float | None] = field(default_factory=lambda: dict.fromkeys(GRADES))
+    above_since: dict[Level, float | None] = field(default_factory=lambda: dict.fromkeys(GRADES))
+    distance_m: float | None = None
+    sigma_m: float | None = None
+    d_low_m: float | None = None
+    element: str | None = None
+    stationary: bool = False
+
+    def restart_clearing(self) -> None:
+        self.above_since = dict.fromkeys(GRADES)
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """What a unit event says about the track that sets the unit level."""
+
+    track_id: int | None = None
+    hazard_class: str | None = None
+    distance_m: float | None = None
+    sigma_m: float | None = None
+    d_low_m: float | None = None
+    element: str | None = None
+    thresholds: Thresholds | None = None
+
+
+class AlarmPolicy:
+    """Track and unit alarm levels; ``update`` once per analysed frame.
+
+    ``thresholds_fn(alarm, hazard_class)`` gives the thresholds of a class under an alarm
+    section, typically ``lambda a, c: thresholds_for(a, table, site.voltage_kv, c)``.
+    """
+
+    def __init__(self, thresholds_fn: ThresholdsFn, alarm: AlarmSection, sequence: EventSequence,
+                 site_id: str, unit_id: str, *, lost_s: float = 10.0, lost_stationary_s: float = 60.0,
+                 max_gap_s: float = 1.0):
+        self._thresholds_fn = thresholds_fn
+        self._sequence = sequence
+        self.site_id = site_id
+        self.unit_id = unit_id
+        self.lost_s = lost_s
+        self.lost_stationary_s = lost_stationary_s
+        self.max_gap_s = max_gap_s
+        self._tracks: dict[int, _Track] = {}
+        self._unit_level = Level.NONE
+        self._unit_driver = _Snapshot()
+        self._last_t: float | None = None
+        self._clock = 0.0
+        self._alarm = alarm
+        self._cache: dict[str | None, Thresholds] = {None: thresholds_fn(alarm, None)}
+
+    # -- read side ------------------------------------------------------------------------------
+    @property
+    def alarm(self) -> AlarmSection:
+        return self._alarm
+
+    @property
+    def unit_level(self) -> Level:
+        return self._unit_level
+
+    def track_levels(self) -> dict[int, Level]:
+        return {tid: tr.level for tid, tr in self._tracks.items()}
+
+    def thresholds(self, hazard_class: str | None) -> Thresholds:
+        if hazard_class not in self._cache:
+            self._cache[hazard_class] = self._thresholds_fn(self._alarm, hazard_class)
+        return self._cache[hazard_class]
+
+    def lost_timeout(self, stationary: bool) -> float:
+        return max(self.lost_stationary_s if stationary else self.lost_s, self._alarm.clear_s)
+
+    # -- live configuration ---------------------------------------------------------------------
+    def set_alarm_config(self, alarm: AlarmSection) -> None:
+        """Apply new thresholds and times from the next frame on, keeping every level.
+
+        Thresholds of every class in use are computed first, so a config the table cannot serve
+        raises (ConfigError) and changes nothing. Clearing runs restart (a change never shortens
+        the evidence needed to clear); rising runs continue against the new thresholds.
+        """
+        classes = {None, *self._cache, *(tr.hazard_class for tr in self._tracks.values())}
+        cache = {c: self._thresholds_fn(alarm, c) for c in classes}
+        self._alarm, self._cache = alarm, cache
+        for tr in self._tracks.values():
+            tr.thresholds = cache[tr.hazard_class]
+            tr.restart_clearing()
+
+    # -- per frame ------------------------------------------------------------------------------
+    def update(self, t: float, measurements: Iterable[TrackMeasurement]) -> list[AlarmEvent]:
+        """Advance to frame time ``t`` with this frame's measurements; the events it decided."""
+        if not math.isfinite(t):
+            raise ValueError(f"frame time must be finite, got {t!r}")
+        self._advance(t)
+        now = self._clock
+        events: list[AlarmEvent] = []
+        lowered_by_loss: list[bool] = []
+
+        valid = self._valid(measurements)
+        for m in (valid[tid] for tid in sorted(valid)):
+            tr = self._tracks.get(m.track_id)
+            th = self.thresholds(m.hazard_class)
+            if tr is None:
+                tr = self._tracks[m.track_id] = _Track(m.track_id, m.hazard_class, th, now)
+            elif th is not tr.thresholds:
+                tr.restart_clearing()
+            tr.hazard_class, tr.thresholds, tr.last_seen = m.hazard_class, th, now
+            sigma_ok = (isinstance(m.sigma_m, (int, float)) and math.isfinite(m.sigma_m)
+                        and m.sigma_m >= 0)
+            tr.distance_m = float(m.distance_m)
+            tr.sigma_m = float(m.sigma_m) if sigma_ok else None
+            tr.d_low_m = tr.distance_m - self._alarm.k_sigma * (tr.sigma_m or 0.0)
+            tr.element, tr.stationary = m.element, m.stationary
+            previous = tr.level
+            tr.level = self._step(tr, now)
+            if tr.level != previous:
+                events.append(self._track_event(t, tr, previous, _reason(previous, tr.level)))
+                if tr.level < previous:
+                    lowered_by_loss.append(False)
+
+        for tid in sorted(set(self._tracks) - set(valid)):
+            tr = self._tracks[tid]
+            tr.restart_clearing()
+            if now - tr.last_seen > self.lost_timeout(tr.stationary):
+                del self._tracks[tid]
+                if tr.level != Level.NONE:
+                    previous, tr.level = tr.level, Level.NONE
+                    events.append(self._track_event(t, tr, previous, "lost"))
+                    lowered_by_loss.append(True)
+
+        events.extend(self._unit_events(t, lowered_by_loss))
+        return events
+
+    def _advance(self, t: float) -> None:
+        if self._last_t is not None:
+            dt = t - self._last_t
+            if dt > self.max_gap_s:
+                for tr in self._tracks.values():
+                    tr.restart_clearing()
+            self._clock += min(max(dt, 0.0), self.max_gap_s)
+        self._last_t = t
+
+    @staticmethod
+    def _valid(measurements: Iterable[TrackMeasurement]) -> dict[int, TrackMeasurement]:
+        """One measurement per track (the nearest, if a track comes twice), finite distances only."""
+        out: dict[int, TrackMeasurement] = {}
+        for m in measurements:
+            if not isinstance(m.distance_m, (int, float)) or not math.isfinite(m.distance_m):
+                continue
+            if m.track_id not in out or m.distance_m < out[m.track_id].distance_m:
+                out[m.track_id] = m
+        return out
+
+    def _step(self, tr: _Track, now: float) -> Level:
+        a = self._alarm
+        for grade in GRADES:
+            th = tr.thresholds.threshold(grade)
+            below, above = tr.d_low_m < th, tr.d_low_m > th + a.hysteresis_m
+            tr.below_since[grade] = (tr.below_since[grade] if tr.below_since[grade] is not None
+                                     else now) if below else None
+            tr.above_since[grade] = (tr.above_since[grade] if tr.above_since[grade] is not None
+                                     else now) if above else None
+
+        def held(since: float | None, need: float) -> bool:
+            return since is not None and now - since >= need - 1e-9
+
+        raised = [g for g in GRADES if g > tr.level and held(tr.below_since[g], a.raise_s)]
+        if raised:
+            return max(raised)
+        level = tr.level
+        while level != Level.NONE and held(tr.above_since[level], a.clear_s):
+            level = Level(level - 1)
+        return level
+
+    def _track_event(self, t: float, tr: _Track, previous: Level, reason: str) -> AlarmEvent:
+        crossed = max(previous, tr.level)
+        return self._event(t, "track", _Snapshot(tr.track_id, tr.hazard_class, tr.distance_m, tr.sigma_m,
+                                                 tr.d_low_m, tr.element, tr.thresholds),
+                           tr.level, previous, crossed, reason)
+
+    def _unit_events(self, t: float, lowered_by_loss: list[bool]) -> list[AlarmEvent]:
+        level = max((tr.level for tr in self._tracks.values()), default=Level.NONE)
+        previous, before = self._unit_level, self._unit_driver
+        if level != Level.NONE:
+            worst = min((tr for tr in self._tracks.values() if tr.level == level),
+                        key=lambda tr: (tr.d_low_m, tr.track_id))
+            self._unit_driver = _Snapshot(worst.track_id, worst.hazard_class, worst.distance_m,
+                                          worst.sigma_m, worst.d_low_m, worst.element, worst.thresholds)
+        self._unit_level = level
+        if level == previous:
+            return []
+        if level > previous:
+            reason = _reason(previous, level)
+        elif lowered_by_loss and all(lowered_by_loss):
+            reason = "lost"
+        else:
+            reason = _reason(previous, level)
+        driver = self._unit_driver if level != Level.NONE else before
+        self._unit_driver = driver if level != Level.NONE else _Snapshot()
+        return [self._event(t, "unit", driver, level, previous, max(level, previous), reason)]
+
+    def _event(self, t: float, scope: str, s: _Snapshot, level: Level, previous: Level,
+               crossed: Level, reason: str) -> AlarmEvent:
+        th = s.thresholds
+        return AlarmEvent(
+            seq=self._sequence.next(), time=float(t), site_id=self.site_id, unit_id=self.unit_id,
+            scope=scope, track_id=s.track_id, hazard_class=s.hazard_class, level=level,
+            previous_level=previous, distance_m=s.distance_m, sigma_m=s.sigma_m, d_low_m=s.d_low_m,
+            element=s.element, threshold_m=th.threshold(crossed) if th and crossed else None,
+            rule_id=th.rule_id if th else None, reason=reason,
+            verified=th.verified if th else True, rule_status=th.status if th else "")
+
+
+def _reason(previous: Level, level: Level) -> str:
+    if level > previous:
+        return "raise" if previous == Level.NONE else "escalate"
+    return "clear" if level == Level.NONE else "lower"
