@@ -1,0 +1,337 @@
+"""The detection stage: an ONNX detector described by its manifest -> boxes in frame pixels.
+
+Pre-processing, output decoding and NMS all follow the manifest (pipeline/manifest.py), so
+Ultralytics YOLOv8/11, YOLOX (decoded or raw grid) and NMS-included exports plug in without code.
+At load the manifest is checked against the model's real inputs and outputs, and a mismatch is
+refused with a message naming both; a wrong class list would otherwise silently mislabel cranes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import cv2
+import numpy as np
+
+from .manifest import NMS_COLUMNS_6, NMS_COLUMNS_7, DetectorManifest
+from .onnx_session import (TENSOR_DTYPES, ImageTransform, ModelError, TensorInfo,
+                           check_image_input, check_output_type, find_tensor, inputs_of,
+                           make_session, outputs_of, preprocess, run_session)
+
+__all__ = ["Detection", "Detector", "decode", "preprocess"]
+
+MIN_BOX_PX = 0.5          # a box narrower or lower than this (frame pixels, after clipping) is dropped
+MAX_CANDIDATES = 4096     # highest-scoring candidates that enter NMS
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One object: box (x1, y1, x2, y2) in frame pixels, clipped to the frame; the class from the
+    manifest; and, from a height head, the object's 3D height in metres with ln sigma (metres)."""
+
+    box: tuple[float, float, float, float]
+    score: float
+    class_id: int
+    class_name: str
+    hazard: str
+    height_m: float | None = None
+    height_log_sigma: float | None = None
+
+
+class Detector:
+    """Runs a manifest-described ONNX detector on BGR frames.
+
+    ``score_threshold`` overrides the manifest's (the unit config's ``models.score_threshold``).
+    Raises ModelError at construction if the model cannot be loaded or does not match the manifest.
+    """
+
+    def __init__(self, manifest: DetectorManifest, model_bytes: bytes, intra_op_threads: int = 2,
+                 *, score_threshold: float | None = None):
+        if manifest.kind != "detector":
+            raise ModelError([f"kind: expected a detector manifest, got {manifest.kind!r}"],
+                             manifest.source)
+        self.manifest = manifest
+        self.source = manifest.model_path
+        self.score_threshold = (manifest.score_threshold if score_threshold is None
+                                else float(score_threshold))
+        self.session = make_session(model_bytes, intra_op_threads, self.source)
+        self.input_dtype = check_detector_model(manifest, inputs_of(self.session),
+                                                outputs_of(self.session), self.source)
+        self._outputs = [manifest.output.name] + (
+            [manifest.height_head.output] if manifest.height_head else [])
+
+    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
+        """Detections in the frame, best score first, at most ``max_detections``."""
+        tensor, transform = preprocess(image_bgr, self.manifest.input, self.input_dtype)
+        outputs = run_session(self.session, {self.manifest.input.name: tensor}, self._outputs,
+                              self.source)
+        return decode(outputs, self.manifest, transform, self.score_threshold)
+
+
+def check_detector_model(manifest: DetectorManifest, inputs: list[TensorInfo],
+                         outputs: list[TensorInfo], source: str) -> type:
+    """Refuse (ModelError) a model whose inputs/outputs disagree with the manifest; returns the
+    numpy dtype the image input takes."""
+    problems: list[str] = []
+    dtype: type = np.float32
+    found = find_tensor(inputs, manifest.input.name, "input.name", "input")
+    if isinstance(found, str):
+        problems.append("input.name: " + found)
+    else:
+        problems += check_image_input(found, manifest.input)
+        dtype = TENSOR_DTYPES.get(found.type, np.float32)
+    out = manifest.output
+    n_main: int | str | None = None
+    main = find_tensor(outputs, out.name, "output.name", "output")
+    if isinstance(main, str):
+        problems.append("output.name: " + main)
+    else:
+        problems += check_output_type(main, "output.name")
+        shape_problems, n_main = _check_main_shape(main, manifest)
+        problems += shape_problems
+    head = manifest.height_head
+    if head is not None:
+        h = find_tensor(outputs, head.output, "height_head.output", "output")
+        if isinstance(h, str):
+            problems.append("height_head.output: " + h)
+        else:
+            problems += check_output_type(h, "height_head.output")
+            problems += _check_head_shape(h, head.layout, n_main)
+    if problems:
+        raise ModelError(problems, source)
+    return dtype
+
+
+def _check_main_shape(t: TensorInfo, m: DetectorManifest) -> tuple[list[str], int | str | None]:
+    out, nc = m.output, len(m.classes)
+    shape = t.shape
+    if out.decoder == "nms":
+        if len(shape) not in (2, 3) or (len(shape) == 3 and isinstance(shape[0], int)
+                                         and shape[0] != 1):
+            return [f"output.decoder: 'nms' expects output {out.name!r} [1, N, 6|7] or [N, 6|7]; "
+                    f"the model's is {t.describe()}"], None
+        k = shape[-1]
+        cols = out.nms_columns
+        if isinstance(k, int) and k not in (6, 7):
+            return [f"output.decoder: 'nms' expects output {out.name!r} to have 6 or 7 columns "
+                    f"(x1, y1, x2, y2, score, class[, batch]); the model's {t.describe()} has {k}"
+                    ], None
+        if cols is not None and isinstance(k, int) and len(cols) != k:
+            return [f"output.nms_columns: manifest names {len(cols)} columns but model output "
+                    f"{t.describe()} has {k}"], None
+        return [], shape[-2]
+    if len(shape) != 3 or (isinstance(shape[0], int) and shape[0] != 1):
+        want = "[1, 4+nc, N]" if out.decoder == "yolov8" else "[1, N, 5+nc]"
+        return [f"output.decoder: {out.decoder!r} expects output {out.name!r} {want}; the model's "
+                f"is {t.describe()}"], None
+    if out.decoder == "yolov8":
+        c, n = shape[1], shape[2]
+        if isinstance(c, int) and c != 4 + nc:
+            hint = ""
+            if n == 4 + nc:
+                hint = " (its last dim is 4+nc: a [1, N, C] layout; is it a YOLOX-style output?)"
+            return [f"classes: manifest has {nc} class names, so decoder 'yolov8' expects output "
+                    f"{out.name!r} [1, 4+{nc}={4 + nc}, N]; the model's {t.describe()} has "
+                    f"{c} channels = 4+{c - 4}, i.e. {c - 4} classes{hint}"], n
+        return [], n
+    # yolox
+    n, c = shape[1], shape[2]
+    problems = []
+    if isinstance(c, int) and c != 5 + nc:
+        problems.append(f"classes: manifest has {nc} class names, so decoder 'yolox' expects "
+                        f"output {out.name!r} [1, N, 5+{nc}={5 + nc}]; the model's "
+                        f"{t.describe()} has {c} = 5+{c - 5}, i.e. {c - 5} classes")
+    if not out.yolox_decoded:
+        w, h = m.input.width, m.input.height
+        bad = [s for s in out.yolox_strides if w % s or h % s]
+        if bad:
+            problems.append(f"output.yolox_strides: input {w}x{h} is not a multiple of stride(s) "
+                            f"{bad}")
+        else:
+            expect = sum((w // s) * (h // s) for s in out.yolox_strides)
+            if isinstance(n, int) and n != expect:
+                problems.append(f"output.yolox_strides: strides {list(out.yolox_strides)} on a "
+                                f"{w}x{h} input give {expect} grid cells, but model output "
+                                f"{t.describe()} has N = {n}")
+    return problems, n
+
+
+def _check_head_shape(t: TensorInfo, layout: str, n_main: int | str | None) -> list[str]:
+    want = "[1, 2, N]" if layout == "channels_first" else "[1, N, 2]"
+    shape = t.shape
+    if len(shape) != 3 or (isinstance(shape[0], int) and shape[0] != 1):
+        return [f"height_head.layout: {layout!r} expects {want}; the model's height output is "
+                f"{t.describe()}"]
+    c, n = (shape[1], shape[2]) if layout == "channels_first" else (shape[2], shape[1])
+    problems = []
+    if isinstance(c, int) and c != 2:
+        problems.append(f"height_head.layout: {layout!r} expects {want} (height, uncertainty); "
+                        f"the model's height output {t.describe()} has {c} there")
+    if isinstance(n, int) and isinstance(n_main, int) and n != n_main:
+        problems.append(f"height_head.output: the model's height output {t.describe()} has N = "
+                        f"{n} but the detections output has N = {n_main}")
+    return problems
+
+
+def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
+           transform: ImageTransform, score_threshold: float | None = None) -> list[Detection]:
+    """Raw model outputs -> detections in frame pixels: decode per ``output.decoder``, threshold,
+    map back through the letterbox, clip to the frame, drop degenerate boxes and "ignore" classes,
+    class-wise NMS (not for decoder "nms"), best score first, at most ``max_detections``."""
+    thr = manifest.score_threshold if score_threshold is None else score_threshold
+    source = manifest.model_path
+    out = manifest.output
+    nc = len(manifest.classes)
+    if out.name not in outputs:
+        raise ModelError([f"output.name: no output {out.name!r} among {sorted(outputs)}"], source)
+    raw = np.asarray(outputs[out.name], dtype=np.float32)
+    boxes, scores, class_ids = _candidates(raw, manifest, nc, source)   # boxes: xyxy input px
+    n_rows = len(scores)
+    index = np.arange(n_rows)
+
+    heights = None
+    if manifest.height_head is not None:
+        heights = _height_values(outputs, manifest, n_rows, source)
+
+    keep = np.isfinite(scores) & (scores >= thr) & np.isfinite(boxes).all(axis=1)
+    keep &= (class_ids >= 0) & (class_ids < nc)
+    if not keep.any():
+        return []
+    boxes, scores, class_ids, index = boxes[keep], scores[keep], class_ids[keep], index[keep]
+    hazards = np.array([c.hazard for c in manifest.classes])
+    wanted = hazards[class_ids] != "ignore"
+    boxes, scores, class_ids, index = boxes[wanted], scores[wanted], class_ids[wanted], index[wanted]
+    if len(scores) > MAX_CANDIDATES:
+        top = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
+        boxes, scores, class_ids, index = boxes[top], scores[top], class_ids[top], index[top]
+
+    b = transform.boxes_to_image(boxes)
+    b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0.0, transform.image_width)
+    b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0.0, transform.image_height)
+    ok = ((b[:, 2] - b[:, 0]) >= MIN_BOX_PX) & ((b[:, 3] - b[:, 1]) >= MIN_BOX_PX)
+    b, scores, class_ids, index = b[ok], scores[ok], class_ids[ok], index[ok]
+    if len(scores) == 0:
+        return []
+
+    if out.decoder == "nms":
+        order = np.argsort(-scores, kind="stable")
+    else:
+        xywh = np.column_stack([b[:, 0], b[:, 1], b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]])
+        kept = cv2.dnn.NMSBoxesBatched(xywh, scores.astype(np.float32),
+                                       class_ids.astype(np.int32), float(thr),
+                                       float(manifest.nms_iou))
+        kept = np.asarray(kept, dtype=np.int64).reshape(-1)
+        order = kept[np.argsort(-scores[kept], kind="stable")]
+    order = order[:manifest.max_detections]
+
+    result = []
+    for i in order:
+        cls = manifest.classes[int(class_ids[i])]
+        h_m = h_ls = None
+        if heights is not None:
+            hv, sv = heights[index[i]]
+            h_m = float(hv) if np.isfinite(hv) else None
+            h_ls = float(sv) if np.isfinite(sv) and h_m is not None else None
+        x1, y1, x2, y2 = (float(v) for v in b[i])
+        result.append(Detection((x1, y1, x2, y2), float(scores[i]), int(class_ids[i]), cls.name,
+                                cls.hazard, h_m, h_ls))
+    return result
+
+
+def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, source: str
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes xyxy in model-input pixels, scores, class ids) for every output row."""
+    out = m.output
+    name = out.name
+    if out.decoder == "nms":
+        rows = raw[0] if raw.ndim == 3 and raw.shape[0] == 1 else raw
+        if rows.ndim != 2 or rows.shape[1] not in (6, 7):
+            raise ModelError([f"output.decoder: 'nms' expects output {name!r} [1, N, 6|7]; got "
+                              f"shape {list(raw.shape)}"], source)
+        cols = out.nms_columns or (NMS_COLUMNS_6 if rows.shape[1] == 6 else NMS_COLUMNS_7)
+        if len(cols) != rows.shape[1]:
+            raise ModelError([f"output.nms_columns: manifest names {len(cols)} columns but output "
+                              f"{name!r} has {rows.shape[1]}"], source)
+        col = {c: i for i, c in enumerate(cols)}
+        boxes = rows[:, [col["x1"], col["y1"], col["x2"], col["y2"]]].astype(np.float64)
+        scores = rows[:, col["score"]].astype(np.float64)
+        cls_f = rows[:, col["class"]]
+        class_ids = np.where(np.isfinite(cls_f), np.rint(np.nan_to_num(cls_f)), -1).astype(np.int64)
+        if "batch" in col:
+            scores = np.where(rows[:, col["batch"]] == 0, scores, -np.inf)
+        return boxes, scores, class_ids
+
+    if raw.ndim != 3 or raw.shape[0] != 1:
+        raise ModelError([f"output.decoder: {out.decoder!r} expects output {name!r} with batch 1; "
+                          f"got shape {list(raw.shape)}"], source)
+    if out.decoder == "yolov8":
+        if raw.shape[1] != 4 + nc:
+            raise ModelError([f"classes: manifest has {nc} class names, so output {name!r} should "
+                              f"be [1, {4 + nc}, N]; got {list(raw.shape)}"], source)
+        a = raw[0].T                                     # (N, 4+nc)
+        cxcywh = a[:, :4].astype(np.float64)
+        cls_scores = a[:, 4:]
+        obj = None
+    else:
+        if raw.shape[2] != 5 + nc:
+            raise ModelError([f"classes: manifest has {nc} class names, so output {name!r} should "
+                              f"be [1, N, {5 + nc}]; got {list(raw.shape)}"], source)
+        a = raw[0]                                       # (N, 5+nc)
+        cxcywh = a[:, :4].astype(np.float64)
+        obj = a[:, 4].astype(np.float64)
+        cls_scores = a[:, 5:]
+        if not out.yolox_decoded:
+            cxcywh = _yolox_grid_decode(cxcywh, m, name, source)
+    if nc:
+        class_ids = np.argmax(np.nan_to_num(cls_scores, nan=-np.inf), axis=1).astype(np.int64)
+        scores = cls_scores[np.arange(len(class_ids)), class_ids].astype(np.float64)
+    else:
+        class_ids = np.zeros(len(a), dtype=np.int64)
+        scores = np.zeros(len(a))
+    if obj is not None:
+        scores = scores * obj
+    half = cxcywh[:, 2:4] / 2
+    boxes = np.column_stack([cxcywh[:, :2] - half, cxcywh[:, :2] + half])
+    return boxes, scores, class_ids
+
+
+def _yolox_grid_decode(p: np.ndarray, m: DetectorManifest, name: str, source: str) -> np.ndarray:
+    """YOLOX raw head -> cx, cy, w, h in input pixels: (p + grid) * stride, exp(p) * stride."""
+    grids, strides = [], []
+    for s in m.output.yolox_strides:
+        gh, gw = m.input.height // s, m.input.width // s
+        yv, xv = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
+        grids.append(np.stack([xv, yv], axis=-1).reshape(-1, 2))
+        strides.append(np.full((gh * gw, 1), s, dtype=np.float64))
+    grid = np.concatenate(grids).astype(np.float64)
+    stride = np.concatenate(strides)
+    if len(grid) != len(p):
+        raise ModelError([f"output.yolox_strides: strides {list(m.output.yolox_strides)} give "
+                          f"{len(grid)} grid cells but output {name!r} has N = {len(p)}"], source)
+    with np.errstate(over="ignore", invalid="ignore"):
+        xy = (p[:, :2] + grid) * stride
+        wh = np.exp(np.clip(p[:, 2:4], -50.0, 50.0)) * stride
+    return np.column_stack([xy, wh])
+
+
+def _height_values(outputs: Mapping[str, np.ndarray], m: DetectorManifest, n_rows: int,
+                   source: str) -> np.ndarray:
+    """(n_rows, 2): height in metres and ln sigma (metres), row-aligned with the detections."""
+    head = m.height_head
+    assert head is not None
+    if head.output not in outputs:
+        raise ModelError([f"height_head.output: no output {head.output!r} among "
+                          f"{sorted(outputs)}"], source)
+    raw = np.asarray(outputs[head.output], dtype=np.float64)
+    if raw.ndim != 3 or raw.shape[0] != 1:
+        raise ModelError([f"height_head.layout: expected a 3-dim output {head.output!r}, got "
+                          f"shape {list(raw.shape)}"], source)
+    hv = raw[0].T if head.layout == "channels_first" else raw[0]
+    if hv.shape != (n_rows, 2):
+        raise ModelError([f"height_head.output: {head.layout!r} output {head.output!r} of shape "
+                          f"{list(raw.shape)} does not give 2 values for each of the {n_rows} "
+                          f"rows of output {m.output.name!r}"], source)
+    hv = hv.copy()
+    if head.uncertainty == "log_variance":
+        hv[:, 1] = hv[:, 1] / 2.0                     # ln sigma = ln(sigma^2) / 2
+    return hv
