@@ -128,3 +128,50 @@ def test_watchdog_pings_only_while_the_processing_loop_runs(notify_socket):
         stop.set()
         release.set()
         loop.join(2)
+
+
+# -- health figures (what STATUS=, Zenoh `state` and Modbus show) ----------------------------
+
+def test_health_snapshot_stages_fps_latency_and_process_figures(tmp_path):
+    import json
+
+    from firmware_host.health import Health, percentile, status_line
+
+    assert percentile([], 50) is None
+    assert percentile([1.0, 2.0, 3.0, 4.0], 50) == 2.5
+    assert percentile([float(i) for i in range(11)], 90) == pytest.approx(9.0)
+
+    thermal = tmp_path / "thermal"
+    for i, (kind, milli) in enumerate([("acpitz", "71000"), ("x86_pkg_temp", "54500")]):
+        (thermal / f"thermal_zone{i}").mkdir(parents=True)
+        (thermal / f"thermal_zone{i}" / "type").write_text(kind + "\n")
+        (thermal / f"thermal_zone{i}" / "temp").write_text(milli + "\n")
+    now = [0.0]
+    h = Health(window=50, fps_window_s=2.0, clock=lambda: now[0], thermal_root=thermal)
+    for i in range(100):                         # 10 s at 10 fps
+        h.stage("detect", 0.010 + 0.001 * (i % 10))
+        h.latency(0.080 if i % 10 else 0.300)
+        h.frame()
+        now[0] += 0.1
+    with h.timed("publish"):
+        pass
+    h.gauge("camera_temp_c", 47.5)
+    h.gauge("bad", float("nan"))
+    h.counter("drops", 3)
+    snap = h.snapshot()
+    json.dumps(snap, allow_nan=False)
+    assert snap["frames"] == 100 and snap["fps"] == pytest.approx(10.0, rel=0.02)
+    assert snap["stages"]["detect"]["n"] == 50
+    assert snap["stages"]["detect"]["median_ms"] == pytest.approx(14.5)
+    assert snap["stages"]["detect"]["p90_ms"] == pytest.approx(18.1)
+    assert snap["stages"]["publish"]["n"] == 1
+    assert snap["latency_ms"]["p50"] == 80.0 and snap["latency_ms"]["max"] == 300.0
+    assert snap["rss_mb"] > 5 and snap["open_fds"] > 2
+    assert snap["cpu_temp_c"] == 54.5             # the package zone, not the hottest one
+    assert snap["camera_temp_c"] == 47.5 and snap["bad"] is None and snap["drops"] == 3
+    now[0] += 5.0
+    assert h.fps() == 0.0                         # no frame in the window: the loop stalled
+    line = status_line(snap, ["CAMERA_LOST"])
+    assert line.startswith("CAMERA_LOST fps 10.0 lat_p90 ") and "\n" not in line
+    assert status_line({"fps": 0.0}).startswith("OK fps 0.0")
+    assert Health(thermal_root=tmp_path / "none").snapshot()["cpu_temp_c"] is None
