@@ -1,0 +1,318 @@
+"""Multi-object tracking of hazards across frames in the site frame (DESIGN §2.5).
+
+Association is by 2D box overlap gated by 3D distance: a detection may join a track only where
+its site-frame position is statistically compatible with the track's prediction (normalised
+distance under ``gate_sigma``), which keeps two objects whose boxes cross in the image apart when
+they are at different ranges. A detection whose box no longer overlaps (after a miss, or fast
+motion) may still join on a tighter 3D gate alone.
+
+Each track runs two constant-velocity Kalman filters: one on the 3D position (velocity, speed,
+stationary state) and one on the distance to the nearest element (smoothed range, approach speed
+and time to breach; the distance also changes when a boom luffs while the truck stands still).
+The alarm policy gets the frame's *measured* distance, not the smoothed one: smoothing lags an
+approach, and the policy's timers already debounce noise.
+
+Pure and frame-driven: ``update(t, detections)`` once per analysed frame, ``t`` the capture time.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .alarm_policy import TrackMeasurement
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class TrackInput:
+    """One detection: image box (x1, y1, x2, y2 px), site-frame position (m) with its σ (m, one
+    value or per axis), class and score, and its distance to the nearest element, if measured."""
+
+    box2d: Box
+    position: tuple[float, float, float]
+    sigma_m: float | tuple[float, float, float]
+    hazard_class: str
+    score: float = 1.0
+    distance_m: float | None = None
+    distance_sigma_m: float | None = None
+    element: str | None = None
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    iou_min: float = 0.1
+    gate_sigma: float = 6.0
+    gate_no_iou_sigma: float = 3.5
+    class_penalty: float = 0.5
+    accel_sigma: float = 0.5          # m/s², white-acceleration process noise of the position filter
+    range_accel_sigma: float = 0.5    # m/s², the same for the distance filter
+    initial_speed_sigma: float = 5.0  # m/s, velocity uncertainty of a new track
+    confirm_hits: int = 3
+    tentative_miss_s: float = 0.2
+    miss_timeout_s: float = 2.0
+    stationary_miss_timeout_s: float = 30.0
+    stationary_speed_mps: float = 0.3
+    stationary_exit_factor: float = 1.5
+    stationary_s: float = 5.0
+    min_approach_mps: float = 0.05
+
+
+@dataclass(frozen=True)
+class TrackState:
+    """A track after this frame. ``measured``: a detection (index ``detection``) joined it this
+    frame; otherwise it is coasting on its prediction. ``distance_m`` / ``distance_rate_mps`` are
+    filtered; ``measured_distance_m`` / ``measured_distance_sigma_m`` are this frame's input (σ
+    falling back to the detection's position σ when the distance came without one)."""
+
+    track_id: int
+    hazard_class: str
+    confirmed: bool
+    measured: bool
+    detection: int | None
+    time: float
+    first_seen: float
+    last_seen: float
+    hits: int
+    box2d: Box
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    position_sigma_m: float
+    speed_mps: float
+    stationary: bool
+    distance_m: float | None
+    distance_rate_mps: float | None
+    approach_speed_mps: float | None
+    time_to_breach_s: float | None
+    measured_distance_m: float | None
+    measured_distance_sigma_m: float | None
+    element: str | None
+
+    def to_measurement(self) -> TrackMeasurement | None:
+        """This frame's input to the alarm policy: confirmed tracks measured now, else None."""
+        if not (self.confirmed and self.measured and self.measured_distance_m is not None):
+            return None
+        return TrackMeasurement(self.track_id, self.hazard_class, self.measured_distance_m,
+                                self.measured_distance_sigma_m, self.element, self.stationary)
+
+
+class _ConstantVelocity:
+    """Independent per-axis constant-velocity Kalman filters (state: position, velocity)."""
+
+    def __init__(self, z: np.ndarray, var: np.ndarray, accel_sigma: float, speed_sigma: float):
+        n = z.size
+        self.x = np.stack([z, np.zeros(n)], axis=1)
+        self.P = np.zeros((n, 2, 2))
+        self.P[:, 0, 0] = var
+        self.P[:, 1, 1] = speed_sigma ** 2
+        self.q = accel_sigma ** 2
+
+    def predicted(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        Q = self.q * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+        return self.x @ F.T, F @ self.P @ F.T + Q
+
+    def predict(self, dt: float) -> None:
+        if dt > 0:
+            self.x, self.P = self.predicted(dt)
+
+    def update(self, z: np.ndarray, var: np.ndarray) -> None:
+        S = self.P[:, 0, 0] + var
+        K = self.P[:, :, 0] / S[:, None]
+        self.x = self.x + K * (z - self.x[:, 0])[:, None]
+        self.P = self.P - K[:, :, None] * self.P[:, None, 0, :]
+
+
+@dataclass
+class _Track:
+    track_id: int
+    pos: _ConstantVelocity
+    rng: _ConstantVelocity | None
+    box: np.ndarray
+    box_velocity: np.ndarray
+    t: float
+    first_seen: float
+    last_seen: float
+    hits: int = 1
+    confirmed: bool = False
+    votes: dict[str, float] = field(default_factory=dict)
+    hazard_class: str = ""
+    still_since: float | None = None
+    stationary: bool = False
+    detection: int | None = None
+    measured_distance: tuple[float | None, float | None] = (None, None)
+    element: str | None = None
+
+    def vote(self, cls: str, score: float) -> None:
+        self.votes[cls] = self.votes.get(cls, 0.0) + max(score, 1e-3)
+        best = max(self.votes.values())
+        if self.votes.get(self.hazard_class, -1.0) < best:
+            self.hazard_class = max(self.votes, key=self.votes.__getitem__)
+
+
+class Tracker:
+    """Frame-driven tracker. ``breach_m(hazard_class)`` is the distance whose crossing is a
+    breach (usually the class's ALARM threshold); without it, time to breach is time to contact."""
+
+    def __init__(self, params: TrackerParams = TrackerParams(),
+                 breach_m: Callable[[str], float] | None = None, first_id: int = 1):
+        self.params = params
+        self.breach_m = breach_m
+        self._ids = itertools.count(first_id)
+        self._tracks: list[_Track] = []
+
+    def update(self, t: float, detections: Sequence[TrackInput]) -> list[TrackState]:
+        """Associate this frame's detections; every live track (tentative ones too) after it."""
+        p = self.params
+        dets = [(i, d) for i, d in enumerate(detections) if _usable(d)]
+        for tr in self._tracks:
+            tr.pos.predict(t - tr.t)
+            if tr.rng is not None:
+                tr.rng.predict(t - tr.t)
+            tr.t = max(tr.t, t)
+            tr.detection = None
+
+        pairs = []
+        for ti, tr in enumerate(self._tracks):
+            box = tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)
+            for di, d in dets:
+                z, var = _position(d)
+                m = math.sqrt(float(np.sum((z - tr.pos.x[:, 0]) ** 2 / (tr.pos.P[:, 0, 0] + var))))
+                iou = _iou(box, np.asarray(d.box2d, dtype=float))
+                if m > p.gate_sigma or (iou < p.iou_min and m > p.gate_no_iou_sigma):
+                    continue
+                cost = (1.0 - iou) + m / p.gate_sigma
+                if d.hazard_class != tr.hazard_class:
+                    cost += p.class_penalty
+                pairs.append((cost, ti, di))
+        used_t: set[int] = set()
+        used_d: set[int] = set()
+        for _, ti, di in sorted(pairs):
+            if ti in used_t or di in used_d:
+                continue
+            used_t.add(ti)
+            used_d.add(di)
+            self._join(self._tracks[ti], di, detections[di], t)
+        for di, d in dets:
+            if di not in used_d:
+                self._tracks.append(self._start(di, d, t))
+
+        kept = []
+        for tr in self._tracks:
+            self._update_stationary(tr, t)
+            missed = t - tr.last_seen
+            if tr.confirmed:
+                timeout = p.stationary_miss_timeout_s if tr.stationary else p.miss_timeout_s
+            else:
+                timeout = p.tentative_miss_s
+            if missed <= timeout:
+                kept.append(tr)
+        self._tracks = kept
+        return [self._state(tr, t) for tr in self._tracks]
+
+    # -- internals ------------------------------------------------------------------------------
+    def _start(self, di: int, d: TrackInput, t: float) -> _Track:
+        p = self.params
+        z, var = _position(d)
+        tr = _Track(track_id=next(self._ids),
+                    pos=_ConstantVelocity(z, var, p.accel_sigma, p.initial_speed_sigma),
+                    rng=None, box=np.asarray(d.box2d, dtype=float), box_velocity=np.zeros(4),
+                    t=t, first_seen=t, last_seen=t, hazard_class=d.hazard_class)
+        tr.vote(d.hazard_class, d.score)
+        self._measure_distance(tr, d)
+        tr.detection = di
+        tr.confirmed = p.confirm_hits <= 1
+        return tr
+
+    def _join(self, tr: _Track, di: int, d: TrackInput, t: float) -> None:
+        z, var = _position(d)
+        tr.pos.update(z, var)
+        box = np.asarray(d.box2d, dtype=float)
+        dt = t - tr.last_seen
+        if dt > 0:
+            tr.box_velocity = 0.5 * tr.box_velocity + 0.5 * (box - tr.box) / dt
+        tr.box, tr.last_seen, tr.detection = box, t, di
+        tr.hits += 1
+        tr.confirmed = tr.confirmed or tr.hits >= self.params.confirm_hits
+        tr.vote(d.hazard_class, d.score)
+        self._measure_distance(tr, d)
+
+    def _measure_distance(self, tr: _Track, d: TrackInput) -> None:
+        """Raw distance of this frame (σ falls back to the position σ) and the range filter."""
+        tr.measured_distance, tr.element = (None, None), d.element
+        if d.distance_m is None or not math.isfinite(d.distance_m):
+            return
+        sigma = d.distance_sigma_m
+        if sigma is None or not math.isfinite(sigma) or sigma < 0:
+            sigma = float(np.sqrt(np.mean(_position(d)[1])))
+        tr.measured_distance = (float(d.distance_m), float(sigma))
+        z, var = np.array([float(d.distance_m)]), np.array([max(sigma, 0.05) ** 2])
+        if tr.rng is None:
+            tr.rng = _ConstantVelocity(z, var, self.params.range_accel_sigma, self.params.initial_speed_sigma)
+        else:
+            tr.rng.update(z, var)
+
+    def _update_stationary(self, tr: _Track, t: float) -> None:
+        p = self.params
+        speed = float(np.linalg.norm(tr.pos.x[:, 1]))
+        if speed < p.stationary_speed_mps:
+            if tr.still_since is None:
+                tr.still_since = t
+        elif speed > p.stationary_speed_mps * p.stationary_exit_factor or not tr.stationary:
+            tr.still_since = None
+        tr.stationary = (tr.hits >= p.confirm_hits and tr.still_since is not None
+                         and t - tr.still_since >= p.stationary_s)
+
+    def _state(self, tr: _Track, t: float) -> TrackState:
+        p = self.params
+        distance = rate = approach = ttb = None
+        if tr.rng is not None:
+            distance, rate = float(tr.rng.x[0, 0]), float(tr.rng.x[0, 1])
+            approach = -rate
+            if approach > p.min_approach_mps:
+                breach = self.breach_m(tr.hazard_class) if self.breach_m else 0.0
+                ttb = max(distance - breach, 0.0) / approach
+        pos, vel = tr.pos.x[:, 0], tr.pos.x[:, 1]
+        return TrackState(
+            track_id=tr.track_id, hazard_class=tr.hazard_class, confirmed=tr.confirmed,
+            measured=tr.detection is not None, detection=tr.detection, time=t,
+            first_seen=tr.first_seen, last_seen=tr.last_seen, hits=tr.hits,
+            box2d=tuple(float(v) for v in tr.box), position=tuple(float(v) for v in pos),
+            velocity=tuple(float(v) for v in vel),
+            position_sigma_m=float(np.sqrt(np.mean(tr.pos.P[:, 0, 0]))),
+            speed_mps=float(np.linalg.norm(vel)), stationary=tr.stationary, distance_m=distance,
+            distance_rate_mps=rate, approach_speed_mps=approach, time_to_breach_s=ttb,
+            measured_distance_m=tr.measured_distance[0] if tr.detection is not None else None,
+            measured_distance_sigma_m=tr.measured_distance[1] if tr.detection is not None else None,
+            element=tr.element)
+
+
+def _position(d: TrackInput) -> tuple[np.ndarray, np.ndarray]:
+    z = np.asarray(d.position, dtype=float).reshape(3)
+    sigma = np.broadcast_to(np.asarray(d.sigma_m, dtype=float), (3,))
+    return z, np.maximum(sigma, 0.05) ** 2
+
+
+def _usable(d: TrackInput) -> bool:
+    """Finite position, σ and a box with area; anything else cannot be associated."""
+    try:
+        z, var = _position(d)
+        box = np.asarray(d.box2d, dtype=float).reshape(4)
+    except (TypeError, ValueError):
+        return False
+    return bool(np.all(np.isfinite(z)) and np.all(np.isfinite(var)) and np.all(np.isfinite(box))
+                and box[2] > box[0] and box[3] > box[1])
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    inter = w * h
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
