@@ -1,0 +1,400 @@
+"""GCDR: geometry-constrained depth refinement of one detected object (DESIGN §2.2).
+
+Three depth cues, each a Laplace variable with value ``z`` (planar depth, m) and scale ``b``
+(variance 2b², so the Gaussian-equivalent σ is √2·b):
+
+* ``height``: z = f·H / h_px from the class height prior H ± σ_H, or from a detector's 3D-height
+  head with its predicted log-variance (GUPNet: s_geo = s_H + 2(log f − log h_px));
+* ``ground``: the ray through the bottom centre of the box meets the site's ground model;
+* ``network``: the median anchored depth of the object's foreground pixels, its scale grown with
+  range by the distance-sensitivity factor (DSF, method.md Eq. 9).
+
+``fuse`` combines the valid cues by inverse variance after dropping any cue that disagrees with
+the weighted consensus of the others by more than 3σ. Every failure is a cue dropped with a
+reason (or an object result with z = NaN and a reason), never an exception.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from .camera import Camera, Intrinsics
+
+SQRT2 = math.sqrt(2.0)
+PIXEL_SIGMA = 1.5
+"""Default σ (px) of one box edge: labelled or well-trained detector boxes."""
+MIN_BOX_PX = 4.0
+"""Boxes narrower or shorter than this carry no usable geometry."""
+BORDER_PX = 1.0
+"""A box edge within this many pixels of the image edge counts as touching it (truncated)."""
+MIN_NETWORK_PIXELS = 5
+REJECT_SIGMA = 3.0
+
+
+@dataclass(frozen=True)
+class Cue:
+    """One depth cue: Laplace value ``z`` (m) and scale ``b`` (m); ``reason`` says why invalid."""
+
+    name: str
+    z: float
+    b: float
+    valid: bool
+    reason: str = ""
+
+    @property
+    def variance(self) -> float:
+        return 2.0 * self.b * self.b
+
+    @property
+    def sigma(self) -> float:
+        return SQRT2 * self.b
+
+    def as_dict(self) -> dict:
+        return {"z": _num(self.z), "b": _num(self.b), "sigma": _num(self.sigma),
+                "valid": self.valid, "reason": self.reason}
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def invalid(name: str, reason: str) -> Cue:
+    return Cue(name, math.nan, math.nan, False, reason)
+
+
+def _laplace(name: str, z: float, sigma: float) -> Cue:
+    if not (math.isfinite(z) and math.isfinite(sigma)) or z <= 0 or sigma <= 0:
+        return invalid(name, f"non-finite or non-positive estimate (z={z}, σ={sigma})")
+    return Cue(name, float(z), float(sigma) / SQRT2, True)
+
+
+@dataclass(frozen=True)
+class ClassPrior:
+    """What GCDR knows about a class: physical height H ± σ_H (m), whether the height prior
+    applies (``height_prior = false`` for cranes and other classes whose height varies), and
+    how far behind its visible ground contact the object's reference point lies (m ± σ; 0
+    measures to the nearest ground contact, half the footprint depth measures to its centre)."""
+
+    height_m: float = math.nan
+    height_sigma_m: float = math.nan
+    height_prior: bool = True
+    contact_offset_m: float = 0.0
+    contact_offset_sigma_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class DistanceSensitivity:
+    """DSF table: the network's relative depth error is multiplied by ``factors[k]`` in depth bin
+    k, bins split at ``edges`` (m); len(factors) == len(edges) + 1.
+
+    The default follows the trend monocular depth networks show (and the paper's Eq. 9 encodes):
+    relative error is flat at close range and grows with range bin, roughly ×1.3 per doubling
+    beyond 10 m. Replace it with a table measured for a model on twin recordings
+    (``towerwatch eval --oracle-boxes``, error by range band)."""
+
+    edges: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0, 160.0)
+    factors: tuple[float, ...] = (1.0, 1.2, 1.5, 2.0, 2.6, 3.4)
+
+    def __post_init__(self) -> None:
+        e = np.asarray(self.edges, dtype=float)
+        f = np.asarray(self.factors, dtype=float)
+        if len(f) != len(e) + 1:
+            raise ValueError(f"DSF needs len(factors) == len(edges) + 1, got {len(f)} and {len(e)}")
+        if not (np.all(np.isfinite(e)) and np.all(np.diff(e) > 0) and np.all(e > 0)):
+            raise ValueError("DSF edges must be positive and strictly increasing")
+        if not (np.all(np.isfinite(f)) and np.all(f > 0)):
+            raise ValueError("DSF factors must be positive")
+
+    def factor(self, z):
+        """Multiplier for depth(s) z; scalar in, float out."""
+        k = np.searchsorted(np.asarray(self.edges), np.asarray(z, dtype=float), side="right")
+        out = np.asarray(self.factors, dtype=float)[k]
+        return float(out) if np.ndim(out) == 0 else out
+
+
+DEFAULT_DSF = DistanceSensitivity()
+
+
+def check_box(box, image_size: tuple[int, int], min_box_px: float = MIN_BOX_PX) -> str:
+    """Empty string for a usable box (x1, y1, x2, y2) in an image of (width, height); otherwise
+    why not (non-finite, inverted, outside the image, too small)."""
+    try:
+        x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+    except (TypeError, ValueError):
+        return f"box must be 4 numbers (x1, y1, x2, y2), got {box!r}"
+    if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):
+        return "box has non-finite coordinates"
+    w, h = image_size
+    if x2 <= x1 or y2 <= y1:
+        return f"box is empty or inverted ({x1:g}, {y1:g}, {x2:g}, {y2:g})"
+    if x2 < -0.5 or y2 < -0.5 or x1 > w - 0.5 or y1 > h - 0.5:
+        return "box lies outside the image"
+    if x2 - x1 < min_box_px or y2 - y1 < min_box_px:
+        return f"box {x2 - x1:.3g}x{y2 - y1:.3g} px is below the {min_box_px:g} px minimum"
+    return ""
+
+
+def _box(box) -> tuple[float, float, float, float]:
+    x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+    return x1, y1, x2, y2
+
+
+def height_cue(box, intrinsics: Intrinsics, height_m: float = math.nan,
+               height_sigma_m: float = math.nan, *, log_var: float | None = None,
+               enabled: bool = True, pixel_sigma: float = PIXEL_SIGMA,
+               min_box_px: float = MIN_BOX_PX, border_px: float = BORDER_PX) -> Cue:
+    """Height-prior depth z = f_y·H / h_px.
+
+    With ``log_var`` (a height head's predicted log σ_H²) the depth log-variance is
+    s_geo = log_var + 2(log f − log h_px); otherwise the relative error is σ_H / H. Both add the
+    box-height quantisation term (two edges of ``pixel_sigma`` each). Invalid for classes without
+    a height prior, boxes touching the top or bottom border (height truncated) and tiny boxes.
+    """
+    name = "height"
+    if not enabled:
+        return invalid(name, "class has height_prior = false")
+    why = check_box(box, (intrinsics.width, intrinsics.height), min_box_px)
+    if why:
+        return invalid(name, why)
+    x1, y1, x2, y2 = _box(box)
+    if y1 <= border_px - 0.5:
+        return invalid(name, "box touches the top image border (height truncated)")
+    if y2 >= intrinsics.height - 0.5 - border_px:
+        return invalid(name, "box touches the bottom image border (height truncated)")
+    H = float(height_m)
+    if not (math.isfinite(H) and H > 0):
+        return invalid(name, f"no usable class height (H={height_m})")
+    f = float(intrinsics.fy)
+    h_px = y2 - y1
+    z = f * H / h_px
+    var_px = (z * SQRT2 * pixel_sigma / h_px) ** 2
+    if log_var is not None:
+        s = float(log_var)
+        if not math.isfinite(s):
+            return invalid(name, f"height head log-variance is not finite ({log_var})")
+        s_geo = s + 2.0 * (math.log(f) - math.log(h_px))
+        var = math.exp(min(s_geo, 700.0)) + var_px
+    else:
+        sH = float(height_sigma_m)
+        if not (math.isfinite(sH) and sH >= 0):
+            return invalid(name, f"no usable class height σ (σ_H={height_sigma_m})")
+        var = (z * sH / H) ** 2 + var_px
+    return _laplace(name, z, math.sqrt(var))
+
+
+def _planar_depth(camera: Camera, points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
+    c = camera.pose.centre if origin is None else origin
+    return (np.asarray(points, dtype=float) - c) @ camera.pose.R_cw[:, 2]
+
+
+def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
+               pixel_sigma: float = PIXEL_SIGMA, ground_sigma_m: float = 0.05,
+               contact_offset_m: float = 0.0, contact_offset_sigma_m: float = 0.0,
+               min_box_px: float = MIN_BOX_PX, border_px: float = BORDER_PX) -> Cue:
+    """Ground-contact depth: planar depth where the ray through the box's bottom centre meets
+    ``ground`` (a PlaneGround or HeightmapGround, site frame), plus ``contact_offset_m``.
+
+    σ² = (dz/dv · pixel_sigma)² + (depth change for a ground ``ground_sigma_m`` lower)² +
+    contact_offset_sigma_m²; dz/dv is taken by central difference at the contact pixel, so the
+    cue widens on its own as the contact approaches the horizon. Invalid when the bottom is
+    occluded or truncated by the border, or the ray (or its ±½ px neighbours) misses the ground.
+    """
+    name = "ground"
+    if ground is None:
+        return invalid(name, "no ground model")
+    if bottom_occluded:
+        return invalid(name, "bottom of the object is occluded")
+    k = camera.intrinsics
+    why = check_box(box, (k.width, k.height), min_box_px)
+    if why:
+        return invalid(name, why)
+    x1, y1, x2, y2 = _box(box)
+    if y2 >= k.height - 0.5 - border_px:
+        return invalid(name, "box touches the bottom image border (ground contact not visible)")
+    u = 0.5 * (x1 + x2)
+    uv = np.array([[u, y2 - 0.5], [u, y2], [u, y2 + 0.5]])
+    origin, dirs = camera.rays(uv)
+    hits = ground.intersect(origin, dirs)
+    z = _planar_depth(camera, hits)
+    if not np.isfinite(z[1]):
+        return invalid(name, "ray through the box bottom misses the ground (at or above the horizon)")
+    if z[1] <= 0:
+        return invalid(name, "ground hit lies behind the camera")
+    if not np.all(np.isfinite(z)) or np.any(z <= 0):
+        return invalid(name, "box bottom at the horizon: ground contact is ill-conditioned")
+    dz_dv = z[2] - z[0]
+    raised = origin + np.array([0.0, 0.0, float(ground_sigma_m)])
+    z_low = _planar_depth(camera, ground.intersect(raised, dirs[1:2]), raised)[0]
+    dz_ground = abs(z_low - z[1]) if np.isfinite(z_low) else abs(z[1])
+    var = (dz_dv * pixel_sigma) ** 2 + dz_ground ** 2 + float(contact_offset_sigma_m) ** 2
+    return _laplace(name, float(z[1]) + float(contact_offset_m), math.sqrt(var))
+
+
+def network_cue(depth, *, anchor_residual: float = 0.05, dsf: DistanceSensitivity = DEFAULT_DSF,
+                min_pixels: int = MIN_NETWORK_PIXELS, rel_floor: float = 0.02) -> Cue:
+    """Network depth: median of the object's foreground metric depths (any shape; non-finite and
+    non-positive values ignored).
+
+    Relative σ = √(max(anchor_residual, rel_floor)² + se²) · DSF(z), where se is the median's
+    standard error from the spread of the foreground depths; ``anchor_residual`` is the anchoring
+    fit's robust relative residual (AnchorResult.residual).
+    """
+    name = "network"
+    if depth is None:
+        return invalid(name, "no depth map")
+    d = np.asarray(depth, dtype=float).ravel()
+    if d.size == 0:
+        return invalid(name, "no foreground pixels")
+    d = d[np.isfinite(d) & (d > 0)]
+    if d.size < max(1, int(min_pixels)):
+        return invalid(name, f"only {d.size} finite foreground depths (need {int(min_pixels)})")
+    r = float(anchor_residual)
+    if not (math.isfinite(r) and r >= 0):
+        return invalid(name, f"anchor residual is not usable ({anchor_residual})")
+    z = float(np.median(d))
+    mad = float(np.median(np.abs(d - z))) * 1.4826
+    se = 1.2533 * mad / math.sqrt(d.size) / z
+    rel = math.hypot(max(r, rel_floor), se) * dsf.factor(z)
+    return _laplace(name, z, z * rel)
+
+
+@dataclass(frozen=True)
+class GcdrResult:
+    """Fused depth ``z`` (m) and its σ (Gaussian-equivalent std of the fused Laplace, m), every
+    cue by name, the names fused, and the dropped ones with their reasons. z and σ are NaN with
+    ``reason`` set when no cue survives."""
+
+    z: float
+    sigma: float
+    cues: dict[str, Cue]
+    used: list[str]
+    dropped: dict[str, str]
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return math.isfinite(self.z)
+
+    @property
+    def b(self) -> float:
+        return self.sigma / SQRT2
+
+    def as_dict(self) -> dict:
+        return {"z": _num(self.z), "sigma": _num(self.sigma), "used": list(self.used),
+                "dropped": dict(self.dropped), "reason": self.reason,
+                "cues": {k: c.as_dict() for k, c in self.cues.items()}}
+
+
+def _combine(cues: list[Cue]) -> tuple[float, float, float]:
+    w = np.array([1.0 / c.variance for c in cues])
+    z = np.array([c.z for c in cues])
+    zf = float(w @ z / w.sum())
+    return zf, 1.0 / float(w.sum()), float(w @ (z - zf) ** 2)
+
+
+def fuse(cues: Iterable[Cue] | Mapping[str, Cue], *, reject_sigma: float = REJECT_SIGMA,
+         inflate: bool = True) -> GcdrResult:
+    """Inverse-variance fusion with 3σ outlier rejection.
+
+    Each valid cue is compared with the inverse-variance consensus of the others, in units of
+    √(var_cue + var_consensus); while the worst exceeds ``reject_sigma`` it is dropped (of two
+    cues, which disagree symmetrically, the less certain one goes). With ``inflate`` the fused
+    variance is scaled by χ²/dof of the survivors when that exceeds 1, so cues that disagree
+    within the rejection limit widen σ instead of narrowing it.
+    """
+    items = list(cues.values()) if isinstance(cues, Mapping) else list(cues)
+    by_name: dict[str, Cue] = {}
+    for c in items:
+        by_name[c.name] = c
+    dropped: dict[str, str] = {}
+    active: list[Cue] = []
+    for c in by_name.values():
+        if not c.valid:
+            dropped[c.name] = c.reason or "invalid"
+        elif not (math.isfinite(c.z) and math.isfinite(c.b) and c.z > 0 and c.b > 0):
+            dropped[c.name] = f"non-finite or non-positive cue (z={c.z}, b={c.b})"
+        else:
+            active.append(c)
+    while len(active) >= 2:
+        scores = []
+        for i, c in enumerate(active):
+            others = active[:i] + active[i + 1:]
+            zo, vo, _ = _combine(others)
+            scores.append((abs(c.z - zo) / math.sqrt(c.variance + vo), c.variance, i, zo))
+        worst = max(s[0] for s in scores)
+        if worst <= reject_sigma:
+            break
+        tied = [s for s in scores if s[0] >= worst * (1 - 1e-9)]
+        dev, _, i, zo = max(tied, key=lambda s: s[1])
+        bad = active.pop(i)
+        dropped[bad.name] = (f"disagrees with {'+'.join(c.name for c in active)} "
+                             f"({bad.z:.3g} m vs {zo:.3g} m) by {dev:.1f}σ > {reject_sigma:g}σ")
+    if not active:
+        return GcdrResult(math.nan, math.nan, by_name, [], dropped, "no valid depth cue")
+    z, var, chi2 = _combine(active)
+    dof = len(active) - 1
+    if inflate and dof > 0 and chi2 > dof:
+        var *= chi2 / dof
+    return GcdrResult(z, math.sqrt(var), by_name, [c.name for c in active], dropped)
+
+
+def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
+           height_head: tuple[float, float] | None = None, fg_depth=None,
+           anchor_residual: float = 0.05, bottom_occluded: bool = False,
+           dsf: DistanceSensitivity = DEFAULT_DSF, pixel_sigma: float = PIXEL_SIGMA,
+           ground_sigma_m: float = 0.05, reject_sigma: float = REJECT_SIGMA) -> GcdrResult:
+    """All three cues of one detection and their fusion.
+
+    ``height_head`` = (H, log σ_H²) from a detector's 3D-height head takes precedence over the
+    class height; ``fg_depth`` are the foreground metric depths from lifting (None: no depth
+    model). A box that is unusable as such gives z = NaN with the reason."""
+    prior = prior or ClassPrior()
+    k = camera.intrinsics
+    why = check_box(box, (k.width, k.height))
+    if why:
+        cues = {n: invalid(n, why) for n in ("height", "ground", "network")}
+        return GcdrResult(math.nan, math.nan, cues, [], {n: why for n in cues},
+                          f"object skipped: {why}")
+    if height_head is not None:
+        h = height_cue(box, k, height_head[0], log_var=height_head[1],
+                       enabled=prior.height_prior, pixel_sigma=pixel_sigma)
+    else:
+        h = height_cue(box, k, prior.height_m, prior.height_sigma_m,
+                       enabled=prior.height_prior, pixel_sigma=pixel_sigma)
+    g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
+                   ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
+                   contact_offset_sigma_m=prior.contact_offset_sigma_m)
+    n = network_cue(fg_depth, anchor_residual=anchor_residual, dsf=dsf)
+    return fuse([h, g, n], reject_sigma=reject_sigma)
+
+
+def rescale_points(points, fused_depth: float, camera: Camera | None = None
+                   ) -> tuple[np.ndarray, float]:
+    """Move points along their rays so their median planar depth equals ``fused_depth``.
+
+    ``points`` (N, 3) are camera-frame when ``camera`` is None, else site-frame (rays from the
+    camera centre). Returns (points, scale); scale is NaN and the points come back unchanged when
+    there is nothing to scale (no finite point in front of the camera, or a non-finite target)."""
+    p = np.array(points, dtype=float).reshape(-1, 3)
+    origin = np.zeros(3) if camera is None else camera.pose.centre
+    depth = p[:, 2] if camera is None else _planar_depth(camera, p)
+    ok = np.isfinite(depth) & (depth > 0) & np.all(np.isfinite(p), axis=1)
+    target = float(fused_depth)
+    if not ok.any() or not (math.isfinite(target) and target > 0):
+        return p, math.nan
+    scale = target / float(np.median(depth[ok]))
+    return origin + scale * (p - origin), scale
+
+
+def rescale_depth(depth, fused_depth: float) -> tuple[np.ndarray, float]:
+    """The same for pixels with depths (uv stay): depths scaled so their median is fused_depth."""
+    d = np.array(depth, dtype=float)
+    ok = np.isfinite(d) & (d > 0)
+    target = float(fused_depth)
+    if not ok.any() or not (math.isfinite(target) and target > 0):
+        return d, math.nan
+    scale = target / float(np.median(d[ok]))
+    return d * scale, scale

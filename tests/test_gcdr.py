@@ -1,0 +1,192 @@
+"""GCDR: each cue recovers a known depth, outliers are dropped, fusion narrows σ, bad input is a
+reason and never an exception."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera, Intrinsics, Pose
+from pipeline.gcdr import (DEFAULT_DSF, ClassPrior, Cue, DistanceSensitivity, GcdrResult, fuse,
+                           ground_cue, height_cue, network_cue, refine, rescale_depth,
+                           rescale_points)
+from pipeline.ground import PlaneGround
+
+INTR = Intrinsics(1280, 720, 1000.0, 1000.0, 639.5, 359.5)
+CAM = Camera(INTR, Pose((0.0, 0.0, 1.6), 0.0, 0.0, 0.0))
+GROUND = PlaneGround()
+H_OBJ = 1.8
+PRIOR = ClassPrior(1.8, 0.1)
+
+
+def standing_box(depth: float, height: float = H_OBJ, half_width: float = 0.3, x: float = 0.5):
+    """2D box of a thin upright object of `height` standing on the ground at planar `depth`."""
+    pts = np.array([[x - half_width, depth, 0.0], [x + half_width, depth, height]])
+    uv, _ = CAM.project(pts)
+    return (float(uv[0, 0]), float(uv[1, 1]), float(uv[1, 0]), float(uv[0, 1]))
+
+
+def test_each_cue_recovers_a_known_depth():
+    box = standing_box(20.0)
+    h = height_cue(box, INTR, PRIOR.height_m, PRIOR.height_sigma_m)
+    g = ground_cue(box, CAM, GROUND)
+    rng = np.random.default_rng(0)
+    n = network_cue(20.0 * (1 + 0.01 * rng.standard_normal(400)), anchor_residual=0.03)
+    for cue in (h, g, n):
+        assert cue.valid, cue.reason
+        assert cue.z == pytest.approx(20.0, rel=0.01), cue
+        assert cue.b > 0 and cue.variance == pytest.approx(2 * cue.b ** 2)
+    assert h.sigma == pytest.approx(20.0 * math.hypot(0.1 / 1.8, math.sqrt(2) * 1.5 / 90.0), rel=1e-6)
+
+
+def test_fused_sigma_is_smaller_than_every_cue_and_z_is_between():
+    box = standing_box(30.0)
+    res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 30.4),
+                 anchor_residual=0.04)
+    assert res.ok and sorted(res.used) == ["ground", "height", "network"] and not res.dropped
+    assert all(res.sigma < c.sigma for c in res.cues.values())
+    zs = [c.z for c in res.cues.values()]
+    assert min(zs) <= res.z <= max(zs)
+    assert res.z == pytest.approx(30.0, rel=0.01)
+    assert res.b == pytest.approx(res.sigma / math.sqrt(2))
+
+
+def test_corrupted_cue_is_dropped_by_the_3_sigma_rule():
+    box = standing_box(25.0)
+    res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 40.0),
+                 anchor_residual=0.03)
+    assert "network" in res.dropped and "disagrees" in res.dropped["network"]
+    assert sorted(res.used) == ["ground", "height"]
+    assert res.z == pytest.approx(25.0, rel=0.01)
+    clean = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 25.2),
+                   anchor_residual=0.03)
+    assert clean.dropped == {} and len(clean.used) == 3
+
+
+def test_of_two_disagreeing_cues_the_less_certain_goes():
+    res = fuse([Cue("a", 10.0, 0.1, True), Cue("b", 20.0, 0.5, True)])
+    assert res.used == ["a"] and "b" in res.dropped and res.z == 10.0
+    assert res.sigma == pytest.approx(math.sqrt(2) * 0.1)
+
+
+def test_disagreement_below_the_limit_widens_sigma():
+    a, b = Cue("a", 10.0, 0.5, True), Cue("b", 12.0, 0.5, True)
+    inflated, plain = fuse([a, b]), fuse([a, b], inflate=False)
+    assert inflated.used == ["a", "b"] and inflated.z == pytest.approx(11.0)
+    assert plain.sigma == pytest.approx(0.5)
+    assert inflated.sigma == pytest.approx(1.0)
+    agree = fuse([a, Cue("b", 10.2, 0.5, True)])
+    assert agree.sigma == pytest.approx(0.5)
+
+
+def test_dsf_grows_sigma_with_depth():
+    rel = [network_cue(np.full(200, z), anchor_residual=0.03).sigma / z
+           for z in (5.0, 15.0, 30.0, 60.0, 120.0, 300.0)]
+    assert all(b > a for a, b in zip(rel, rel[1:])), rel
+    assert rel[0] == pytest.approx(0.03, rel=1e-6)
+    flat = DistanceSensitivity(edges=(10.0,), factors=(1.0, 1.0))
+    assert network_cue(np.full(200, 300.0), anchor_residual=0.03, dsf=flat).sigma == pytest.approx(9.0)
+    assert DEFAULT_DSF.factor(5.0) == 1.0 and DEFAULT_DSF.factor(1000.0) == DEFAULT_DSF.factors[-1]
+    with pytest.raises(ValueError, match="len"):
+        DistanceSensitivity(edges=(10.0, 20.0), factors=(1.0, 2.0))
+    with pytest.raises(ValueError, match="increasing"):
+        DistanceSensitivity(edges=(20.0, 10.0), factors=(1.0, 2.0, 3.0))
+
+
+def test_ground_cue_widens_with_range():
+    near, far = ground_cue(standing_box(10.0), CAM, GROUND), ground_cue(standing_box(80.0), CAM, GROUND)
+    assert near.valid and far.valid
+    assert far.sigma / far.z > 2 * near.sigma / near.z
+    raw = ground_cue(standing_box(10.0), CAM, GROUND, contact_offset_m=0.5, contact_offset_sigma_m=0.2)
+    assert raw.z == pytest.approx(near.z + 0.5) and raw.sigma > near.sigma
+
+
+def test_height_head_uses_the_gupnet_log_variance():
+    box = standing_box(20.0)
+    sigma_h = 0.05
+    cue = height_cue(box, INTR, 1.8, log_var=math.log(sigma_h ** 2), pixel_sigma=0.0)
+    h_px = box[3] - box[1]
+    assert cue.z == pytest.approx(1000.0 * 1.8 / h_px)
+    assert cue.sigma == pytest.approx(1000.0 * sigma_h / h_px, rel=1e-9)
+    assert not height_cue(box, INTR, 1.8, log_var=math.nan).valid
+
+
+def test_height_prior_false_uses_ground_and_network():
+    crane = ClassPrior(height_prior=False)
+    res = refine(standing_box(40.0), CAM, prior=crane, ground=GROUND, fg_depth=np.full(50, 40.0))
+    assert res.dropped["height"] == "class has height_prior = false"
+    assert sorted(res.used) == ["ground", "network"]
+
+
+@pytest.mark.parametrize("depth", [None, np.array([]), np.full(100, np.nan), np.full(100, np.inf),
+                                   np.array([np.nan, 3.0, -1.0, np.inf]), np.zeros((4, 4))])
+def test_bad_network_depth_drops_the_cue_with_a_reason(depth):
+    cue = network_cue(depth)
+    assert not cue.valid and cue.reason and math.isnan(cue.z)
+    res = refine(standing_box(20.0), CAM, prior=PRIOR, ground=GROUND, fg_depth=depth)
+    assert res.ok and "network" in res.dropped and sorted(res.used) == ["ground", "height"]
+
+
+def test_no_cue_at_all_is_a_defined_result():
+    empty = fuse([])
+    assert isinstance(empty, GcdrResult) and not empty.ok and empty.reason == "no valid depth cue"
+    assert empty.used == [] and math.isnan(empty.sigma)
+    res = refine(standing_box(20.0), CAM)
+    assert not res.ok and set(res.dropped) == {"height", "ground", "network"}
+    assert res.as_dict()["z"] is None
+
+
+def test_non_finite_cue_marked_valid_is_still_dropped():
+    res = fuse([Cue("a", math.nan, 1.0, True), Cue("b", 5.0, math.inf, True), Cue("c", 7.0, 0.2, True)])
+    assert res.used == ["c"] and set(res.dropped) == {"a", "b"}
+
+
+@pytest.mark.parametrize("box", [(600, 300, 601, 301), (600, 300, 600, 300), (700, 300, 600, 400),
+                                 (np.nan, 1, 2, 3), (2000, 10, 2100, 50), (1, 2, 3)])
+def test_unusable_boxes_skip_the_object_with_a_reason(box):
+    res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(50, 20.0))
+    assert not res.ok and res.reason.startswith("object skipped")
+    assert set(res.dropped) == {"height", "ground", "network"}
+    assert not height_cue(box, INTR, 1.8, 0.1).valid
+    assert not ground_cue(box, CAM, GROUND).valid
+
+
+def test_border_boxes_drop_the_truncated_cues():
+    top = (500.0, 0.0, 560.0, 400.0)
+    bottom = (500.0, 300.0, 560.0, 719.5)
+    assert "top image border" in height_cue(top, INTR, 1.8, 0.1).reason
+    assert ground_cue(top, CAM, GROUND).valid
+    assert "bottom image border" in height_cue(bottom, INTR, 1.8, 0.1).reason
+    assert "bottom image border" in ground_cue(bottom, CAM, GROUND).reason
+    res = refine(bottom, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(50, 5.0))
+    assert res.ok and res.used == ["network"]
+
+
+def test_ground_cue_misses_occlusion_and_horizon():
+    above = (600.0, 100.0, 640.0, 300.0)
+    assert "misses the ground" in ground_cue(above, CAM, GROUND).reason
+    at_horizon = (600.0, 300.0, 640.0, 359.6)
+    assert not ground_cue(at_horizon, CAM, GROUND).valid
+    assert "occluded" in ground_cue(standing_box(20.0), CAM, GROUND, bottom_occluded=True).reason
+    assert ground_cue(standing_box(20.0), CAM, None).reason == "no ground model"
+    below_ground = PlaneGround(point=(0.0, 0.0, 5.0))
+    assert not ground_cue(standing_box(20.0), CAM, below_ground).valid
+
+
+def test_rescale_points_moves_along_rays_to_the_fused_median():
+    rng = np.random.default_rng(1)
+    pc = np.column_stack([rng.uniform(-1, 1, 200), rng.uniform(-1, 1, 200), rng.uniform(9, 11, 200)])
+    out, scale = rescale_points(pc, 15.0)
+    assert np.median(out[:, 2]) == pytest.approx(15.0)
+    cos = np.einsum("ij,ij->i", pc, out) / np.linalg.norm(pc, axis=1) / np.linalg.norm(out, axis=1)
+    assert np.allclose(cos, 1.0) and scale == pytest.approx(15.0 / np.median(pc[:, 2]))
+    site = CAM.camera_to_world(pc)
+    out_site, s2 = rescale_points(site, 15.0, camera=CAM)
+    assert s2 == pytest.approx(scale)
+    np.testing.assert_allclose(CAM.world_to_camera(out_site), out, atol=1e-9)
+    same, nan_scale = rescale_points(pc, math.nan)
+    assert math.isnan(nan_scale) and np.array_equal(same, pc)
+    assert math.isnan(rescale_points(np.empty((0, 3)), 10.0)[1])
+    d, k = rescale_depth(np.array([1.0, 2.0, np.nan, 3.0]), 4.0)
+    assert k == pytest.approx(2.0) and np.nanmedian(d) == pytest.approx(4.0)
