@@ -1,0 +1,150 @@
+"""Lifting: the foreground pixels of one detection become a pseudo point cloud in the site frame.
+
+A pixel in the box is foreground when its metric depth lies clearly in front of the site's known
+background there (background − depth > max(margin_abs, margin_rel · background)), and when it
+belongs to the dominant depth mode inside the box: the contiguous run of well-populated bins of a
+log-depth histogram around its peak. That drops both the background seen through or around the
+object and the long tail of edge pixels smeared between object and background (the paper's
+complaint about pseudo-LiDAR). The kept points are farthest-point sampled to N.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+
+MAX_FPS_CANDIDATES = 20000
+
+
+@dataclass(frozen=True)
+class LiftResult:
+    """Pseudo points (n, 3) in the site frame with their pixels (n, 2) and planar depths (n,);
+    ``mask`` (box rows, box cols) marks every foreground pixel of the box crop whose top-left
+    pixel is ``origin`` (col, row); ``n_foreground`` counts them before sampling. Empty arrays
+    and a ``reason`` when nothing could be lifted."""
+
+    points: np.ndarray
+    uv: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    origin: tuple[int, int]
+    n_foreground: int
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return len(self.points) > 0
+
+
+def _empty(reason: str, mask=None, origin=(0, 0)) -> LiftResult:
+    m = np.zeros((0, 0), dtype=bool) if mask is None else mask
+    return LiftResult(np.empty((0, 3)), np.empty((0, 2)), np.empty(0), m, origin, 0, reason)
+
+
+def farthest_point_sampling(points, n: int) -> np.ndarray:
+    """Indices of ``n`` points chosen greedily, each the farthest from those already chosen,
+    starting from the point farthest from the centroid (deterministic). All indices when there
+    are no more than n points; non-finite points are never chosen."""
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    finite = np.flatnonzero(np.all(np.isfinite(P), axis=1))
+    n = int(n)
+    if n <= 0 or finite.size == 0:
+        return np.empty(0, dtype=np.intp)
+    if finite.size <= n:
+        return finite
+    Q = P[finite]
+    start = int(np.argmax(((Q - Q.mean(axis=0)) ** 2).sum(axis=1)))
+    chosen = np.empty(n, dtype=np.intp)
+    chosen[0] = start
+    d = ((Q - Q[start]) ** 2).sum(axis=1)
+    for k in range(1, n):
+        i = int(np.argmax(d))
+        chosen[k] = i
+        np.minimum(d, ((Q - Q[i]) ** 2).sum(axis=1), out=d)
+    return finite[chosen]
+
+
+def dominant_mode(depth: np.ndarray, bin_rel: float = 0.02, keep_frac: float = 0.05,
+                  gap_bins: int = 1) -> np.ndarray:
+    """Mask of the depths (1-D, positive finite) in the dominant mode: log-depth bins of relative
+    width ``bin_rel``, smoothed [1 2 1]; from the peak outwards while a bin holds at least
+    ``keep_frac`` of the peak (gaps of up to ``gap_bins`` weak bins are bridged)."""
+    d = np.asarray(depth, dtype=float)
+    if d.size == 0:
+        return np.zeros(0, dtype=bool)
+    ld = np.log(d)
+    width = math.log1p(bin_rel)
+    lo = float(ld.min())
+    k = np.floor((ld - lo) / width).astype(np.intp)
+    counts = np.bincount(k).astype(float)
+    smooth = np.convolve(np.pad(counts, 1), [0.25, 0.5, 0.25], mode="valid")
+    peak = int(np.argmax(smooth))
+    strong = smooth >= keep_frac * smooth[peak]
+
+    def walk(step: int) -> int:
+        i, last, weak = peak, peak, 0
+        while 0 <= i + step < len(strong):
+            i += step
+            if strong[i]:
+                last, weak = i, 0
+            else:
+                weak += 1
+                if weak > gap_bins:
+                    break
+        return last
+
+    return (k >= walk(-1)) & (k <= walk(+1))
+
+
+def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 512,
+         margin_rel: float = 0.05, margin_abs: float = 0.3, bin_rel: float = 0.02,
+         keep_frac: float = 0.05) -> LiftResult:
+    """Foreground pseudo points of the detection ``box`` (x1, y1, x2, y2; pixel centres inside
+    it) from the frame's ``metric_depth`` (H, W; planar, m). ``background`` (H, W) is the site's
+    background depth (NaN = sky: anything finite there is in front); without it only the depth
+    mode separates object from background. Never raises on bad input: empty result + reason."""
+    d = np.asarray(metric_depth, dtype=float)
+    w, h = camera.size
+    if d.shape != (h, w):
+        return _empty(f"depth map {d.shape} does not match the camera's {(h, w)}")
+    bg = None if background is None else np.asarray(background, dtype=float)
+    if bg is not None and bg.shape != d.shape:
+        return _empty(f"background depth {bg.shape} does not match the depth map {d.shape}")
+    try:
+        x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+    except (TypeError, ValueError):
+        return _empty(f"box must be 4 numbers, got {box!r}")
+    if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):
+        return _empty("box has non-finite coordinates")
+    c0, c1 = max(0, math.ceil(x1)), min(w - 1, math.floor(x2))
+    r0, r1 = max(0, math.ceil(y1)), min(h - 1, math.floor(y2))
+    if c1 < c0 or r1 < r0:
+        return _empty("box holds no pixel centre inside the image")
+    crop = d[r0:r1 + 1, c0:c1 + 1]
+    fg = np.isfinite(crop) & (crop > 0)
+    if not fg.any():
+        return _empty("no finite depth inside the box", np.zeros_like(fg), (c0, r0))
+    if bg is not None:
+        b = bg[r0:r1 + 1, c0:c1 + 1]
+        with np.errstate(invalid="ignore"):
+            ahead = (b - crop) > np.maximum(margin_abs, margin_rel * b)
+        fg &= ~np.isfinite(b) | ahead
+        if not fg.any():
+            return _empty("no pixel in the box is in front of the background", fg, (c0, r0))
+    rows, cols = np.nonzero(fg)
+    z = crop[rows, cols]
+    mode = dominant_mode(z, bin_rel, keep_frac)
+    rows, cols, z = rows[mode], cols[mode], z[mode]
+    mask = np.zeros_like(fg)
+    mask[rows, cols] = True
+    uv = np.stack([cols + c0, rows + r0], axis=1).astype(float)
+    cand = np.arange(len(z))
+    if len(cand) > MAX_FPS_CANDIDATES:
+        cand = cand[:: math.ceil(len(cand) / MAX_FPS_CANDIDATES)]
+    pts = camera.unproject(uv[cand], z[cand])
+    sel = farthest_point_sampling(pts, n_points)
+    pick = cand[sel]
+    return LiftResult(pts[sel], uv[pick], z[pick], mask, (c0, r0), int(len(z)))

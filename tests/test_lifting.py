@@ -1,0 +1,150 @@
+"""Lifting: foreground pixels in front of the known background and in the dominant depth mode
+become site-frame points; farthest-point sampling is deterministic and covers the object."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera, Intrinsics, Pose
+from pipeline.lifting import dominant_mode, farthest_point_sampling, lift
+
+CAM = Camera(Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5), Pose((5.0, -20.0, 8.0), 10.0, -6.0, 0.5))
+BOX = (100.0, 60.0, 220.0, 200.0)
+OBJ = (slice(80, 181), slice(120, 201))
+
+
+def scene(smear: bool = True, seed: int = 0):
+    """Background 60 m (with 1 % noise), an object at ~20 m inside BOX with a 3-pixel smear of
+    interpolated depths along its left and right edges."""
+    rng = np.random.default_rng(seed)
+    bg = np.full((240, 320), 60.0)
+    depth = bg * (1 + 0.01 * rng.standard_normal(bg.shape))
+    obj = 20.0 + 0.5 * rng.random((101, 81))
+    depth[OBJ] = obj
+    truth = np.zeros(bg.shape, bool)
+    truth[OBJ] = True
+    if smear:
+        for k, t in enumerate((0.25, 0.5, 0.75)):
+            depth[80:181, 117 + k] = 60.0 + (20.0 - 60.0) * (k + 1) / 4
+            depth[80:181, 203 - k] = 60.0 + (20.0 - 60.0) * t
+    return depth, bg, truth
+
+
+def full_mask(res) -> np.ndarray:
+    m = np.zeros((240, 320), bool)
+    c0, r0 = res.origin
+    m[r0:r0 + res.mask.shape[0], c0:c0 + res.mask.shape[1]] = res.mask
+    return m
+
+
+def test_keeps_the_object_and_rejects_background_and_smear():
+    depth, bg, truth = scene()
+    res = lift(BOX, depth, CAM, bg, n_points=256)
+    assert res.ok and len(res.points) == 256 and res.n_foreground == truth.sum()
+    m = full_mask(res)
+    assert np.array_equal(m, truth)
+    assert np.all((res.depth >= 20.0) & (res.depth <= 20.5))
+    uv, z = CAM.project(res.points)
+    np.testing.assert_allclose(uv, res.uv, atol=1e-6)
+    np.testing.assert_allclose(z, res.depth, rtol=1e-9)
+    assert np.all(depth[res.uv[:, 1].astype(int), res.uv[:, 0].astype(int)] == res.depth)
+
+
+def test_depth_mode_alone_separates_object_without_a_site_model():
+    depth, _, truth = scene()
+    res = lift(BOX, depth, CAM, None, n_points=64)
+    m = full_mask(res)
+    assert (m & truth).sum() == truth.sum() and (m & ~truth).sum() == 0
+
+
+def test_background_mode_dominant_without_margin_test_but_not_with_it():
+    depth, bg, truth = scene(smear=False)
+    wide = (40.0, 20.0, 300.0, 230.0)
+    blind = lift(wide, depth, CAM, None, n_points=16)
+    assert np.all(blind.depth > 50), "without a site model the larger background mode wins"
+    res = lift(wide, depth, CAM, bg, n_points=16)
+    assert np.array_equal(full_mask(res), truth)
+
+
+def test_object_against_sky_is_kept():
+    depth, bg, truth = scene(smear=False)
+    bg[:] = np.nan
+    depth[~truth] = np.nan
+    res = lift(BOX, depth, CAM, bg, n_points=32)
+    assert np.array_equal(full_mask(res), truth)
+
+
+def test_extended_object_keeps_its_whole_depth_range():
+    depth, bg, truth = scene(smear=False)
+    depth[OBJ] = np.linspace(15.0, 35.0, 101)[:, None] * np.ones((1, 81))
+    res = lift(BOX, depth, CAM, bg, n_points=64)
+    assert np.array_equal(full_mask(res), truth)
+    assert res.depth.min() < 16.0 and res.depth.max() > 34.0
+
+
+@pytest.mark.parametrize("case, reason", [
+    ("behind", "in front of the background"), ("nan", "no finite depth"),
+    ("outside", "no pixel centre"), ("shape", "does not match"), ("bgshape", "does not match"),
+    ("nanbox", "non-finite"), ("inverted", "no pixel centre"), ("tiny", "no pixel centre"),
+])
+def test_bad_inputs_give_an_empty_result_with_a_reason(case, reason):
+    depth, bg, _ = scene()
+    box, bgr = BOX, bg
+    if case == "behind":
+        depth = bg * 1.5
+    elif case == "nan":
+        depth = np.full_like(bg, np.nan)
+    elif case == "outside":
+        box = (400.0, 10.0, 500.0, 50.0)
+    elif case == "shape":
+        depth = depth[:100]
+    elif case == "bgshape":
+        bgr = bg[:, :100]
+    elif case == "nanbox":
+        box = (np.nan, 0.0, 10.0, 10.0)
+    elif case == "inverted":
+        box = (200.0, 100.0, 150.0, 50.0)
+    elif case == "tiny":
+        box = (150.2, 100.2, 150.8, 100.8)
+    res = lift(box, depth, CAM, bgr)
+    assert not res.ok and reason in res.reason
+    assert res.points.shape == (0, 3) and res.uv.shape == (0, 2) and res.depth.shape == (0,)
+
+
+def test_one_pixel_box_is_defined():
+    depth, bg, _ = scene()
+    res = lift((150.0, 100.0, 150.0, 100.0), depth, CAM, bg)
+    assert res.ok and len(res.points) == 1 and res.mask.shape == (1, 1)
+
+
+def test_fps_is_deterministic_and_covers_better_than_random():
+    rng = np.random.default_rng(2)
+    pts = rng.random((4000, 3)) * (10.0, 4.0, 2.0)
+    a = farthest_point_sampling(pts, 64)
+    b = farthest_point_sampling(pts.copy(), 64)
+    assert np.array_equal(a, b) and len(np.unique(a)) == 64
+
+    def covering_radius(idx):
+        d = np.linalg.norm(pts[:, None, :] - pts[idx][None, :, :], axis=2)
+        return d.min(axis=1).max()
+
+    rand = [covering_radius(rng.choice(4000, 64, replace=False)) for _ in range(5)]
+    assert covering_radius(a) < 0.75 * min(rand)
+    extremes = {int(np.argmin(pts[:, 0])), int(np.argmax(pts[:, 0]))}
+    assert np.linalg.norm(pts[list(extremes)][:, None] - pts[a][None], axis=2).min(axis=1).max() < 1.0
+
+
+def test_fps_edge_cases():
+    pts = np.array([[0.0, 0, 0], [np.nan, 0, 0], [1.0, 0, 0], [5.0, 0, 0]])
+    assert sorted(farthest_point_sampling(pts, 10).tolist()) == [0, 2, 3]
+    two = farthest_point_sampling(pts, 2).tolist()
+    assert 1 not in two and set(two) == {0, 3}
+    assert farthest_point_sampling(pts, 0).size == 0
+    assert farthest_point_sampling(np.empty((0, 3)), 5).size == 0
+
+
+def test_dominant_mode_picks_the_bigger_cluster():
+    d = np.concatenate([np.full(300, 10.0), np.full(100, 30.0), np.linspace(10.5, 29.5, 10)])
+    m = dominant_mode(d)
+    assert m[:300].all() and not m[300:400].any() and m[400:].sum() <= 1
+    assert dominant_mode(np.empty(0)).size == 0
