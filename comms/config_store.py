@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from pipeline.clearance import ClearanceTable, load_clearance_text
 from pipeline.schema import ConfigError
 from pipeline.site import Site, load_site_text
 from pipeline.unit_config import (Layer, UnitConfig, check_live_keys, deep_merge, leaves, nested,
@@ -46,6 +47,20 @@ def load_site_file(path: str | Path) -> Site:
     except FileNotFoundError:
         raise ConfigError(["site file not found"], str(p)) from None
     return load_site_text(text, str(p))
+
+
+def load_clearance_file(path: str | Path | None = None) -> ClearanceTable:
+    """The clearance rules (bundled config/clearances.toml unless a path is given)."""
+    if path is None:
+        import config as config_pkg
+
+        path = Path(config_pkg.__file__).resolve().parent / "clearances.toml"
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(["clearance table not found"], str(p)) from None
+    return load_clearance_text(text, str(p))
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from comms.config_store import ConfigStore
+from comms.config_store import ConfigStore, load_clearance_file
+from pipeline.clearance import thresholds_for
 from pipeline.schema import ConfigError
 
 import config as config_pkg
@@ -27,6 +28,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         store = ConfigStore(args.config, state_dir=args.state_dir)
         site = store.site()
+        table = load_clearance_file()
+        alarm = store.config.alarm
+        thresholds = {cls or "*": thresholds_for(alarm, table, site.voltage_kv, cls)
+                      for cls in [None, *alarm.by_class]}
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
@@ -35,6 +40,10 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"config": store.config.as_dict(), "origin": store.origin,
                           "site": {"site_id": site.site_id, "unit_id": site.unit_id,
                                    "voltage_kv": site.voltage_kv, "source": site.source},
+                          "thresholds": {c: {"alarm_m": t.alarm_m, "warning_m": t.warning_m,
+                                             "notice_m": t.notice_m, "rule": t.rule_id,
+                                             "verified": t.verified, "text": t.text}
+                                         for c, t in thresholds.items()},
                           "warnings": warnings}, indent=2))
         return 0
     if args.action == "show":
@@ -45,6 +54,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"config OK: {store.config_path}")
     print(f"site OK:   {site.source} ({site.site_id}/{site.unit_id}, {site.voltage_kv:g} kV, "
           f"{len(site.towers)} towers, {len(site.conductors)} conductors)")
+    for cls, t in thresholds.items():
+        print(f"thresholds [{'all classes' if cls == '*' else cls}]: {t.text}")
+        if not t.verified:
+            print(f"warning: thresholds [{cls}] rest on a rule that is not verified ({t.status})")
     for w in warnings:
         print(f"warning: {w}")
     return 0

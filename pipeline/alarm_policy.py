@@ -92,14 +92,11 @@ class AlarmPolicy:
     """
 
     def __init__(self, thresholds_fn: ThresholdsFn, alarm: AlarmSection, sequence: EventSequence,
-                 site_id: str, unit_id: str, *, lost_s: float = 10.0, lost_stationary_s: float = 60.0,
-                 max_gap_s: float = 1.0):
+                 site_id: str, unit_id: str, *, max_gap_s: float = 1.0):
         self._thresholds_fn = thresholds_fn
         self._sequence = sequence
         self.site_id = site_id
         self.unit_id = unit_id
-        self.lost_s = lost_s
-        self.lost_stationary_s = lost_stationary_s
         self.max_gap_s = max_gap_s
         self._tracks: dict[int, _Track] = {}
         self._unit_level = Level.NONE
@@ -127,7 +124,8 @@ class AlarmPolicy:
         return self._cache[hazard_class]
 
     def lost_timeout(self, stationary: bool) -> float:
-        return max(self.lost_stationary_s if stationary else self.lost_s, self._alarm.clear_s)
+        a = self._alarm
+        return max(a.lost_stationary_s if stationary else a.lost_s, a.clear_s)
 
     # -- live configuration ---------------------------------------------------------------------
     def set_alarm_config(self, alarm: AlarmSection) -> None:

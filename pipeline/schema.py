@@ -212,7 +212,7 @@ class Node:
 def _bounds_text(lo: float | None, hi: float | None, unit: str, exclusive_min: bool = False) -> str:
     u = f" {unit}" if unit else ""
     if lo is not None and hi is not None:
-        return f" in [{_fmt(lo)}, {_fmt(hi)}]{u}"
+        return f" in {'(' if exclusive_min else '['}{_fmt(lo)}, {_fmt(hi)}]{u}"
     if lo is not None:
         return f" {'>' if exclusive_min else '>='} {_fmt(lo)}{u}"
     if hi is not None:

@@ -63,6 +63,8 @@ class AlarmSection:
     raise_s: float = 0.5
     clear_s: float = 3.0
     hysteresis_m: float = 0.5
+    lost_s: float = 10.0
+    lost_stationary_s: float = 60.0
     warning_margin_m: float = 2.0
     notice_margin_m: float = 5.0
     thresholds: ClassThresholds = ClassThresholds()
@@ -306,8 +308,8 @@ def _models(node: Node | None) -> ModelsSection:
 def _thresholds(node: Node | None) -> ClassThresholds:
     if node is None:
         return ClassThresholds()
-    values = {k: node.number(k, None, min=0, exclusive_min=True, max=100, unit="m",
-                             expected="a clearance in metres, in (0, 100]")
+    values = {k: node.number(k, None, min=0, exclusive_min=True, max=1000, unit="m",
+                             expected="a clearance in metres, in (0, 1000]")
               for k in ("notice_m", "warning_m", "alarm_m")}
     node.finish()
     given = [(k, v) for k, v in values.items() if v is not None]
@@ -329,6 +331,8 @@ def _alarm(node: Node | None) -> AlarmSection:
         "raise_s": node.number("raise_s", d.raise_s, min=0, max=60, unit="s"),
         "clear_s": node.number("clear_s", d.clear_s, min=0, max=600, unit="s"),
         "hysteresis_m": node.number("hysteresis_m", d.hysteresis_m, min=0, max=10, unit="m"),
+        "lost_s": node.number("lost_s", d.lost_s, min=0, max=600, unit="s"),
+        "lost_stationary_s": node.number("lost_stationary_s", d.lost_stationary_s, min=0, max=3600, unit="s"),
         "warning_margin_m": node.number("warning_margin_m", d.warning_margin_m, min=0, max=50, unit="m"),
         "notice_margin_m": node.number("notice_margin_m", d.notice_margin_m, min=0, max=100, unit="m"),
         "thresholds": _thresholds(node.table("thresholds", required=False)),

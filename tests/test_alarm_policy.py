@@ -234,7 +234,7 @@ def test_hidden_crane_keeps_its_alarm_then_is_lost_after_the_timeout() -> None:
 
 
 def test_lost_never_clears_faster_than_clear_s() -> None:
-    feed = Feed(make_policy(AlarmSection(clear_s=8.0), lost_s=1.0))
+    feed = Feed(make_policy(AlarmSection(clear_s=8.0, lost_s=1.0)))
     feed.hold(1.0, {1: 4.0})
     assert feed.hold(7.5, {1: None}) == []
     assert [e.reason for e in feed.hold(1.0, {1: None})] == ["lost", "lost"]

@@ -27,6 +27,7 @@ def test_check_ok(tmp_path, capsys):
     assert cli.main(["config", "check", "--config", str(write_config(tmp_path))]) == 0
     out = capsys.readouterr().out
     assert "config OK" in out and "demo-110/cam01, 110 kV, 2 towers, 4 conductors" in out
+    assert "thresholds [all classes]: ALARM 4.57 m" in out  # OSHA Table A, > 50 to 200 kV
 
 
 def test_check_names_the_bad_key_and_exits_nonzero(tmp_path, capsys):
