@@ -43,7 +43,8 @@ class DepthModel:
         self.source = manifest.model_path
         self.session = make_session(model_bytes, intra_op_threads, self.source)
         self.input_dtype = check_depth_model(manifest, inputs_of(self.session),
-                                             outputs_of(self.session), self.source)
+                                             outputs_of(self.session),
+                                             f"{self.source} (manifest {manifest.source})")
 
     def predict(self, image_bgr: np.ndarray) -> DepthOutput:
         tensor, transform = preprocess(image_bgr, self.manifest.input, self.input_dtype)
@@ -63,13 +64,13 @@ def check_depth_model(manifest: DepthManifest, inputs: list[TensorInfo],
     dtype: type = np.float32
     found = find_tensor(inputs, manifest.input.name, "input.name", "input")
     if isinstance(found, str):
-        problems.append("input.name: " + found)
+        problems.append(found)
     else:
         problems += check_image_input(found, manifest.input)
         dtype = TENSOR_DTYPES.get(found.type, np.float32)
     out = find_tensor(outputs, manifest.output_name, "output.name", "output")
     if isinstance(out, str):
-        problems.append("output.name: " + out)
+        problems.append(out)
     else:
         problems += check_output_type(out, "output.name")
         if not _depth_shape_ok(out.shape):

@@ -20,8 +20,8 @@ from .onnx_session import (TENSOR_DTYPES, ImageTransform, ModelError, TensorInfo
 
 __all__ = ["Detection", "Detector", "decode", "preprocess"]
 
-MIN_BOX_PX = 0.5          # a box narrower or lower than this (frame pixels, after clipping) is dropped
-MAX_CANDIDATES = 4096     # highest-scoring candidates that enter NMS
+MIN_BOX_PX = 0.5          # boxes narrower or lower than this (frame px, after clipping) are dropped
+MAX_CANDIDATES = 1024     # highest-scoring candidates that enter NMS
 
 
 @dataclass(frozen=True)
@@ -54,9 +54,13 @@ class Detector:
         self.source = manifest.model_path
         self.score_threshold = (manifest.score_threshold if score_threshold is None
                                 else float(score_threshold))
+        if not 0.0 < self.score_threshold <= 1.0:
+            raise ModelError([f"score_threshold: expected a number in (0, 1], got "
+                              f"{score_threshold!r}"], manifest.source)
         self.session = make_session(model_bytes, intra_op_threads, self.source)
         self.input_dtype = check_detector_model(manifest, inputs_of(self.session),
-                                                outputs_of(self.session), self.source)
+                                                outputs_of(self.session),
+                                                f"{self.source} (manifest {manifest.source})")
         self._outputs = [manifest.output.name] + (
             [manifest.height_head.output] if manifest.height_head else [])
 
@@ -76,7 +80,7 @@ def check_detector_model(manifest: DetectorManifest, inputs: list[TensorInfo],
     dtype: type = np.float32
     found = find_tensor(inputs, manifest.input.name, "input.name", "input")
     if isinstance(found, str):
-        problems.append("input.name: " + found)
+        problems.append(found)
     else:
         problems += check_image_input(found, manifest.input)
         dtype = TENSOR_DTYPES.get(found.type, np.float32)
@@ -84,7 +88,7 @@ def check_detector_model(manifest: DetectorManifest, inputs: list[TensorInfo],
     n_main: int | str | None = None
     main = find_tensor(outputs, out.name, "output.name", "output")
     if isinstance(main, str):
-        problems.append("output.name: " + main)
+        problems.append(main)
     else:
         problems += check_output_type(main, "output.name")
         shape_problems, n_main = _check_main_shape(main, manifest)
@@ -93,7 +97,7 @@ def check_detector_model(manifest: DetectorManifest, inputs: list[TensorInfo],
     if head is not None:
         h = find_tensor(outputs, head.output, "height_head.output", "output")
         if isinstance(h, str):
-            problems.append("height_head.output: " + h)
+            problems.append(h)
         else:
             problems += check_output_type(h, "height_head.output")
             problems += _check_head_shape(h, head.layout, n_main)
@@ -185,22 +189,21 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
     if out.name not in outputs:
         raise ModelError([f"output.name: no output {out.name!r} among {sorted(outputs)}"], source)
     raw = np.asarray(outputs[out.name], dtype=np.float32)
-    boxes, scores, class_ids = _candidates(raw, manifest, nc, source)   # boxes: xyxy input px
-    n_rows = len(scores)
-    index = np.arange(n_rows)
+    boxes, scores, class_ids, index = _candidates(raw, manifest, nc, thr, source)  # input px
+    n_rows = raw.shape[-2] if out.decoder in ("nms", "yolox") else raw.shape[-1]
 
     heights = None
     if manifest.height_head is not None:
         heights = _height_values(outputs, manifest, n_rows, source)
 
-    keep = np.isfinite(scores) & (scores >= thr) & np.isfinite(boxes).all(axis=1)
-    keep &= (class_ids >= 0) & (class_ids < nc)
+    keep = np.isfinite(boxes).all(axis=1) & (class_ids >= 0) & (class_ids < nc)
     if not keep.any():
         return []
     boxes, scores, class_ids, index = boxes[keep], scores[keep], class_ids[keep], index[keep]
     hazards = np.array([c.hazard for c in manifest.classes])
     wanted = hazards[class_ids] != "ignore"
-    boxes, scores, class_ids, index = boxes[wanted], scores[wanted], class_ids[wanted], index[wanted]
+    boxes, scores = boxes[wanted], scores[wanted]
+    class_ids, index = class_ids[wanted], index[wanted]
     if len(scores) > MAX_CANDIDATES:
         top = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
         boxes, scores, class_ids, index = boxes[top], scores[top], class_ids[top], index[top]
@@ -218,7 +221,7 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
     else:
         xywh = np.column_stack([b[:, 0], b[:, 1], b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]])
         kept = cv2.dnn.NMSBoxesBatched(xywh, scores.astype(np.float32),
-                                       class_ids.astype(np.int32), float(thr),
+                                       class_ids.astype(np.int32), 0.0,   # thresholded above
                                        float(manifest.nms_iou))
         kept = np.asarray(kept, dtype=np.int64).reshape(-1)
         order = kept[np.argsort(-scores[kept], kind="stable")]
@@ -238,9 +241,10 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
     return result
 
 
-def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, source: str
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(boxes xyxy in model-input pixels, scores, class ids) for every output row."""
+def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, thr: float, source: str
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes xyxy in model-input pixels, scores, class ids, row index) of the output rows
+    scoring at least ``thr``."""
     out = m.output
     name = out.name
     if out.decoder == "nms":
@@ -256,10 +260,13 @@ def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, source: str
         boxes = rows[:, [col["x1"], col["y1"], col["x2"], col["y2"]]].astype(np.float64)
         scores = rows[:, col["score"]].astype(np.float64)
         cls_f = rows[:, col["class"]]
-        class_ids = np.where(np.isfinite(cls_f), np.rint(np.nan_to_num(cls_f)), -1).astype(np.int64)
+        class_ids = np.full(len(rows), -1, dtype=np.int64)
+        valid = np.isfinite(cls_f) & (cls_f > -0.5) & (cls_f < nc - 0.5)
+        class_ids[valid] = np.rint(cls_f[valid])
         if "batch" in col:
             scores = np.where(rows[:, col["batch"]] == 0, scores, -np.inf)
-        return boxes, scores, class_ids
+        index = _passing(scores, thr)
+        return boxes[index], scores[index], class_ids[index], index
 
     if raw.ndim != 3 or raw.shape[0] != 1:
         raise ModelError([f"output.decoder: {out.decoder!r} expects output {name!r} with batch 1; "
@@ -268,34 +275,36 @@ def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, source: str
         if raw.shape[1] != 4 + nc:
             raise ModelError([f"classes: manifest has {nc} class names, so output {name!r} should "
                               f"be [1, {4 + nc}, N]; got {list(raw.shape)}"], source)
-        a = raw[0].T                                     # (N, 4+nc)
-        cxcywh = a[:, :4].astype(np.float64)
-        cls_scores = a[:, 4:]
-        obj = None
+        cls_scores = raw[0, 4:]                          # (nc, N), contiguous: reduce over axis 0
+        scores = cls_scores.max(axis=0) if raw.shape[2] else np.zeros(0, np.float32)
+        index = _passing(scores, thr)
+        class_ids = np.argmax(cls_scores[:, index], axis=0)
+        cxcywh = raw[0, :4][:, index].T.astype(np.float64)
     else:
         if raw.shape[2] != 5 + nc:
             raise ModelError([f"classes: manifest has {nc} class names, so output {name!r} should "
                               f"be [1, N, {5 + nc}]; got {list(raw.shape)}"], source)
         a = raw[0]                                       # (N, 5+nc)
-        cxcywh = a[:, :4].astype(np.float64)
-        obj = a[:, 4].astype(np.float64)
-        cls_scores = a[:, 5:]
+        best = a[:, 5:].max(axis=1) if len(a) else np.zeros(0, np.float32)
+        scores = best * a[:, 4]
+        index = _passing(scores, thr)
+        class_ids = np.argmax(a[index, 5:], axis=1)
+        cxcywh = a[index, :4].astype(np.float64)
         if not out.yolox_decoded:
-            cxcywh = _yolox_grid_decode(cxcywh, m, name, source)
-    if nc:
-        class_ids = np.argmax(np.nan_to_num(cls_scores, nan=-np.inf), axis=1).astype(np.int64)
-        scores = cls_scores[np.arange(len(class_ids)), class_ids].astype(np.float64)
-    else:
-        class_ids = np.zeros(len(a), dtype=np.int64)
-        scores = np.zeros(len(a))
-    if obj is not None:
-        scores = scores * obj
+            cxcywh = _yolox_grid_decode(cxcywh, index, len(a), m, name, source)
     half = cxcywh[:, 2:4] / 2
     boxes = np.column_stack([cxcywh[:, :2] - half, cxcywh[:, :2] + half])
-    return boxes, scores, class_ids
+    return boxes, scores[index].astype(np.float64), class_ids.astype(np.int64), index
 
 
-def _yolox_grid_decode(p: np.ndarray, m: DetectorManifest, name: str, source: str) -> np.ndarray:
+def _passing(scores: np.ndarray, thr: float) -> np.ndarray:
+    """Indices of finite scores >= thr (NaN compares false)."""
+    with np.errstate(invalid="ignore"):
+        return np.flatnonzero((scores >= thr) & np.isfinite(scores))
+
+
+def _yolox_grid_decode(p: np.ndarray, index: np.ndarray, n: int, m: DetectorManifest, name: str,
+                       source: str) -> np.ndarray:
     """YOLOX raw head -> cx, cy, w, h in input pixels: (p + grid) * stride, exp(p) * stride."""
     grids, strides = [], []
     for s in m.output.yolox_strides:
@@ -305,9 +314,10 @@ def _yolox_grid_decode(p: np.ndarray, m: DetectorManifest, name: str, source: st
         strides.append(np.full((gh * gw, 1), s, dtype=np.float64))
     grid = np.concatenate(grids).astype(np.float64)
     stride = np.concatenate(strides)
-    if len(grid) != len(p):
+    if len(grid) != n:
         raise ModelError([f"output.yolox_strides: strides {list(m.output.yolox_strides)} give "
-                          f"{len(grid)} grid cells but output {name!r} has N = {len(p)}"], source)
+                          f"{len(grid)} grid cells but output {name!r} has N = {n}"], source)
+    grid, stride = grid[index], stride[index]
     with np.errstate(over="ignore", invalid="ignore"):
         xy = (p[:, :2] + grid) * stride
         wh = np.exp(np.clip(p[:, 2:4], -50.0, 50.0)) * stride

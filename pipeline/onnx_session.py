@@ -54,8 +54,8 @@ def make_session(model_bytes: bytes, intra_op_threads: int, source: str) -> ort.
     one inter-op thread, sequential execution, no spin-waiting between runs, all graph
     optimisations. ``source`` (the model's path) names the model in every error."""
     if not isinstance(model_bytes, (bytes, bytearray, memoryview)):
-        raise ModelError([f"model: expected the ONNX file's bytes, got {type(model_bytes).__name__}"],
-                         source)
+        got = type(model_bytes).__name__
+        raise ModelError([f"model: expected the ONNX file's bytes, got {got}"], source)
     if len(model_bytes) == 0:
         raise ModelError(["model: the ONNX file is empty"], source)
     if isinstance(intra_op_threads, bool) or not isinstance(intra_op_threads, int) \
@@ -96,12 +96,14 @@ def outputs_of(session: ort.InferenceSession) -> list[TensorInfo]:
 
 
 def find_tensor(tensors: list[TensorInfo], name: str, key: str, what: str) -> TensorInfo | str:
-    """The tensor named ``name``, or a problem text naming the manifest key and what the model has."""
+    """The tensor named ``name``, or a problem text (``key: ...``) naming the manifest's value and
+    every tensor the model has."""
     for t in tensors:
         if t.name == name:
             return t
     have = "; ".join(t.describe() for t in tensors) or "none"
-    return f"manifest names {what} {name!r}, but the model has no such {what}; its {what}s: {have}"
+    return (f"{key}: manifest names {what} {name!r}, but the model has no such {what}; "
+            f"its {what}s: {have}")
 
 
 def check_image_input(info: TensorInfo, spec: Any) -> list[str]:
@@ -233,15 +235,18 @@ def preprocess(image_bgr: np.ndarray, spec: Any, dtype: Any = np.float32
                                      value=(pad, pad, pad))
     if spec.colour == "rgb":
         resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
+    x = resized.transpose(2, 0, 1) if spec.layout == "NCHW" else resized   # uint8 view
     if np.dtype(dtype) == np.uint8:
-        x = np.ascontiguousarray(resized)
+        tensor = np.ascontiguousarray(x[None])
     else:
+        # one fused pass from uint8 into the output (4x less memory traffic than float first)
         std = np.asarray(spec.std, dtype=np.float32)
-        gain = (spec.scale / std).astype(np.float32)
+        gain = (np.float32(spec.scale) / std).astype(np.float32)
         offset = (np.asarray(spec.mean, dtype=np.float32) / std).astype(np.float32)
-        x = resized.astype(np.float32) * gain - offset
-        x = x.astype(dtype, copy=False)
-    x = x.transpose(2, 0, 1) if spec.layout == "NCHW" else x
-    tensor = np.ascontiguousarray(x[None])
+        shape = (3, 1, 1) if spec.layout == "NCHW" else (1, 1, 3)
+        out = np.empty((1,) + x.shape, dtype=np.float32)
+        np.multiply(x, gain.reshape(shape), out=out[0])
+        out[0] -= offset.reshape(shape)
+        tensor = out if np.dtype(dtype) == np.float32 else out.astype(dtype)
     transform = ImageTransform(w, h, in_w, in_h, new_w / w, new_h / h, pad_x, pad_y)
     return tensor, transform

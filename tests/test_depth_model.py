@@ -78,7 +78,7 @@ def test_manifest_that_does_not_match_the_model_is_refused_naming_both() -> None
     with pytest.raises(ModelError) as err:
         DepthModel(manifest(width=256, height=256), model)
     text = str(err.value)
-    assert text.startswith("models/depth.onnx: ")
+    assert text.startswith("models/depth.onnx (manifest models/depth.json): ")
     assert "manifest size 256x256" in text and "is 32x32" in text
     with pytest.raises(ModelError, match=r"output\.name: manifest names output 'inv_depth'.*"
                                          r"'depth' \[1, 1, 32, 32\]"):

@@ -199,7 +199,10 @@ def test_no_detections_and_score_threshold_override() -> None:
     assert Detector(manifest(), model).detect(frame()) == []
     (found,) = Detector(manifest(), model, score_threshold=0.25).detect(frame())
     assert found.class_name == "mobile_crane"
-    assert Detector(manifest(), constant_model({"output0": yolov8_output([])})).detect(frame()) == []
+    with pytest.raises(ModelError, match=r"score_threshold: expected a number in \(0, 1\]"):
+        Detector(manifest(), model, score_threshold=0.0)
+    empty = constant_model({"output0": yolov8_output([])})
+    assert Detector(manifest(), empty).detect(frame()) == []
 
 
 def test_wrong_class_count_is_refused_naming_manifest_and_model() -> None:
@@ -207,7 +210,7 @@ def test_wrong_class_count_is_refused_naming_manifest_and_model() -> None:
     with pytest.raises(ModelError) as err:
         Detector(manifest(), model)
     text = str(err.value)
-    assert text.startswith("models/det.onnx: ")
+    assert text.startswith("models/det.onnx (manifest models/det.json): ")
     assert "classes: manifest has 3 class names" in text
     assert "[1, 4+3=7, N]" in text and "'output0' [1, 6, 10]" in text and "2 classes" in text
 
@@ -297,7 +300,8 @@ def test_colour_order_and_normalisation_reach_the_network(colour: str) -> None:
     tensor, _ = preprocess(image, m.input)
     means = means_session().run(None, {"images": tensor})[0].reshape(3)
     order = (r, g, b) if colour == "rgb" else (b, g, r)
-    expected = [(v / 255 - mu) / sd for v, mu, sd in zip(order, (0.1, 0.2, 0.3), (0.5, 0.25, 0.125))]
+    expected = [(v / 255 - mu) / sd
+                for v, mu, sd in zip(order, (0.1, 0.2, 0.3), (0.5, 0.25, 0.125))]
     assert means == pytest.approx(expected, abs=1e-5)
 
 
@@ -336,3 +340,35 @@ def test_decode_alone_runtime_shape_mismatch_is_a_model_error() -> None:
     with pytest.raises(ModelError, match=r"should be \[1, 7, N\]; got \[1, 9, 5\]"):
         decode({"output0": np.zeros((1, 9, 5), np.float32)}, m, t)
     assert decode({"output0": np.zeros((1, 7, 0), np.float32)}, m, t) == []
+
+
+def test_sessions_are_set_up_for_a_small_shared_cpu() -> None:
+    import onnxruntime as ort
+    from pipeline.onnx_session import run_session
+
+    session = make_session(channel_means_model(), 3, "means.onnx")
+    so = session.get_session_options()
+    assert (so.intra_op_num_threads, so.inter_op_num_threads) == (3, 1)
+    assert so.execution_mode == ort.ExecutionMode.ORT_SEQUENTIAL
+    assert so.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert session.get_providers() == ["CPUExecutionProvider"]
+    with pytest.raises(ModelError, match="intra_op_threads: expected an integer >= 0"):
+        make_session(channel_means_model(), -1, "means.onnx")
+    with pytest.raises(ModelError, match=r"^means\.onnx: model: inference failed"):
+        run_session(session, {"images": np.zeros((1, 3, 5, 5), np.int64)}, ["means"], "means.onnx")
+
+
+def test_non_finite_outputs_and_unknown_class_ids_are_dropped_not_raised() -> None:
+    out = yolov8_output([(to_input(BOX_A), 0, 0.9), (to_input(BOX_B), 1, 0.8),
+                         ((np.inf, 30.0, 10.0, 10.0), 0, 0.9)])
+    out[0, 4:, 1] = np.nan                                   # B's scores are NaN
+    m = manifest()
+    _, t = preprocess(frame(), m.input)
+    (found,) = decode({"output0": out}, m, t)
+    assert_box(found, BOX_A)
+    a = to_xyxy(to_input(BOX_A))
+    rows = np.array([[[*a, 0.9, 7], [*a, 0.8, np.nan], [*a, np.nan, 0], [*a, 0.7, 1]]],
+                    np.float32)
+    (found,) = decode({"output0": rows}, manifest("nms"), t)   # class 7 and NaN rows dropped
+    assert found.class_id == 1 and found.score == pytest.approx(0.7)
