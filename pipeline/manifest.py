@@ -20,7 +20,8 @@ Schema (JSON; every key listed is read, any other key is refused as a typo)::
       width, height   integers >= 1, required: the network input size in pixels
       layout          "NCHW" (default) | "NHWC"
       colour          "rgb" | "bgr", required: channel order the network expects
-      scale           number > 0, required: multiplies the uint8 pixel, e.g. 0.00392156862745098 (1/255)
+      scale           number > 0, required: multiplies the uint8 pixel,
+                      e.g. 0.00392156862745098 (1/255)
       mean, std       3 numbers each, in the network's channel order, default [0,0,0] / [1,1,1];
                       the tensor value is (pixel * scale - mean[c]) / std[c]
       letterbox       true | false, required: true = resize keeping the aspect ratio and pad;
@@ -165,7 +166,7 @@ class _Common:
 
     @property
     def model_path(self) -> str:
-        """The ONNX file's path: ``file`` relative to the manifest's folder (the caller reads it)."""
+        """The ONNX file's path: ``file`` relative to the manifest's folder; the caller reads it."""
         return posixpath.join(posixpath.dirname(self.source.replace("\\", "/")), self.file)
 
 
@@ -234,8 +235,8 @@ def load_manifest(data: Any, source: str) -> Manifest:
 
 
 def _raw(node: Node, key: str, default: Any) -> Any:
-    """The value of an optional key of a shape the Node readers lack (lists of texts, table-or-false),
-    marked as read so ``finish`` does not call it unknown."""
+    """The value of an optional key of a shape the Node readers lack (a list of texts, a table
+    or false), marked as read so ``finish`` does not call it unknown."""
     return node._get(key, default, "")[1]
 
 
