@@ -58,9 +58,17 @@ def channel_means_model(*, input_name: str = "images", output_name: str = "means
 
 
 def grey_depth_model(*, input_name: str = "image", output_name: str = "depth",
-                     width: int = 32, height: int = 32, dynamic: bool = False) -> bytes:
-    """[1, 3, h, w] -> [1, 1, h, w]: the mean over the channels at every pixel."""
-    node = helper.make_node("ReduceMean", [input_name], [output_name], axes=[1], keepdims=1)
-    out_shape: Sequence = [1, 1, "h", "w"] if dynamic else [1, 1, height, width]
-    return _model([node], [_image_input(input_name, width, height, dynamic=dynamic)],
+                     width: int = 32, height: int = 32, dynamic: bool = False,
+                     half_resolution: bool = False) -> bytes:
+    """[1, 3, h, w] -> [1, 1, h, w]: the mean over the channels at every pixel; with
+    ``half_resolution`` then averaged over 2 x 2 blocks -> [1, 1, h/2, w/2]."""
+    if not half_resolution:
+        nodes = [helper.make_node("ReduceMean", [input_name], [output_name], axes=[1], keepdims=1)]
+        out_shape: Sequence = [1, 1, "h", "w"] if dynamic else [1, 1, height, width]
+    else:
+        nodes = [helper.make_node("ReduceMean", [input_name], ["grey"], axes=[1], keepdims=1),
+                 helper.make_node("AveragePool", ["grey"], [output_name], kernel_shape=[2, 2],
+                                  strides=[2, 2])]
+        out_shape = [1, 1, "h2", "w2"] if dynamic else [1, 1, height // 2, width // 2]
+    return _model(nodes, [_image_input(input_name, width, height, dynamic=dynamic)],
                   [helper.make_tensor_value_info(output_name, TensorProto.FLOAT, list(out_shape))])

@@ -40,19 +40,20 @@ def test_map_is_resized_to_the_frame_and_non_finite_values_stay_nan() -> None:
     assert finite[0, 0] and finite[23, 39] and finite[20, 5]
 
 
-@pytest.mark.parametrize("axis", ["x", "y"])
-def test_letterboxed_map_comes_back_aligned_without_the_padding(axis: str) -> None:
+@pytest.mark.parametrize("axis,half", [("x", False), ("y", False), ("y", True)])
+def test_letterboxed_map_comes_back_aligned_without_the_padding(axis: str, half: bool) -> None:
     # frame 64 x 32 -> input 32 x 32: content 32 x 16 with 8 padding rows above and below
     h, w = 32, 64
     ramp = (np.arange(w) * 4) if axis == "x" else (np.arange(h) * 8)
     image = np.empty((h, w, 3), np.uint8)
     image[:] = (ramp[None, :, None] if axis == "x" else ramp[:, None, None]).astype(np.uint8)
-    model = DepthModel(manifest(letterbox=True), grey_depth_model(width=32, height=32))
+    model = DepthModel(manifest(letterbox=True),
+                       grey_depth_model(width=32, height=32, half_resolution=half))
     values = model.predict(image).values
     assert values.shape == (h, w)
     expected = image[:, :, 0].astype(np.float32) / 255
     inner = (slice(2, -2), slice(2, -2))           # the ramp's ends are clamped by the resize
-    assert np.abs(values[inner] - expected[inner]).max() < 0.03
+    assert np.abs(values[inner] - expected[inner]).max() < (0.06 if half else 0.03)
     # no padding (114) leaked into the frame's top or bottom rows
     assert np.abs(values[[0, -1], 4:-4] - expected[[0, -1], 4:-4]).max() < 0.06
 

@@ -263,8 +263,13 @@ def test_corrupt_model_bytes_give_a_clear_error_naming_the_file(payload: bytes) 
     assert "onnxruntime_pybind11_state" not in str(err.value)
 
 
-def test_uint8_and_nhwc_inputs() -> None:
+def test_uint8_nhwc_and_float16_inputs() -> None:
     out = yolov8_output([(to_input(BOX_A), 0, 0.9)])
+    half = constant_model({"output0": out}, input_type=TensorProto.FLOAT16)
+    det = Detector(manifest(), half)
+    assert det.input_dtype == np.float16
+    (found,) = det.detect(frame())
+    assert_box(found, BOX_A)
     model = constant_model({"output0": out}, layout="NHWC", input_type=TensorProto.UINT8)
     m = manifest(input={"layout": "NHWC", "scale": 1})
     (found,) = Detector(m, model).detect(frame())
