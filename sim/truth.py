@@ -17,9 +17,10 @@ import numpy as np
 from pipeline.distance import SiteDistances
 
 from .actors import GROUP, Geometry
-from .mesh import Mesh, heading_rotation, subdivide
+from .mesh import heading_rotation
 
 SPACING = 0.25
+PRUNE_EDGE = 4.0
 
 
 def sample_faces(tris: np.ndarray, spacing: float = SPACING) -> np.ndarray:
@@ -85,12 +86,10 @@ class Clearance:
     def samples(self, geom: Geometry) -> list[np.ndarray]:
         """Per element (in ``ids`` order) the sample points that can hold its minimum."""
         m, ln = geom.mesh, geom.lines
-        if m.n_faces:
-            m = subdivide(Mesh(m.vertices, m.faces, m.colors, m.ids), 1.5)
-        tris = m.vertices[m.faces] if m.n_faces else np.zeros((0, 3, 3))
+        tris = bisect_long(m.vertices[m.faces], PRUNE_EDGE) if m.n_faces else np.zeros((0, 3, 3))
         verts = [geom.mesh.vertices]
         if ln.n:
-            a, b = _split(ln.a, ln.b, 1.5)
+            a, b = _split(ln.a, ln.b, PRUNE_EDGE)
         else:
             a = b = np.zeros((0, 3))
         verts += [a, b]
@@ -124,6 +123,30 @@ class Clearance:
                        "point_object": [round(float(v), 4) for v in n.point_object],
                        "point_element": [round(float(v), 4) for v in n.point_element]}
         return {"distances": dist, "nearest": nearest}
+
+
+def bisect_long(tris: np.ndarray, max_edge: float) -> np.ndarray:
+    """Splits triangles (M, 3, 3) in two across their longest edge until no edge is longer than
+    max_edge (count grows with length, not area, so long thin beams stay cheap)."""
+    done = []
+    t = tris
+    for _ in range(64):
+        e = np.linalg.norm(t - np.roll(t, -1, axis=1), axis=2)      # edge i: corner i -> i+1
+        k = np.argmax(e, axis=1)
+        big = e[np.arange(len(t)), k] > max_edge
+        done.append(t[~big])
+        t = t[big]
+        if len(t) == 0:
+            break
+        k = k[big]
+        r = np.arange(len(t))
+        a = t[r, k]
+        b = t[r, (k + 1) % 3]
+        c = t[r, (k + 2) % 3]
+        m = 0.5 * (a + b)
+        t = np.concatenate([np.stack([a, m, c], 1), np.stack([m, b, c], 1)])
+    done.append(t)
+    return np.concatenate(done)
 
 
 def _brute_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

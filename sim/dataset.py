@@ -1,0 +1,175 @@
+"""Randomised training sets: each item is a short recording of a random variant of a bundled
+site (camera pose, sag) with random scenery, random actors in view 10-120 m from the camera in
+random poses, and random conditions — with the same truth as every twin recording."""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from pipeline.site import site_from_dict
+
+from .actors import CLASSES, FLYING
+from .scenario import REPO, from_dict
+from .twin import Twin
+from .variation import random_conditions
+
+SITES_DIR = REPO / "config" / "sites"
+
+JOINT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "mobile_crane": {"slew_deg": (-180, 180), "luff_deg": (0, 75), "boom_length_m": (10.5, 38),
+                     "hook_drop_m": (1, 15), "outriggers": (0, 1)},
+    "excavator": {"slew_deg": (-180, 180), "boom_deg": (-5, 55), "arm_deg": (-130, -40),
+                  "bucket_deg": (-110, -10)},
+    "pump_truck": {"slew_deg": (-180, 180), "fold1_deg": (3, 75), "fold2_deg": (-176, 0),
+                   "fold3_deg": (-40, 176), "fold4_deg": (-176, 20), "outriggers": (0, 1)},
+    "dump_truck": {"tip_deg": (0, 55)},
+    "tower_crane": {"slew_deg": (-180, 180), "trolley_m": (5, 40), "hook_drop_m": (2, 25),
+                    "mast_m": (20, 45), "jib_m": (30, 55)},
+    "person": {"walk": (0, 1), "arm_up": (0, 1)},
+    "car": {},
+    "kite": {"string_m": (10, 40)},
+    "balloon": {"string_m": (0.5, 2)},
+    "bird": {"flap": (0, 1)},
+}
+CLASS_WEIGHTS = {"mobile_crane": 3, "excavator": 3, "pump_truck": 2, "dump_truck": 2, "tower_crane": 1,
+                 "person": 3, "car": 2, "kite": 1, "balloon": 1, "bird": 1}
+
+
+def toml_dumps(data: dict[str, Any]) -> str:
+    """Minimal TOML writer for site-file shaped data (scalars, arrays, tables, arrays of tables)."""
+    out: list[str] = []
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, np.integer)):
+            return str(int(v))
+        if isinstance(v, (float, np.floating)):
+            return repr(float(v))
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple, np.ndarray)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise TypeError(type(v))
+
+    def table(d, prefix):
+        simple = {k: v for k, v in d.items() if not isinstance(v, dict)
+                  and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+        for k, v in simple.items():
+            out.append(f"{k} = {val(v)}")
+        for k, v in d.items():
+            name = f"{prefix}.{k}" if prefix else k
+            if isinstance(v, dict):
+                out.append(f"\n[{name}]")
+                table(v, name)
+            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                for item in v:
+                    out.append(f"\n[[{name}]]")
+                    table(item, name)
+
+    table(data, "")
+    return "\n".join(out) + "\n"
+
+
+def random_site(rng: np.random.Generator) -> dict[str, Any]:
+    files = sorted(SITES_DIR.glob("*.toml"))
+    data = tomllib.loads(files[int(rng.integers(len(files)))].read_text())
+    pose = data["camera"]["pose"]
+    pose["yaw_deg"] = float(pose["yaw_deg"] + rng.uniform(-12, 12))
+    pose["pitch_deg"] = float(np.clip(pose["pitch_deg"] + rng.uniform(-3, 2), -20, 5))
+    pos = list(pose["position"])
+    pos[2] = float(pos[2] + rng.uniform(-2, 4))
+    pose["position"] = pos
+    return data
+
+
+def _in_view_ground(site, rng, n_try: int = 60):
+    cam = site.camera
+    w, h = cam.size
+    for _ in range(n_try):
+        uv = np.array([[rng.uniform(0.08, 0.92) * w, rng.uniform(0.45, 0.97) * h]])
+        o, d = cam.rays(uv)
+        p = site.ground.intersect(o, d)[0]
+        if np.all(np.isfinite(p)):
+            r = float(np.linalg.norm(p - o))
+            if 10.0 <= r <= 120.0:
+                return p
+    return None
+
+
+def random_scenario(index: int, seed: int, frames: int, size: tuple[int, int]) -> dict[str, Any]:
+    rng = np.random.default_rng([seed, index, 101])
+    site_data = random_site(rng)
+    site = site_from_dict(site_data)
+    cond = random_conditions(rng)
+    classes = list(CLASS_WEIGHTS)
+    p = np.array([CLASS_WEIGHTS[c] for c in classes], float)
+    actors = []
+    for k in range(int(rng.integers(1, 5))):
+        cls = str(rng.choice(classes, p=p / p.sum()))
+        g = _in_view_ground(site, rng)
+        if g is None:
+            continue
+        heading = float(rng.uniform(0, 360))
+        speed = float(rng.uniform(0, 2.0)) if cls not in ("tower_crane",) else 0.0
+        dx, dy = speed * math.sin(math.radians(heading)), speed * math.cos(math.radians(heading))
+        dur = frames / 10.0
+        a: dict[str, Any] = {"class": cls, "id": k + 1, "style": int(rng.integers(0, 4)),
+                             "path": [[0.0, float(g[0]), float(g[1]), heading],
+                                      [dur, float(g[0] + dx * dur), float(g[1] + dy * dur), heading]]}
+        joints = {}
+        for name, (lo, hi) in JOINT_RANGES[cls].items():
+            v0 = float(rng.uniform(lo, hi))
+            v1 = float(np.clip(v0 + rng.normal(0, 0.05 * (hi - lo)), lo, hi))
+            joints[name] = [[0.0, v0], [dur, v1]]
+        a["joints"] = joints
+        if cls in FLYING:
+            a["altitude_m"] = float(rng.uniform(3, 35))
+        actors.append(a)
+    roads = []
+    if rng.random() < 0.7:
+        c = site.camera.pose.centre
+        ang = rng.uniform(0, np.pi)
+        off = rng.uniform(20, 120)
+        fwd = site.camera.pose.R_cw[:, 2]
+        mid = c[:2] + fwd[:2] / max(np.linalg.norm(fwd[:2]), 1e-9) * off
+        d = np.array([math.cos(ang), math.sin(ang)])
+        roads.append({"points": [(mid - 300 * d).tolist(), (mid + 300 * d).tolist()],
+                      "width": float(rng.uniform(5, 9))})
+    return {
+        "name": f"dataset_{index:05d}",
+        "description": "randomised training scene",
+        "fps": 10.0,
+        "duration_s": frames / 10.0,
+        "size": list(size),
+        "scenery": {"trees": int(rng.integers(5, 70)), "bushes": int(rng.integers(0, 60)),
+                    "buildings": int(rng.integers(0, 7)), "clouds": float(rng.uniform(0, 1)),
+                    "roads": roads, "sag_state": float(rng.uniform(0, 1))},
+        "conditions": {k: getattr(cond, k) for k in cond.__dataclass_fields__},
+        "actors": actors,
+    }, site_data
+
+
+def write_dataset(out: str | Path, count: int, seed: int = 0, frames: int = 1,
+                  size: tuple[int, int] = (640, 360), with_depth: bool = True, with_masks: bool = True,
+                  progress: Callable[[int, int], None] | None = None) -> list[Path]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i in range(count):
+        data, site_data = random_scenario(i, seed, frames, size)
+        text = toml_dumps(site_data)
+        sc = from_dict(data, source=data["name"], site_text=text)
+        tw = Twin(sc, seed=seed * 100003 + i, size=size)
+        path = out / data["name"]
+        tw.write(path, frames=frames, with_depth=with_depth, with_masks=with_masks)
+        (path / "scenario.json").write_text(json.dumps(data, indent=1) + "\n")
+        written.append(path)
+        if progress:
+            progress(i + 1, count)
+    return written
