@@ -179,7 +179,7 @@ def evaluate_frame(frame: KittiFrame) -> tuple[list[dict], list[dict]]:
         if prior is None:
             skipped.append({"frame": frame.id, "class": obj.type, "reason": "no class prior"})
             continue
-        hc = height_cue(obj.box2d, camera.intrinsics, prior.height_m, prior.height_sigma_m)
+        hc = height_cue(obj.box2d, camera, prior.height_m, prior.height_sigma_m)
         gc = ground_cue(obj.box2d, camera, ground, bottom_occluded=obj.occluded >= 2,
                         ground_sigma_m=ground_sigma,
                         contact_offset_m=prior.contact_offset_m,

@@ -142,7 +142,7 @@ def _box(box) -> tuple[float, float, float, float]:
     return x1, y1, x2, y2
 
 
-def height_cue(box, intrinsics: Intrinsics, height_m: float = math.nan,
+def height_cue(box, camera: Camera | Intrinsics, height_m: float = math.nan,
                height_sigma_m: float = math.nan, *, log_var: float | None = None,
                enabled: bool = True, pixel_sigma: float = PIXEL_SIGMA,
                min_box_px: float = MIN_BOX_PX, border_px: float = BORDER_PX) -> Cue:
@@ -150,12 +150,17 @@ def height_cue(box, intrinsics: Intrinsics, height_m: float = math.nan,
 
     With ``log_var`` (a height head's predicted log σ_H²) the depth log-variance is
     s_geo = log_var + 2(log f − log h_px); otherwise the relative error is σ_H / H. Both add the
-    box-height quantisation term (two edges of ``pixel_sigma`` each). Invalid for classes without
-    a height prior, boxes touching the top or bottom border (height truncated) and tiny boxes.
+    box-height quantisation term (two edges of ``pixel_sigma`` each). Given a posed ``Camera``
+    instead of bare intrinsics, the depth is exact for an upright object (site z up) whose base
+    is on the ray through the box's bottom centre and whose top is on the box's top row: the
+    planar depth of its base, which f·H/h_px matches only for a level camera (a camera pitched by
+    θ sees upright objects shortened by about cos θ). Invalid for classes without a height prior,
+    boxes touching the top or bottom border (height truncated) and tiny boxes.
     """
     name = "height"
     if not enabled:
         return invalid(name, "class has height_prior = false")
+    intrinsics = camera.intrinsics if isinstance(camera, Camera) else camera
     why = check_box(box, (intrinsics.width, intrinsics.height), min_box_px)
     if why:
         return invalid(name, why)
@@ -169,20 +174,39 @@ def height_cue(box, intrinsics: Intrinsics, height_m: float = math.nan,
         return invalid(name, f"no usable class height (H={height_m})")
     f = float(intrinsics.fy)
     h_px = y2 - y1
-    z = f * H / h_px
-    var_px = (z * SQRT2 * pixel_sigma / h_px) ** 2
+    z_par = f * H / h_px
+    rel_var = (SQRT2 * pixel_sigma / h_px) ** 2
     if log_var is not None:
         s = float(log_var)
         if not math.isfinite(s):
             return invalid(name, f"height head log-variance is not finite ({log_var})")
         s_geo = s + 2.0 * (math.log(f) - math.log(h_px))
-        var = math.exp(min(s_geo, 700.0)) + var_px
+        rel_var += math.exp(min(s_geo, 700.0)) / z_par ** 2
     else:
         sH = float(height_sigma_m)
         if not (math.isfinite(sH) and sH >= 0):
             return invalid(name, f"no usable class height σ (σ_H={height_sigma_m})")
-        var = (z * sH / H) ** 2 + var_px
-    return _laplace(name, z, math.sqrt(var))
+        rel_var += (sH / H) ** 2
+    z = z_par if not isinstance(camera, Camera) else _upright_depth(camera, x1, y1, x2, y2, H)
+    if not math.isfinite(z):
+        return invalid(name, "box is not the image of an upright object for this camera pose")
+    return _laplace(name, z, z * math.sqrt(rel_var))
+
+
+def _upright_depth(camera: Camera, x1: float, y1: float, x2: float, y2: float, H: float) -> float:
+    """Planar depth t·d_z of the base B = C + t·d (d: ray through the bottom centre) such that
+    B + H·up projects onto the top row: t·(d_y − y_top·d_z) = H·(y_top·up_z − up_y) in
+    normalised camera coordinates."""
+    u = 0.5 * (x1 + x2)
+    xy = camera.normalised(np.array([[u, y2], [u, y1]]))
+    d = np.array([xy[0, 0], xy[0, 1], 1.0])
+    up = camera.pose.R_cw[2, :]
+    yt = xy[1, 1]
+    denom = d[1] - yt * d[2]
+    if not abs(denom) > 1e-12:
+        return math.nan
+    t = H * (yt * up[2] - up[1]) / denom
+    return float(t) if t > 0 else math.nan
 
 
 def _planar_depth(camera: Camera, points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
@@ -359,10 +383,10 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
         return GcdrResult(math.nan, math.nan, cues, [], {n: why for n in cues},
                           f"object skipped: {why}")
     if height_head is not None:
-        h = height_cue(box, k, height_head[0], log_var=height_head[1],
+        h = height_cue(box, camera, height_head[0], log_var=height_head[1],
                        enabled=prior.height_prior, pixel_sigma=pixel_sigma)
     else:
-        h = height_cue(box, k, prior.height_m, prior.height_sigma_m,
+        h = height_cue(box, camera, prior.height_m, prior.height_sigma_m,
                        enabled=prior.height_prior, pixel_sigma=pixel_sigma)
     g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
                    ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,

@@ -40,6 +40,22 @@ def test_each_cue_recovers_a_known_depth():
     assert h.sigma == pytest.approx(20.0 * math.hypot(0.1 / 1.8, math.sqrt(2) * 1.5 / 90.0), rel=1e-6)
 
 
+def test_height_cue_is_exact_for_a_pitched_camera():
+    cam = Camera(INTR, Pose((0.0, 0.0, 12.0), 0.0, -15.0, 0.0))
+    for v in (450.0, 650.0):
+        base = GROUND.intersect(*cam.rays(np.array([[700.0, v]])))[0]
+        pts = np.array([base - (0.3, 0, 0), base + (0.3, 0, 0), base + (0, 0, H_OBJ)])
+        uv, z = cam.project(pts)
+        box = (uv[0, 0], uv[2, 1], uv[1, 0], uv[0, 1])
+        exact = height_cue(box, cam, H_OBJ, 0.1)
+        paraxial = height_cue(box, INTR, H_OBJ, 0.1)
+        assert exact.z == pytest.approx(z[0], rel=1e-3)
+        assert abs(paraxial.z / z[0] - 1) > 0.02
+        assert exact.sigma / exact.z == pytest.approx(paraxial.sigma / paraxial.z)
+        g = ground_cue(box, cam, GROUND)
+        assert g.z == pytest.approx(z[0], rel=1e-3)
+
+
 def test_fused_sigma_is_smaller_than_every_cue_and_z_is_between():
     box = standing_box(30.0)
     res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 30.4),
