@@ -124,7 +124,7 @@ def _rel_errors(pred_inv: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
-           box_margin_px: float = 4.0, max_samples: int = 20000, ransac_iterations: int = 200,
+           box_margin_px: float = 4.0, max_samples: int = 4000, ransac_iterations: int = 64,
            inlier_rel: float = 0.05, max_residual: float = 0.08,
            min_inlier_fraction: float = 0.6, min_samples: int = 200, seed: int = 0) -> AnchorResult:
     """Anchor a depth network's output to the site's background depth.
@@ -135,6 +135,8 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     network output, outside ``exclude_boxes`` grown by ``box_margin_px``, subsampled to
     ``max_samples`` (deterministic per seed). RANSAC on sample pairs (slope must be positive),
     then Huber IRLS on the RANSAC consensus, residuals measured as relative depth error.
+    Two-point samples make 64 iterations ample: at half the samples wild, the chance that none
+    of 64 pairs is clean is 0.75⁶⁴ ≈ 1e-8.
     Never raises on bad input: the result says ``ok=False`` with the reason.
     """
     r = np.asarray(relative, dtype=float)
@@ -234,8 +236,11 @@ def _huber(x, y, a, b, tol: float, iterations: int = 10) -> tuple[float, float]:
         scale = max(1.4826 * float(np.median(np.abs(res))), 1e-6)
         k = 1.345 * scale
         w = np.where(np.abs(res) <= k, 1.0, k / np.maximum(np.abs(res), 1e-300))
-        sw = np.sqrt(w)
-        sol, *_ = np.linalg.lstsq(A * sw[:, None], t * sw, rcond=None)
+        Aw = A * w[:, None]
+        M = A.T @ Aw
+        if not abs(np.linalg.det(M)) > 1e-300:
+            break
+        sol = np.linalg.solve(M, Aw.T @ t)
         if not np.all(np.isfinite(sol)):
             break
         done = abs(sol[0] - a) <= 1e-10 * abs(a) and abs(sol[1] - b) <= 1e-10 * max(abs(b), 1e-12)

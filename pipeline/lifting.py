@@ -16,7 +16,9 @@ import numpy as np
 
 from .camera import Camera
 
-MAX_FPS_CANDIDATES = 20000
+MAX_FPS_CANDIDATES = 4096
+"""Foreground pixels beyond this are thinned to a regular pixel sub-grid before sampling (the paper's
+LiDAR-style point reduction); FPS cost grows with candidates × N."""
 
 
 @dataclass(frozen=True)
@@ -56,14 +58,23 @@ def farthest_point_sampling(points, n: int) -> np.ndarray:
     if finite.size <= n:
         return finite
     Q = P[finite]
-    start = int(np.argmax(((Q - Q.mean(axis=0)) ** 2).sum(axis=1)))
+    x, y, z = (np.ascontiguousarray(Q[:, k]) for k in range(3))
+    c = Q.mean(axis=0)
+    start = int(np.argmax((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2))
     chosen = np.empty(n, dtype=np.intp)
     chosen[0] = start
-    d = ((Q - Q[start]) ** 2).sum(axis=1)
+    d = (x - x[start]) ** 2 + (y - y[start]) ** 2 + (z - z[start]) ** 2
+    t, u = np.empty_like(d), np.empty_like(d)
     for k in range(1, n):
-        i = int(np.argmax(d))
+        i = int(d.argmax())
         chosen[k] = i
-        np.minimum(d, ((Q - Q[i]) ** 2).sum(axis=1), out=d)
+        np.subtract(x, x[i], out=t)
+        np.multiply(t, t, out=t)
+        for axis in (y, z):
+            np.subtract(axis, axis[i], out=u)
+            np.multiply(u, u, out=u)
+            np.add(t, u, out=t)
+        np.minimum(d, t, out=d)
     return finite[chosen]
 
 
@@ -142,8 +153,10 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     mask[rows, cols] = True
     uv = np.stack([cols + c0, rows + r0], axis=1).astype(float)
     cand = np.arange(len(z))
-    if len(cand) > MAX_FPS_CANDIDATES:
-        cand = cand[:: math.ceil(len(cand) / MAX_FPS_CANDIDATES)]
+    step = 1
+    while len(cand) > MAX_FPS_CANDIDATES:
+        step += 1
+        cand = np.flatnonzero((rows % step == 0) & (cols % step == 0))
     pts = camera.unproject(uv[cand], z[cand])
     sel = farthest_point_sampling(pts, n_points)
     pick = cand[sel]

@@ -70,7 +70,7 @@ def synthetic_relative(bg, a=2.5, b=-0.004, noise=0.01, outliers=0.2, seed=0):
 
 def test_anchor_recovers_scale_and_shift_despite_noise_and_outliers(bg):
     r = synthetic_relative(bg)
-    res = anchor(r, bg, max_samples=8000)
+    res = anchor(r, bg)
     assert res.ok, res.reason
     assert res.a == pytest.approx(2.5, rel=0.02) and res.b == pytest.approx(-0.004, abs=2e-4)
     assert res.residual < 0.03 and 0.7 < res.inlier_fraction < 0.9

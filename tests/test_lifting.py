@@ -148,3 +148,14 @@ def test_dominant_mode_picks_the_bigger_cluster():
     m = dominant_mode(d)
     assert m[:300].all() and not m[300:400].any() and m[400:].sum() <= 1
     assert dominant_mode(np.empty(0)).size == 0
+
+
+def test_large_objects_are_thinned_on_a_grid_and_still_covered():
+    depth = np.full((240, 320), 60.0)
+    bg = depth.copy()
+    depth[10:230, 20:300] = 25.0
+    res = lift((20.0, 10.0, 299.0, 229.0), depth, CAM, bg, n_points=128)
+    assert res.n_foreground == 220 * 280 and len(res.points) == 128
+    u, v = res.uv[:, 0], res.uv[:, 1]
+    assert u.min() < 30 and u.max() > 288 and v.min() < 20 and v.max() > 218
+    assert len(np.unique(u)) > 20 and len(np.unique(v)) > 20
