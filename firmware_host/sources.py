@@ -35,15 +35,16 @@ CAMERA_LOST = "CAMERA_LOST"
 class SourceStatus:
     """What the daemon publishes about its camera.
 
-    ``connected``: frames can currently flow. ``fault``: ``"CAMERA_LOST"`` while the source is
-    not delivering (open failed, link lost, no frame for ``stall_timeout``), else None.
-    ``reconnects``: successful re-opens after a loss. ``frames``: frames captured since start.
-    ``drops``: frames discarded because the consumer was behind. ``last_frame_time``: capture
-    time (epoch s) of the newest frame, None before the first. ``temperature_c``: camera chip
-    temperature where the source knows it. ``ended``: a replay (or file) without loop is done.
-    ``error``: the last failure, for logs and the operator. ``attempts``: open attempts that
-    failed since start. ``last_activity``: monotonic time the capture thread last made progress
-    (a wedged driver call shows here as a growing age)."""
+    ``connected``: frames are flowing (set by the first frame of each connection).
+    ``fault``: ``"CAMERA_LOST"`` while the source is not delivering (open failed, link lost, no
+    frame for ``stall_timeout``), else None. ``reconnects``: recoveries, i.e. frames flowing
+    again after a loss. ``frames``: frames captured since start. ``drops``: frames discarded
+    because the consumer was behind. ``last_frame_time``: capture time (epoch s) of the newest
+    frame, None before the first. ``temperature_c``: camera chip temperature where the source
+    knows it (None while lost). ``ended``: a replay (or file) without loop is done; not a
+    fault. ``error``: the last failure, for logs and the operator. ``attempts``: failed open
+    attempts since start. ``last_activity``: monotonic time the capture thread last made
+    progress (a wedged driver call shows as a growing age)."""
 
     connected: bool
     fault: str | None
@@ -265,7 +266,7 @@ class ThreadedSource(Source):
             log.warning("%s: camera lost: %s", self.name, error)
 
     def _run(self) -> None:
-        opened_before = False
+        delivered_before = False     # a connection delivered frames before (so: a reconnect)
         while not self._stop.is_set():
             self._touch()
             try:
@@ -278,11 +279,6 @@ class ThreadedSource(Source):
                 log.info("%s: open failed (%s); retrying in %.2f s", self.name, e, delay)
                 self._wait(delay)
                 continue
-            with self._lock:
-                self._connected = True
-                if opened_before:
-                    self._reconnects += 1
-            opened_before = True
             got_frame = False
             try:
                 last = self._clock()
@@ -296,11 +292,17 @@ class ThreadedSource(Source):
                         continue
                     last = now
                     if not got_frame:
+                        # connected means frames flow: an open that never delivers stays lost
                         got_frame = True
                         self._backoff.reset()
                         with self._lock:
+                            self._connected = True
+                            if delivered_before and self._fault is not None:
+                                self._reconnects += 1
+                                log.info("%s: camera back", self.name)
                             self._fault = None
                             self._error = None
+                        delivered_before = True
                     with self._lock:
                         self._frames += 1
                         self._last_frame_time = frame.t_capture

@@ -221,6 +221,12 @@ class FakeDai(types.SimpleNamespace):
         self.Pipeline = Pipeline
         self.Device = Device
 
+    @classmethod
+    def from_recording(cls, path: object, **kw: object) -> "FakeDai":
+        """A fake camera that shows the frames of a recording folder (sim/recording.py)."""
+        from sim.recording import Recording
+        return cls([f.image for f in Recording(path).frames()], **kw)
+
     def image(self, n: int) -> np.ndarray:
         if self.images:
             return self.images[n % len(self.images)]

@@ -183,11 +183,13 @@ def test_depthai_builds_pipeline_and_delivers_frames_with_temperature():
 
 
 @pytest.mark.parametrize("mode", ["closed", "error", "hang"])
-def test_depthai_camera_dies_mid_run_then_reconnects(mode):
+def test_depthai_camera_dies_mid_run_then_reconnects(mode, tmp_path):
     """Must-show: the camera dies → CAMERA_LOST within 2 s → it reconnects → frames resume."""
-    fake = FakeDai(fps=30)
+    fake = FakeDai.from_recording(make_recording(tmp_path / "rec", n=6), fps=30)
     with dai_source(fake, stall_timeout=1.0) as src:
-        assert len(drain(src, 5)) == 5
+        first = drain(src, 5)
+        assert len(first) == 5
+        assert [round(float(f.image.mean()) / 20) for f in first] == [0, 1, 2, 3, 4]
         fake.kill(mode)                              # queue closes / XLink error / silence
         t_kill = time.monotonic()
         assert wait_for(lambda: src.status().fault == CAMERA_LOST, 2.0)
