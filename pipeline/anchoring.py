@@ -308,6 +308,9 @@ class CameraMotionDetector:
         self.min_landmarks = int(min_landmarks)
         self.min_tracked_fraction = float(min_tracked_fraction)
         self.reference = _grey(reference_image)
+        self.landmarks = np.empty((0, 1, 2), np.float32)
+        if self.reference.ndim != 2 or min(self.reference.shape) < 16:
+            return
         m = None if mask is None else (np.asarray(mask) != 0).astype(np.uint8)
         if m is not None and m.shape != self.reference.shape:
             m = None
@@ -315,8 +318,8 @@ class CameraMotionDetector:
         corners = cv2.goodFeaturesToTrack(self.reference, maxCorners=int(max_corners),
                                           qualityLevel=0.01, minDistance=max(5, min(h, w) // 40),
                                           mask=m, blockSize=7)
-        self.landmarks = (np.empty((0, 1, 2), np.float32) if corners is None
-                          else corners.astype(np.float32))
+        if corners is not None:
+            self.landmarks = corners.astype(np.float32)
 
     def check(self, image) -> MotionResult:
         n_ref = len(self.landmarks)

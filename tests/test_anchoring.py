@@ -180,7 +180,29 @@ def test_small_sway_below_threshold_and_lost_view():
     assert resized.moved and not resized.ok and "differs" in resized.reason
 
 
-def test_featureless_reference_is_reported_not_raised():
-    det = CameraMotionDetector(np.full((360, 640), 128, np.uint8), MOTION_CAM)
+@pytest.mark.parametrize("reference", [np.full((360, 640), 128, np.uint8), np.zeros(50),
+                                       np.zeros((4, 4)), np.full((360, 640), np.nan)])
+def test_unusable_reference_is_reported_not_raised(reference):
+    det = CameraMotionDetector(reference, MOTION_CAM)
     res = det.check(texture())
     assert not res.ok and not res.moved and "landmarks" in res.reason
+
+
+def test_a_moving_object_does_not_fake_or_hide_rotation():
+    ref = texture()
+    cur = rotated_view(ref, (0, 1, 0), 1.0)
+    patch = texture(seed=7)[100:260, 200:400]
+    ref_obj, cur_obj = ref.copy(), cur.copy()
+    ref_obj[100:260, 200:400] = patch
+    cur_obj[100:260, 230:430] = patch
+    res = CameraMotionDetector(ref_obj, MOTION_CAM).check(cur_obj)
+    assert res.ok and res.angle_deg == pytest.approx(1.0, abs=0.1)
+    still = ref.copy()
+    still[100:260, 200:400] = patch
+    moved_patch = ref.copy()
+    moved_patch[100:260, 230:430] = patch
+    assert CameraMotionDetector(still, MOTION_CAM).check(moved_patch).angle_deg < 0.1
+    mask = np.ones_like(ref)
+    mask[:, :320] = 0
+    masked = CameraMotionDetector(ref, MOTION_CAM, mask=mask)
+    assert len(masked.landmarks) > 20 and masked.landmarks[:, 0, 0].min() >= 320
