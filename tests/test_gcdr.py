@@ -206,3 +206,41 @@ def test_rescale_points_moves_along_rays_to_the_fused_median():
     assert math.isnan(rescale_points(np.empty((0, 3)), 10.0)[1])
     d, k = rescale_depth(np.array([1.0, 2.0, np.nan, 3.0]), 4.0)
     assert k == pytest.approx(2.0) and np.nanmedian(d) == pytest.approx(4.0)
+
+
+def test_anchor_lift_refine_chain_on_a_site():
+    """Background depth → relative inverse depth with a person in it → anchor outside the box →
+    lift the foreground → three cues → fused depth → points re-scaled to it."""
+    from pipeline.anchoring import anchor, background_depth
+    from pipeline.lifting import lift
+    from pipeline.site import load_site_text
+    from tests.conftest import SITES_DIR
+
+    site = load_site_text((SITES_DIR / "span_110kv.toml").read_text())
+    cam = Camera(site.camera.intrinsics.scaled(640, 360), site.camera.pose)
+    bg = background_depth(site, cam)
+    foot = site.ground.intersect(*cam.rays(np.array([[330.0, 300.0]])))[0]
+    corners = np.array([foot + (dx, dy, dz) for dx in (-0.3, 0.3) for dy in (-0.2, 0.2)
+                        for dz in (0.0, 1.8)])
+    uv, z = cam.project(corners)
+    box = (*uv.min(axis=0), *uv.max(axis=0))
+    z_true = float(cam.world_to_camera(foot[None])[0, 2])
+    depth = bg.copy()
+    inside = np.zeros(bg.shape, bool)
+    inside[math.ceil(box[1]):math.floor(box[3]) + 1, math.ceil(box[0]):math.floor(box[2]) + 1] = True
+    depth[inside] = z_true
+    rng = np.random.default_rng(0)
+    rel = np.where(np.isfinite(depth), (1.0 / depth + 0.002) / 3.0, 0.0)
+    rel *= 1 + 0.005 * rng.standard_normal(rel.shape)
+    anch = anchor(rel, bg, [box])
+    assert anch.ok, anch.reason
+    lifted = lift(box, anch.metric_depth, cam, bg, n_points=128)
+    assert lifted.ok and lifted.n_foreground > 0.6 * inside.sum(), "feet merge into the ground"
+    assert np.all(inside[lifted.uv[:, 1].astype(int), lifted.uv[:, 0].astype(int)])
+    res = refine(box, cam, prior=ClassPrior(1.8, 0.1), ground=site.ground, fg_depth=lifted.depth,
+                 anchor_residual=anch.residual)
+    assert res.ok and sorted(res.used) == ["ground", "height", "network"], res.dropped
+    assert res.z == pytest.approx(z_true, rel=0.02)
+    pts, scale = rescale_points(lifted.points, res.z, camera=cam)
+    assert np.median(cam.world_to_camera(pts)[:, 2]) == pytest.approx(res.z)
+    assert math.isfinite(scale)
