@@ -379,6 +379,7 @@ class IoBoard:
             self._fault = IO_BOARD_LOST
             self._error = why
             self._lost_since_connect = True
+            self._confirmed = None
             self._inputs = IoInputs(self._inputs.door_open, self._inputs.tamper, False,
                                     self._inputs.updated)
         if was:

@@ -423,7 +423,7 @@ class OpenCVSource(ThreadedSource):
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], Any] | None = None, wall: Callable[[], float] = time.time):
         super().__init__(f"opencv:{uri}", queue_size=queue_size,
-                         block_when_full=not realtime and os.path.isfile(uri),
+                         block_when_full=False,
                          backoff=backoff, stall_timeout=stall_timeout, clock=clock, sleep=sleep)
         self.uri, self.fps, self.width, self.height = uri, fps, width, height
         self.realtime, self.loop, self.resize = realtime, loop, resize
@@ -444,6 +444,8 @@ class OpenCVSource(ThreadedSource):
 
     def _open(self) -> Any:
         cv2 = self._cv()
+        # a file read faster than real time waits for the consumer; live inputs drop oldest
+        self._block = not self.realtime and self._is_file()
         target = _opencv_target(self.uri)
         is_stream = isinstance(target, str) and "://" in target
         if isinstance(target, str) and not is_stream and not os.path.exists(target):

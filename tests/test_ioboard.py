@@ -249,15 +249,17 @@ def test_pty_closes_gives_io_board_lost_then_recovers(board, host):
     assert wait_for(lambda: host.status().fault == IO_BOARD_LOST, 1.0)
     assert time.monotonic() - t < 1.0
     st = host.status()
-    assert not st.connected and not host.inputs().valid
+    assert not st.connected and not host.inputs().valid and st.outputs_confirmed is None
     time.sleep(0.3)                                      # reopen attempts fail meanwhile
     board.received.clear()
     board.outputs = 0
     board.open()                                         # replugged (a new pty behind the link)
     assert wait_for(lambda: host.status().connected, 2)
     st = host.status()
-    assert st.fault is None and st.reconnects == 1 and host.inputs().valid
+    assert st.fault is None and st.reconnects == 1
+    assert wait_for(lambda: host.inputs().valid, 1)     # the first STATUS after the replug
     assert wait_for(lambda: board.outputs == 7, 1)
+    assert wait_for(lambda: host.status().outputs_confirmed == 7, 1)
 
 
 def test_silent_board_is_lost_and_missing_port_retries(tmp_path, board, host):
