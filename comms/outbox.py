@@ -15,6 +15,10 @@ Retention: events older than ``retention_days`` are deleted; above ``max_mb`` th
 that every link has already received are deleted. An undelivered event younger than the
 retention is never deleted for size.
 
+Delivery marks are committed without an fsync of their own (the next stored event's fsync
+covers them): a power cut can only forget that something was sent, which means a resend, never
+a loss. Events themselves are committed with a full fsync before ``add`` returns.
+
 Thread-safe: one connection behind a lock (the daemon publishes from one thread, Zenoh
 queryables read history from another).
 """
@@ -190,8 +194,9 @@ class Outbox:
         self.last_error = ""
 
     def _run(self, what: str, default: T, fn: Callable[[sqlite3.Connection], T], *,
-             write: bool = False) -> T:
-        """Run ``fn`` on the connection under the lock; any storage error -> ``default``."""
+             write: bool = False, durable: bool = True) -> T:
+        """Run ``fn`` on the connection under the lock; any storage error -> ``default``.
+        ``durable=False``: commit without fsync (still atomic; a power cut may forget it)."""
         with self._lock:
             if self._conn is None:
                 if not write or time.monotonic() - self._last_open_try < REOPEN_INTERVAL_S:
@@ -201,6 +206,8 @@ class Outbox:
             conn = self._conn
             assert conn is not None
             try:
+                if write and not durable:
+                    conn.execute("PRAGMA synchronous=NORMAL")
                 if write:
                     conn.execute("BEGIN IMMEDIATE")
                 result = fn(conn)
@@ -214,6 +221,12 @@ class Outbox:
                     pass
                 self._failed(what, exc)
                 return default
+            finally:
+                if write and not durable:
+                    try:
+                        conn.execute("PRAGMA synchronous=FULL")
+                    except sqlite3.Error:
+                        pass
             if write:
                 self._ok()
             return result
@@ -271,7 +284,8 @@ class Outbox:
         sql = ("UPDATE deliveries SET sent_at = ? WHERE link = ? AND sent_at IS NULL AND event_id IN "
                "(SELECT id FROM events WHERE seq = ?" + (" AND kind = ?)" if kind else ")"))
         args: tuple[Any, ...] = (time.time(), link_name, int(seq)) + ((kind,) if kind else ())
-        return self._run("mark_delivered", False, lambda c: c.execute(sql, args) and True, write=True)
+        return self._run("mark_delivered", False, lambda c: c.execute(sql, args) and True, write=True,
+                         durable=False)
 
     def mark_sent(self, link_name: str, ids: Iterable[int]) -> bool:
         """Batch form for the bus: entries (by ``OutboxEntry.id``) the link accepted."""
@@ -280,7 +294,7 @@ class Outbox:
             return True
         return self._run("mark_sent", False, lambda c: c.executemany(
             "UPDATE deliveries SET sent_at = ? WHERE link = ? AND event_id = ? AND sent_at IS NULL",
-            rows) and True, write=True)
+            rows) and True, write=True, durable=False)
 
     def requeue(self, link_name: str, ids: Iterable[int]) -> int:
         """Put delivered entries back to pending (their delivery is in doubt)."""

@@ -30,6 +30,9 @@ def box(tmp_path: Path):
 def test_wal_and_full_sync(box: Outbox):
     assert box._conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert box._conn.execute("PRAGMA synchronous").fetchone()[0] == 2      # FULL
+    box.add(ev(1))
+    box.mark_delivered(1, "zenoh")                   # marks skip their own fsync ...
+    assert box._conn.execute("PRAGMA synchronous").fetchone()[0] == 2      # ... and restore FULL
 
 
 def test_add_pending_mark_since(box: Outbox):

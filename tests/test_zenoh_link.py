@@ -555,3 +555,37 @@ def test_unit_process_never_hangs_at_exit_without_stop(tmp_path: Path, router: R
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and "up" in out.stdout, out.stderr[-2000:]
     assert time.monotonic() - t0 < 15
+
+
+# -- the documentation's snippets ------------------------------------------------------------------
+def python_blocks(text: str) -> list[str]:
+    blocks, inside, cur = [], False, []
+    for line in text.splitlines():
+        if line.startswith("```python"):
+            inside, cur = True, []
+        elif line.startswith("```") and inside:
+            inside = False
+            blocks.append("\n".join(cur))
+        elif inside:
+            cur.append(line)
+    return blocks
+
+
+def test_docs_snippets_run(unit: SimpleNamespace, router: Router, watcher: zenoh.Session,
+                           capsys: pytest.CaptureFixture[str]):
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "zenoh.md").read_text()
+    config_block = next(b for b in python_blocks(doc) if "ROUTER =" in b)
+    backfill_block = next(b for b in python_blocks(doc) if "def backfill" in b)
+    lines = [f'ROUTER = "{router.endpoint}"' if ln.startswith("ROUTER =") else
+             f'UNIT = "{unit.base}"' if ln.startswith("UNIT =") else ln for ln in config_block.splitlines()]
+    exec(compile("\n".join(lines), "docs/zenoh.md", "exec"), {})
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "raise_s is 0.5" and out[1] == "now 1.0", out
+    assert out[2].startswith("refused: alarm.raise_s:"), out
+    assert unit.store.config.alarm.raise_s == 1.0
+    for s in range(1, 1201):
+        unit.bus.publish("alarm", alarm(s))
+    ns: dict[str, Any] = {"json": json}
+    exec(compile(backfill_block, "docs/zenoh.md", "exec"), ns)
+    events = ns["backfill"](watcher, unit.base, 100)
+    assert [e["seq"] for e in events] == list(range(101, 1201))

@@ -193,8 +193,14 @@ class StoreServices:
 
 
 def alarm(seq: int, level: str = "ALARM") -> dict[str, Any]:
+    """An event shaped like pipeline.events.AlarmEvent.to_dict() (the link only relies on
+    "schema" and "seq")."""
     return {"schema": "towerwatch.alarm/1", "seq": seq, "time": 1_800_000_000.0 + seq,
-            "level": level, "class": "crane", "distance_m": 4.2, "track_id": 7}
+            "site_id": "demo-110", "unit_id": "u1", "scope": "track", "track_id": 7,
+            "hazard_class": "crane", "level": level, "previous_level": "WARNING",
+            "distance_m": 4.2, "sigma_m": 0.3, "d_low_m": 3.6, "element": "conductor:L1",
+            "threshold_m": 4.6, "rule_id": "demo", "reason": "escalate", "verified": True,
+            "rule_status": ""}
 
 
 # -- certificates ---------------------------------------------------------------------------------
