@@ -351,6 +351,10 @@ BUILDERS = {"mobile_crane": mobile_crane, "excavator": excavator, "pump_truck": 
 
 FLYING = {"kite", "balloon", "bird"}
 
+# how far (m) scenery is kept from an actor's path: booms and jibs sweep wide
+REACH = {"mobile_crane": 22.0, "excavator": 12.0, "pump_truck": 32.0, "dump_truck": 10.0,
+         "tower_crane": 30.0, "person": 4.0, "car": 5.0}
+
 
 def build(cls: str, joints: dict[str, float], style: Style) -> Geometry:
     if cls not in BUILDERS:

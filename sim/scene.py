@@ -39,7 +39,7 @@ class Scenery:
     buildings: int = 3
     roads: list[Road] = field(default_factory=list)
     clouds: float = 0.4                       # cloud cover 0..1
-    keep_clear: list[np.ndarray] = field(default_factory=list)   # polylines (K, 2) kept free
+    keep_clear: list = field(default_factory=list)   # polylines (K, 2) kept free, or (polyline, radius)
     keep_clear_radius: float = 10.0
     sag_state: float | None = None            # 0 = tightest, 1 = loosest curve of the envelope
     region: tuple[float, float, float, float] | None = None      # x0, x1, y0, y1 for scenery
@@ -356,8 +356,9 @@ class StaticScene:
             for road in sc.roads:
                 if _dist_to_polyline(p, road.points) < road.width / 2 + 2 + clear:
                     return False
-            for poly in sc.keep_clear:
-                if _dist_to_polyline(p, poly) < sc.keep_clear_radius + clear:
+            for item in sc.keep_clear:
+                poly, rad = item if isinstance(item, tuple) else (item, sc.keep_clear_radius)
+                if _dist_to_polyline(p, poly) < rad + clear:
                     return False
             return True
 
@@ -389,11 +390,11 @@ class StaticScene:
             up = np.maximum(el, 0.02)
             cx = dirs[:, 0] / up * 1500.0
             cy = dirs[:, 1] / up * 1500.0
-            n1 = sample_tex(self.cloud_tex, cx, cy, 6000.0)
-            n2 = sample_tex(self.tex[0], cx, cy, 1500.0)
-            dens = np.clip((n1 + 0.35 * n2) * 0.5 + (cover - 0.5) * 1.6, 0.0, 1.0)
-            dens *= np.clip((el - 0.005) / 0.06, 0.0, 1.0)
-            shade = (0.82 + 0.18 * np.clip(n2, -1, 1))[:, None] * sky.cloud[None]
+            n1 = sample_tex(self.cloud_tex, cx, cy, 7000.0)
+            n2 = sample_tex(self.tex[2], cx, cy, 2600.0)
+            dens = np.clip((n1 + 0.3 * n2) * 0.55 + (cover - 0.5) * 1.5, 0.0, 1.0) ** 1.5
+            dens *= np.clip((el - 0.005) / 0.08, 0.0, 1.0)
+            shade = (0.78 + 0.22 * np.clip(1.0 - dens, 0, 1) + 0.06 * np.clip(n2, -1, 1))[:, None] * sky.cloud[None]
             col = col * (1 - dens[:, None]) + shade * dens[:, None]
         return col.astype(np.float32)
 
@@ -533,7 +534,7 @@ class StaticScene:
             if light.headlight > 0:
                 view = -dirs[is_g]
                 hl = light.headlight * np.abs(np.einsum("ij,ij->i", n, view)) * \
-                    np.minimum((light.headlight_ref_m / np.maximum(t, 1.0)) ** 2, 4.0)
+                    np.minimum((light.headlight_ref_m / np.maximum(t, 1.0)) ** 2, 2.0)
                 amb = amb + alb * hl[:, None]
             rgb[is_g] = amb
             direct[is_g] = dirc

@@ -59,7 +59,7 @@ class Twin:
         sc = scenario.scenery
         for a in scenario.actors:
             if a.cls not in A.FLYING:
-                sc.keep_clear.append(a.path.rows[:, 1:3])
+                sc.keep_clear.append((a.path.rows[:, 1:3], A.REACH.get(a.cls, 8.0)))
         self.scene = StaticScene(self.site, sc, self.seed)
         self.light, self.sky = lighting(scenario.conditions)
         self.clearance = Clearance(self.site, self.scene.curves)

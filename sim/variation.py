@@ -18,7 +18,7 @@ from .scene import Sky, sun_direction
 def lighting(c: Conditions) -> tuple[Light, Sky]:
     if c.time_of_day == "night_ir":
         light = Light(sun_dir=np.array([0.2, 0.3, 0.9]), sun_rgb=np.zeros(3),
-                      ambient_rgb=np.array([0.035, 0.035, 0.035]), headlight=0.9, headlight_ref_m=45.0)
+                      ambient_rgb=np.array([0.03, 0.03, 0.03]), headlight=0.8, headlight_ref_m=110.0)
         sky = Sky(np.array([0.06, 0.06, 0.07]), np.array([0.02, 0.02, 0.025]), np.array([0.09, 0.09, 0.09]))
         return light, sky
     if c.time_of_day == "dusk":
