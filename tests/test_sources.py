@@ -17,7 +17,7 @@ from firmware_host.sources import (CAMERA_LOST, Backoff, FrameQueue, OpenCVSourc
 from pipeline.frame import Frame
 from pipeline.unit_config import SourceSection
 from sim.recording import RecordingWriter
-from tests.fake_dai import FakeDai
+from fake_dai import FakeDai  # tests/ is on sys.path (rootdir conftest, no __init__)
 
 FAST = dict(initial=0.05, maximum=0.2, jitter=0.0)
 
