@@ -282,3 +282,18 @@ def test_port_is_opened_exclusively(board, host):
         assert wait_for(lambda: second.status().fault == IO_BOARD_LOST, 1)
         assert "lock" in second.status().error.lower()
     assert host.status().connected
+
+
+def test_reconnect_cycles_leak_no_file_descriptors(board, host):
+    def fds() -> int:
+        return len(os.listdir("/proc/self/fd"))
+
+    assert wait_for(lambda: host.status().connected, 2)
+    baseline = fds()
+    for cycle in range(1, 4):
+        board.close()
+        assert wait_for(lambda: host.status().fault == IO_BOARD_LOST, 1)
+        board.open()
+        assert wait_for(lambda: host.status().connected, 2)
+        assert host.status().reconnects == cycle
+    assert wait_for(lambda: fds() == baseline, 1), (fds(), baseline)
