@@ -53,6 +53,7 @@ from pymodbus.pdu.register_message import (ReadHoldingRegistersRequest,
                                            WriteSingleRegisterRequest,
                                            WriteSingleRegisterResponse)
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from pipeline.schema import ConfigError
@@ -213,6 +214,29 @@ class _RequestDecoder(DecodePDU):
         except (ValueError, IndexError, struct.error):
             return _Refused(function_code, ExcCodes.ILLEGAL_VALUE)
         return pdu
+
+
+class _RtuHandler(ServerRequestHandler):
+    """pymodbus' RTU server keeps a partial frame in its buffer until more bytes complete it, so
+    line noise that looks like the start of a long frame swallows the master's next requests.
+    On a serial line silence ends a frame (t3.5, Modbus over Serial Line 2.5.1.1): after a gap
+    of ``silence_s`` (50 ms) the buffer starts afresh. The gap is far above t3.5 because USB
+    adapters deliver one frame in pieces up to ~16 ms apart; a master's retry after its response
+    timeout always comes after such a gap."""
+
+    silence_s = 0.05
+
+    def datagram_received(self, data: bytes, addr: tuple | None) -> None:
+        now = time.monotonic()
+        if self.recv_buffer and now - getattr(self, "_last_rx", now) > self.silence_s:
+            self.recv_buffer = b""
+        self._last_rx = now
+        super().datagram_received(data, addr)
+
+
+class _RtuServer(ModbusSerialServer):
+    def callback_new_connection(self) -> ServerRequestHandler:
+        return _RtuHandler(self, self.trace_packet, self.trace_pdu, self.trace_connect)
 
 
 # -- the link ------------------------------------------------------------------------------------
@@ -645,7 +669,7 @@ class ModbusLink(Link):
             rtu = self.rtu
             out.append(_Transport(SOURCE_RTU, rtu.unit_id, f"RTU {rtu.port} {rtu.baudrate} "
                                   f"8{rtu.parity}{rtu.stopbits}",
-                                  lambda devs: ModbusSerialServer(
+                                  lambda devs: _RtuServer(
                                       devs, framer=FramerType.RTU, port=rtu.port,
                                       baudrate=rtu.baudrate, parity=rtu.parity,
                                       stopbits=rtu.stopbits, bytesize=8,

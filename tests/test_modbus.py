@@ -605,6 +605,83 @@ def test_rtu_over_a_pty_serves_the_same_map(make_link, store, caplog):
     no_tracebacks(caplog)
 
 
+def rtu_frame(pdu: bytes, uid: int) -> bytes:
+    from pymodbus.framer.rtu import FramerRTU
+    frame = bytes([uid]) + pdu
+    return frame + FramerRTU.compute_CRC(frame).to_bytes(2, "big")
+
+
+def test_rtu_line_noise_and_other_slaves_get_no_answer(make_link, store, caplog):
+    """Garbage, bad CRCs, unsupported function codes and requests for other slaves or broadcast
+    never get an answer on the line; a proper request after them is answered (a master's usual
+    retry may be needed once in a while: RTU resynchronises on the next clean frame)."""
+    import serial
+
+    with PtyLine() as line:
+        link, _ = make_link(tcp=False, rtu_port=line.server_port, rtu_unit=7)
+        before = files(store)
+        good = rtu_frame(struct.pack(">BHH", 4, 0, 2), 7)
+        rng = random.Random(7)
+        with serial.Serial(line.client_port, 19200, timeout=0.2) as port:
+            port.write(good)
+            assert port.read(9)[:3] == bytes([7, 4, 4])
+            retried = 0
+            for group in range(25):
+                for i in range(12):
+                    junk = [bytes(rng.randrange(256) for _ in range(rng.randint(1, 30))),
+                            rtu_frame(struct.pack(">BHH", 4, 0, 2), rng.choice([0, 1, 9, 200])),
+                            rtu_frame(struct.pack(">BHH", 6, 0, UNLOCK_CODE), 0),  # broadcast
+                            good[:-1] + bytes([good[-1] ^ 0x5A]),                   # bad CRC
+                            rtu_frame(bytes([rng.choice([1, 8, 0x11, 0x2B, 0x83]), 0, 0, 0, 1]), 7),
+                            ][i % 5]
+                    port.write(junk)
+                    time.sleep(0.004)
+                port.timeout = 0.03
+                assert port.read(256) == b"", "nothing on the line answers noise or other slaves"
+                port.timeout = 0.2
+                for attempt in range(2):  # a master's retry comes after its response timeout
+                    port.write(good)
+                    answer = port.read(9)
+                    if answer[:3] == bytes([7, 4, 4]):
+                        break
+                    port.reset_input_buffer()
+                else:
+                    raise AssertionError(f"no answer to a retry after noise group {group}")
+                retried += attempt > 0
+            assert retried <= 20, retried
+        assert files(store) == before
+    no_tracebacks(caplog)
+
+
+def test_a_failing_config_store_is_device_failure_without_traceback(tmp_path, caplog):
+    class Broken:
+        def get_config(self):
+            return {}
+
+        def set_config(self, changes, source):
+            raise OSError(28, "No space left on device")
+
+        def events_since(self, seq, limit=1000):
+            return []
+
+    port = free_port()
+    link = ModbusLink(ModbusTcpSection(True, "127.0.0.1", port, UNIT), None,
+                      ModbusSection(unlock_code=UNLOCK_CODE))
+    link.start(Broken())
+    c = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+    try:
+        assert c.connect()
+        unlock(c)
+        rr = c.write_register(3, 46, device_id=UNIT)
+        assert rr.isError() and rr.exception_code == 4
+        assert any("No space left" in r.getMessage() for r in caplog.records)
+        assert not c.read_holding_registers(3, count=1, device_id=UNIT).registers[0], "unchanged"
+    finally:
+        c.close()
+        link.stop()
+    no_tracebacks(caplog)
+
+
 # -- bad input -----------------------------------------------------------------------------------
 def random_frame(rng: random.Random) -> bytes:
     """One random or malformed Modbus/TCP request (never the unlock code)."""
