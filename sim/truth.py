@@ -4,8 +4,8 @@ tower, with the overall nearest.
 
 Distances are to the conductors as they hang in the scene (the curves the renderer drew; the
 site's sag envelope is a margin for the estimators, not where the wire is). The actor's geometry
-is sampled densely (vertices, and every face and line at <= 0.25 m spacing) after pruning by
-exact bounds: a face whose centroid distance minus its radius exceeds the best vertex distance
+is sampled densely (vertices, and every face and line at <= 0.25 m spacing within 8 m of an
+element, wider farther away with the sampling error kept under 2 mm) after pruning by exact bounds: a face whose centroid distance minus its radius exceeds the best vertex distance
 cannot hold the minimum, so only faces near the nearest approach are sampled.
 """
 from __future__ import annotations
@@ -21,6 +21,14 @@ from .mesh import heading_rotation
 
 SPACING = 0.25
 PRUNE_EDGE = 4.0
+TOLERANCE = 0.002
+
+
+def sample_spacing(distance: float) -> float:
+    """Sample spacing on faces and lines for an element about ``distance`` away: 0.25 m up to
+    8 m; beyond, wider such that the sampling error (about spacing² / (4·distance) at a
+    minimum inside a face or edge) stays under TOLERANCE."""
+    return float(np.clip(math.sqrt(4.0 * max(distance, 0.0) * TOLERANCE), SPACING, 2.0))
 
 
 def sample_faces(tris: np.ndarray, spacing: float = SPACING) -> np.ndarray:
@@ -108,7 +116,8 @@ class Clearance:
             kt = d[nv:nv + nc] - rad - slack <= ub
             kl = d[nv + nc:] - lr - slack <= ub
             kv = d[:nv] <= ub + 3.0
-            out.append(np.concatenate([V[kv], sample_faces(tris[kt]), sample_segments(a[kl], b[kl])]))
+            sp = sample_spacing(ub)
+            out.append(np.concatenate([V[kv], sample_faces(tris[kt], sp), sample_segments(a[kl], b[kl], sp)]))
         return out
 
     def distances(self, geom: Geometry) -> dict:
