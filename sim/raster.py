@@ -244,7 +244,7 @@ class Rasterizer:
             dist = np.linalg.norm(to_cam, axis=1)
             view = to_cam / np.maximum(dist, 1e-9)[:, None]
             hl = light.headlight * np.abs(np.einsum("ij,ij->i", n, view)) * \
-                np.minimum((light.headlight_ref_m / np.maximum(dist, 1.0)) ** 2, 4.0)
+                np.minimum((light.headlight_ref_m / np.maximum(dist, 1.0)) ** 2, 2.0)
             shade = shade + hl[:, None]
         return (mesh.colors * shade).astype(np.float32)
 
@@ -308,7 +308,7 @@ class Rasterizer:
             s = 0.6 * facing[:, None] * light.sun_rgb + 0.9 * light.ambient_rgb
             if light.headlight > 0:
                 dist = np.linalg.norm(0.5 * (pa + pb), axis=1)
-                s = s + (light.headlight * 0.7 * np.minimum((light.headlight_ref_m / np.maximum(dist, 1.0)) ** 2, 4.0))[:, None]
+                s = s + (light.headlight * 0.7 * np.minimum((light.headlight_ref_m / np.maximum(dist, 1.0)) ** 2, 2.0))[:, None]
             cols = lines.colors[sel] * s
         else:
             cols = lines.colors[sel].astype(float)
