@@ -234,6 +234,42 @@ class _RtuHandler(ServerRequestHandler):
         super().datagram_received(data, addr)
 
 
+class _TcpHandler(ServerRequestHandler):
+    """pymodbus decodes one frame per received chunk, keeps one request slot and empties its
+    receive buffer whenever it sends: of several requests in one TCP segment only the first was
+    answered. Modbus/TCP lets a client have several transactions outstanding (SCADA drivers
+    with "max concurrent requests" > 1 do), so here requests wait in the receive buffer and are
+    answered in order, one at a time."""
+
+    _busy = False
+
+    def send(self, data: bytes, addr: tuple | None = None) -> None:
+        pending = self.recv_buffer
+        super().send(data, addr)  # empties recv_buffer
+        self.recv_buffer = pending + self.recv_buffer
+
+    def callback_data(self, data: bytes, addr: tuple | None = None) -> int:
+        if self._busy:
+            return 0  # keep the bytes until the request in hand is answered
+        used = super().callback_data(data, addr)
+        if self.last_pdu:
+            self._busy = True
+        return used
+
+    async def handle_request(self) -> None:
+        try:
+            await super().handle_request()
+        finally:
+            self._busy = False
+            if self.recv_buffer:
+                self.datagram_received(b"", self.last_addr)
+
+
+class _TcpServer(ModbusTcpServer):
+    def callback_new_connection(self) -> ServerRequestHandler:
+        return _TcpHandler(self, self.trace_packet, self.trace_pdu, self.trace_connect)
+
+
 class _RtuServer(ModbusSerialServer):
     def callback_new_connection(self) -> ServerRequestHandler:
         return _RtuHandler(self, self.trace_packet, self.trace_pdu, self.trace_connect)
@@ -662,7 +698,7 @@ class ModbusLink(Link):
         if self.tcp is not None:
             tcp = self.tcp
             out.append(_Transport(SOURCE_TCP, tcp.unit_id, f"TCP {tcp.host}:{tcp.port}",
-                                  lambda devs: ModbusTcpServer(
+                                  lambda devs: _TcpServer(
                                       devs, address=(tcp.host, tcp.port), framer=FramerType.SOCKET,
                                       ignore_missing_devices=False)))
         if self.rtu is not None:

@@ -493,6 +493,23 @@ def test_unsupported_and_malformed_requests_over_raw_tcp(make_link, caplog):
     no_tracebacks(caplog)
 
 
+def test_pipelined_requests_are_all_answered_in_order(make_link):
+    link, port = make_link()
+    frames = [mbap(500 + i, UNIT, struct.pack(">BHH", 4 if i % 2 else 3, 0, 1 + i)) for i in range(8)]
+    frames.insert(3, mbap(600, 9, struct.pack(">BHH", 4, 0, 1)))      # another unit id
+    frames.insert(5, mbap(601, UNIT, struct.pack(">BHH", 4, 0, 0)))   # count 0
+    with socket.create_connection(("127.0.0.1", port), timeout=1) as s:
+        s.sendall(b"".join(frames))  # one segment
+        answers = [read_answer(s) for _ in frames]
+    for frame, answer in zip(frames, answers):
+        want = expect(frame)
+        assert answer[:2] == frame[:2] and answer[7] == want.fc, (frame.hex(), answer.hex())
+        if want.kind == "ok":
+            assert answer[8] == 2 * want.count
+        else:
+            assert answer[8] in want.codes
+
+
 def test_start_stop_are_bounded_and_stop_is_idempotent(services):
     port = free_port()
     link = ModbusLink(ModbusTcpSection(True, "127.0.0.1", port, UNIT), None, ModbusSection())
