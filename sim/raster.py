@@ -72,6 +72,24 @@ class FrameBuffer:
         return FrameBuffer(self.rgb.copy(), self.depth.copy(), self.ids.copy())
 
 
+_RAY_CACHE: dict = {}
+
+
+def _camera_rays(camera: Camera) -> np.ndarray:
+    """Unit ray directions in the camera frame for every pixel centre (H*W, 3): they depend on
+    the lens only, so a swaying camera reuses them (the undistortion is the costly part)."""
+    key = camera.intrinsics
+    d = _RAY_CACHE.get(key)
+    if d is None:
+        xy = camera.normalised(camera.pixel_grid())
+        d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        if len(_RAY_CACHE) > 4:
+            _RAY_CACHE.clear()
+        _RAY_CACHE[key] = d
+    return d
+
+
 def _safe_radius(intr) -> float:
     """Largest undistorted normalised radius where the radial model is still monotonic (beyond
     it the polynomial folds points back into the image)."""
@@ -133,10 +151,7 @@ class Rasterizer:
         """Unit ray directions in the site frame for every pixel centre (H*W, 3) and the camera z
         component of each (planar depth = distance along the ray x that component); cached."""
         if self._rays is None:
-            uv = self.camera.pixel_grid()
-            xy = self.camera.normalised(uv)
-            d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            d = _camera_rays(self.camera)
             self._rays = (d @ self.camera.pose.R_wc, d[:, 2].copy())
         return self._rays
 
