@@ -783,6 +783,22 @@ class ModbusLink(Link):
                 await asyncio.wait_for(self._stop_event.wait(), self.retry_s)
             except asyncio.TimeoutError:
                 pass
+            if transport.server is not None and not self._alive(transport):
+                # a USB serial adapter unplugged or reset: pymodbus only logs it at debug level
+                # and keeps a dead server; drop it and open the port again
+                log.error("modbus: %s lost; reopening every %.0f s", transport.describe, self.retry_s)
+                server, transport.server, transport.listening = transport.server, None, False
+                try:
+                    await asyncio.wait_for(server.shutdown(), 2.0)
+                except Exception:
+                    pass
+
+    @staticmethod
+    def _alive(transport: _Transport) -> bool:
+        server = transport.server
+        if transport.source == SOURCE_RTU:
+            return bool(getattr(server, "active_connections", None))  # the open serial port
+        return getattr(server, "transport", None) is not None  # the listening socket
 
     async def _heartbeat_task(self) -> None:
         period = self.heartbeat_s

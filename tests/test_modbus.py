@@ -837,3 +837,36 @@ def fuzz(make_link, store, caplog, frames: int, batch: int = 500) -> None:
 def test_10000_random_and_malformed_frames(make_link, store, caplog):
     """About 6 s here: each frame on its own connection, 32 at a time."""
     fuzz(make_link, store, caplog, 10000, batch=1000)
+
+
+def test_rtu_serial_port_lost_and_back(make_link, tmp_path, caplog):
+    """A USB adapter unplugged and plugged again (here: the pty behind a symlink replaced)."""
+    link_path = tmp_path / "ttyRTU"
+    first = PtyLine()
+    link_path.symlink_to(first.server_port)
+    try:
+        link, _ = make_link(tcp=False, rtu_port=str(link_path), rtu_unit=7, retry_s=0.1)
+        first.close()
+        deadline = time.monotonic() + 3
+        while link.connected() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not link.connected(), "a lost serial port shows as a link down"
+        with PtyLine() as second:
+            link_path.unlink()
+            link_path.symlink_to(second.server_port)
+            deadline = time.monotonic() + 3
+            while not link.connected() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert link.connected()
+            c = ModbusSerialClient(second.client_port, framer=FramerType.RTU, baudrate=19200,
+                                   parity="N", stopbits=1, timeout=0.5, retries=1)
+            assert c.connect()
+            try:
+                assert not c.read_input_registers(0, count=2, device_id=7).isError()
+            finally:
+                c.close()
+            link.stop()
+    finally:
+        first.close()
+    assert any("lost; reopening" in r.getMessage() for r in caplog.records)
+    no_tracebacks(caplog)
