@@ -242,8 +242,12 @@ def tower_crane(j: dict, st: Style) -> Geometry:
     parts = [box((4.5, 4.5, 1.0), (0, 0, 0.5), (0.55, 0.55, 0.53))]            # foundation block
     segs_a, segs_b = [], []
     c = np.array([[-w / 2, -w / 2], [w / 2, -w / 2], [w / 2, w / 2], [-w / 2, w / 2]])
+    chord_a, chord_b, chord_w = [], [], []
     for (x, y) in c:
         parts.append(beam((x, y, 1.0), (x, y, H), 0.22, 0.22, st.body))
+        chord_a.append((x, y, 1.0))
+        chord_b.append((x, y, H))
+        chord_w.append(0.22)
     zs = np.arange(1.0, H, 2.0)
     for z0, z1 in zip(zs[:-1], zs[1:]):
         for i in range(4):
@@ -258,10 +262,15 @@ def tower_crane(j: dict, st: Style) -> Geometry:
     jz = H + 1.2
     peak = np.array([0, 0, jz + 6.0])
     # jib: triangular lattice of three chords
+    jib_a, jib_b, jib_w = [], [], []
     for (y, z) in ((-0.7, jz), (0.7, jz), (0.0, jz + 1.5)):
-        up.append(beam((0, y, z), (J, y, z), 0.16, 0.16, st.body))
+        jib_a.append((0, y, z))
+        jib_b.append((J, y, z))
+        jib_w.append(0.16)
     for (y, z) in ((-0.8, jz), (0.8, jz)):
-        up.append(beam((0, y, z), (-14.0, y, z), 0.2, 0.2, st.body))
+        jib_a.append((0, y, z))
+        jib_b.append((-14.0, y, z))
+        jib_w.append(0.2)
     up.append(box((3.0, 2.2, 2.2), (-12.5, 0, jz - 0.6), (0.55, 0.55, 0.55)))  # counterweight
     up.append(beam((0, 0, jz), peak, 0.25, 0.25, st.body))
     ties_a = [peak, peak]
@@ -284,7 +293,12 @@ def tower_crane(j: dict, st: Style) -> Geometry:
     n_mast = len(zs[:-1]) * 4
     mast_l = Lines(lat.a[:n_mast], lat.b[:n_mast], lat.width[:n_mast], lat.colors[:n_mast], lat.ids[:n_mast])
     jib_l = Lines(lat.a[n_mast:], lat.b[n_mast:], lat.width[n_mast:], lat.colors[n_mast:], lat.ids[n_mast:])
-    lines = Lines.concat([mast_l, Lines.concat([jib_l, ties, rope]).transformed(R, sc)])
+    # the mast legs are meshes (solid, for masks and depth) and also lines, so that where they
+    # are thinner than a pixel they still show with their coverage instead of breaking into
+    # dashes; the jib and counter-jib chords are lines only
+    mast_c = Lines.segments(np.array(chord_a), np.array(chord_b), np.array(chord_w), st.body)
+    jib_c = Lines.segments(np.array(jib_a), np.array(jib_b), np.array(jib_w) * 1.3, st.body)
+    lines = Lines.concat([mast_l, mast_c, Lines.concat([jib_l, jib_c, ties, rope]).transformed(R, sc)])
     kp = {"jib_tip": R @ np.array([J, 0, jz + 0.75]), "hook": R @ (hook - [0, 0, 0.8])}
     return Geometry(Mesh.concat(parts + [upm]), lines, kp)
 
