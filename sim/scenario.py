@@ -63,7 +63,7 @@ class Schedule:
 @dataclass
 class Path2D:
     rows: np.ndarray            # (K, 3 or 4)
-    heading0: float = 0.0
+    heading0: float | None = None
 
     def at(self, t: float) -> tuple[float, float, float, float]:
         """x, y, heading_deg, distance travelled so far."""
@@ -93,7 +93,7 @@ class Path2D:
                 dh = (h1 - h0 + 180.0) % 360.0 - 180.0
                 h = h0 + s * dh
         else:
-            h = self.heading0
+            h = None
             # heading of the last segment with motion at or before this one
             kk = k if len(r) > 1 else -1
             while kk >= 0:
@@ -101,11 +101,15 @@ class Path2D:
                     h = math.degrees(math.atan2(r[kk + 1, 1] - r[kk, 1], r[kk + 1, 2] - r[kk, 2]))
                     break
                 kk -= 1
-            if kk < 0 and len(r) > 1:
-                nz = np.flatnonzero(seglen > 1e-6)
-                if nz.size and self.heading0 is None:
-                    i = nz[0]
-                    h = math.degrees(math.atan2(r[i + 1, 1] - r[i, 1], r[i + 1, 2] - r[i, 2]))
+            if h is None:
+                # not moved yet: the given heading, else the direction it will first drive in
+                h = self.heading0
+                if h is None:
+                    nz = np.flatnonzero(seglen > 1e-6) if len(r) > 1 else np.zeros(0, int)
+                    h = 0.0
+                    if nz.size:
+                        i = nz[0]
+                        h = math.degrees(math.atan2(r[i + 1, 1] - r[i, 1], r[i + 1, 2] - r[i, 2]))
         return float(x), float(y), float(h % 360.0), float(travelled)
 
 
@@ -275,7 +279,7 @@ def from_dict(data: dict[str, Any], base: Path = REPO, source: str = "",
             joints[k] = Schedule.parse(v, f"{what}.joints.{k}")
         alt = Schedule.parse(a.get("altitude_m", 20.0 if cls == "bird" else (15.0 if cls in FLYING else 0.0)),
                              f"{what}.altitude_m")
-        actors.append(ActorSpec(ident, cls, Path2D(rows, float(a.get("heading_deg", 0.0))), joints, alt,
+        actors.append(ActorSpec(ident, cls, Path2D(rows, None if a.get("heading_deg") is None else float(a["heading_deg"])), joints, alt,
                                 a.get("style"), float(a.get("appear_s", -math.inf)),
                                 float(a.get("leave_s", math.inf)), float(a.get("phase", 0.0))))
     return Scenario(name=name, description=str(data.get("description", "")).strip(), site_path=site_path,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -56,7 +56,7 @@ class Twin:
         self.size = tuple(size or scenario.size)
         self.site = load_site_text(scenario.site_text, str(scenario.site_path))
         # actors keep scenery away from their paths
-        sc = scenario.scenery
+        sc = replace(scenario.scenery, keep_clear=list(scenario.scenery.keep_clear))
         for a in scenario.actors:
             if a.cls not in A.FLYING:
                 sc.keep_clear.append((a.path.rows[:, 1:3], A.REACH.get(a.cls, 8.0)))
