@@ -11,6 +11,10 @@ SUBCOMMAND_MODULES = (
     "firmware_host.config_cmd",
     "firmware_host.calibrate",
     "firmware_host.bench",
+    "firmware_host.kitti_cmd",
+    "firmware_host.replay",
+    "firmware_host.eval_cmd",
+    "sim.cli",
 )
 
 

@@ -369,7 +369,8 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
            height_head: tuple[float, float] | None = None, fg_depth=None,
            anchor_residual: float = 0.05, bottom_occluded: bool = False,
            dsf: DistanceSensitivity = DEFAULT_DSF, pixel_sigma: float = PIXEL_SIGMA,
-           ground_sigma_m: float = 0.05, reject_sigma: float = REJECT_SIGMA) -> GcdrResult:
+           ground_sigma_m: float = 0.05, reject_sigma: float = REJECT_SIGMA,
+           network_rel_floor: float = 0.02) -> GcdrResult:
     """All three cues of one detection and their fusion.
 
     ``height_head`` = (H, log σ_H²) from a detector's 3D-height head takes precedence over the
@@ -391,7 +392,7 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
     g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
                    ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
                    contact_offset_sigma_m=prior.contact_offset_sigma_m)
-    n = network_cue(fg_depth, anchor_residual=anchor_residual, dsf=dsf)
+    n = network_cue(fg_depth, anchor_residual=anchor_residual, dsf=dsf, rel_floor=network_rel_floor)
     return fuse([h, g, n], reject_sigma=reject_sigma)
 
 

@@ -12,6 +12,8 @@ import numpy as np
 
 from .distance import DistanceReport, SiteDistances
 
+ALARM_KINDS = ("conductor", "tower")
+
 
 @dataclass(frozen=True)
 class ElementClearance:
@@ -35,14 +37,25 @@ class ElementClearance:
 
 @dataclass(frozen=True)
 class HazardMeasurement:
-    """Per-element clearances; ``nearest`` is the element with the smallest d_low."""
+    """Per-element clearances; ``nearest`` is the conductor or tower with the smallest d_low.
+
+    Keep-out volumes are measured and reported but do not drive the alarm level: the clearance
+    rules are for energised lines, and a keep-out's own rule (often: do not enter) is not
+    modelled yet. ``nearest_keepout`` gives their closest approach."""
 
     elements: tuple[ElementClearance, ...] = field(default=())
 
+    def _nearest_of(self, kinds: tuple[str, ...]) -> ElementClearance | None:
+        finite = [e for e in self.elements if e.kind in kinds and np.isfinite(e.d_low_m)]
+        return min(finite, key=lambda e: e.d_low_m) if finite else None
+
     @property
     def nearest(self) -> ElementClearance | None:
-        finite = [e for e in self.elements if np.isfinite(e.d_low_m)]
-        return min(finite, key=lambda e: e.d_low_m) if finite else None
+        return self._nearest_of(ALARM_KINDS)
+
+    @property
+    def nearest_keepout(self) -> ElementClearance | None:
+        return self._nearest_of(("keepout",))
 
     def by_id(self, element_id: str) -> ElementClearance:
         for e in self.elements:
@@ -63,13 +76,15 @@ def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> n
 
 def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndarray,
             depth_m: float, depth_sigma_m: float, k_sigma: float = 2.0,
-            min_sigma_m: float = 0.05) -> HazardMeasurement:
+            min_sigma_m: float = 0.05, footprint_m: float = 0.0) -> HazardMeasurement:
     """Clearance of ``points`` (the object's refined cloud plus its box corners, site frame) to
     every element. ``depth_m``/``depth_sigma_m``: the object's fused planar depth and its σ.
 
     σ per element = the larger distance change when the object moves to depth ± σ (a linear
     estimate fails when the object could pass the conductor within that range), floored at
-    ``min_sigma_m`` for the calibration and geometry errors a depth σ does not carry."""
+    ``min_sigma_m`` for the calibration and geometry errors a depth σ does not carry, and combined
+    with ``footprint_m``: the size of one pixel at the object's range, since an object's true
+    nearest point can lie between the pixel centres it was sampled at."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     centre = np.asarray(camera_centre, dtype=float)
@@ -83,7 +98,8 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
     far = distances.query(scale_along_rays(pts, centre, (depth_m + sig) / depth_m))
     out = []
     for e, en, ef in zip(base.elements, near.elements, far.elements):
-        s = max(abs(en.distance - e.distance), abs(ef.distance - e.distance), min_sigma_m)
+        s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), min_sigma_m),
+                           footprint_m))
         out.append(_clearance(e, s, k_sigma))
     return HazardMeasurement(tuple(out))
 

@@ -17,7 +17,7 @@ SIZE = (320, 180)
 
 @pytest.fixture(scope="module")
 def site(request):
-    from tests.conftest import SITES_DIR
+    from conftest import SITES_DIR
 
     return load_site_text((SITES_DIR / "span_110kv.toml").read_text())
 

@@ -214,7 +214,7 @@ def test_anchor_lift_refine_chain_on_a_site():
     from pipeline.anchoring import anchor, background_depth
     from pipeline.lifting import lift
     from pipeline.site import load_site_text
-    from tests.conftest import SITES_DIR
+    from conftest import SITES_DIR
 
     site = load_site_text((SITES_DIR / "span_110kv.toml").read_text())
     cam = Camera(site.camera.intrinsics.scaled(640, 360), site.camera.pose)

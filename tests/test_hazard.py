@@ -85,3 +85,12 @@ def test_undefined_inputs_give_defined_results(site):
     assert nan_depth.nearest.d_low_m == 0.0  # unknown range: treated as at the line
     inf_sigma = measure(site.distances, np.array([[0, 50, 2.0]]), c, 60.0, float("inf"))
     assert inf_sigma.nearest.d_low_m == 0.0
+
+
+def test_keepouts_are_reported_but_do_not_drive_the_nearest(site):
+    cam = site.camera
+    near_zone = np.array([[-12.0, 0.0, 1.0]])  # 2 m west of the T1 foundation zone
+    depth = float(cam.world_to_camera(near_zone)[0, 2])
+    m = measure(site.distances, near_zone, cam.pose.centre, depth, 0.0)
+    assert m.nearest_keepout.distance_m == pytest.approx(2.0, abs=1e-6)
+    assert m.nearest.kind in ("conductor", "tower")

@@ -14,7 +14,7 @@ import pytest
 from firmware_host import kitti_cmd
 from pipeline.kitti import box3d_corners, parse_calib, parse_labels
 
-from tests.conftest import kitti_root
+from conftest import kitti_root
 
 REAL = kitti_cmd.split_dir(kitti_root())
 REAL_FRAMES = kitti_cmd.frame_ids(REAL) if (REAL / "calib").is_dir() else []

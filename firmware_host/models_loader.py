@@ -1,0 +1,88 @@
+"""Read model manifests and ONNX files from disk and build the pipeline's runners.
+
+pipeline/ never opens files; this is where a path becomes a runner, and where a missing or
+corrupt file becomes an error that names it (the daemon's MODEL_FAILED)."""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from pipeline.depth_model import DepthModel
+from pipeline.detector import Detector
+from pipeline.gcdr import ClassPrior
+from pipeline.manifest import DepthManifest, DetectorManifest, PpcdoManifest, parse_manifest
+from pipeline.onnx_session import ModelError
+from pipeline.perception import HazardClass, hazard_classes_from_dict
+from pipeline.ppcdo import Ppcdo
+from pipeline.schema import ConfigError
+
+import config as config_pkg
+
+CLASSES_FILE = Path(config_pkg.__file__).resolve().parent / "hazard_classes.toml"
+
+
+def read_manifest(path: str | Path, kind: type) -> Any:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ModelError(["manifest not found"], str(p)) from None
+    manifest = parse_manifest(text, str(p))
+    if not isinstance(manifest, kind):
+        raise ModelError([f"kind: expected a {kind.__name__.replace('Manifest', '').lower()} manifest, "
+                          f"got {manifest.kind!r}"], str(p))
+    return manifest
+
+
+def read_model_bytes(manifest: Any) -> bytes:
+    p = Path(manifest.model_path)
+    try:
+        return p.read_bytes()
+    except FileNotFoundError:
+        raise ModelError([f"file: model file {manifest.file!r} not found"], f"{p} (manifest {manifest.source})") from None
+
+
+def load_detector(path: str | Path, threads: int = 2, score_threshold: float | None = None) -> Detector:
+    m = read_manifest(path, DetectorManifest)
+    return Detector(m, read_model_bytes(m), threads, score_threshold=score_threshold)
+
+
+def load_depth(path: str | Path, threads: int = 2) -> DepthModel:
+    m = read_manifest(path, DepthManifest)
+    return DepthModel(m, read_model_bytes(m), threads)
+
+
+def load_ppcdo(path: str | Path, threads: int = 2) -> Ppcdo:
+    m = read_manifest(path, PpcdoManifest)
+    return Ppcdo(m, read_model_bytes(m), threads)
+
+
+def load_hazard_classes(path: str | Path = CLASSES_FILE, detector: Detector | None = None) -> dict[str, HazardClass]:
+    """The class table, with the detector manifest's hazard kinds and height priors on top."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(["file not found"], str(p)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"not valid TOML: {exc}"], str(p)) from None
+    classes = hazard_classes_from_dict(data, str(p))
+    if detector is not None:
+        for spec in detector.manifest.classes:
+            base = classes.get(spec.name)
+            prior = base.prior if base else None
+            hp = spec.height_prior
+            prior = replace(prior or ClassPrior(), height_prior=hp is not None,
+                            height_m=hp.mean_m if hp else float("nan"),
+                            height_sigma_m=hp.sigma_m if hp else float("nan"))
+            classes[spec.name] = HazardClass(spec.name, spec.hazard, prior)
+    return classes
+
+
+@dataclass
+class Models:
+    detector: Detector | None = None
+    depth: DepthModel | None = None
+    ppcdo: Ppcdo | None = None

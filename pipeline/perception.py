@@ -1,0 +1,352 @@
+"""One frame through DESIGN §2: detect → depth → anchor → lift → GCDR → PPCDO → 3D box →
+hazard distance → tracks. Pure and frame-driven: a test (or the daemon) calls ``process`` with a
+Frame and gets a FrameResult; the alarm policy runs on the result's tracks afterwards.
+
+Oracle inputs (truth 2D boxes, truth depth) are evaluation tools that isolate a stage's error;
+the product path takes both from the models.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth
+from .box3d import Box3D, fit_box, highest_point
+from .camera import Camera
+from .frame import Frame
+from .gcdr import DEFAULT_DSF, ClassPrior, DistanceSensitivity, GcdrResult, refine, rescale_points
+from .hazard import HazardMeasurement, measure
+from .lifting import farthest_point_sampling, lift
+from .schema import REQUIRED, Node, Problems
+from .site import Site
+from .tracking import Tracker, TrackInput, TrackState
+
+FALLBACK_GRID = 8  # points per box side when there is no depth map to lift from
+ORACLE_DEPTH_RESIDUAL = 0.002  # truth depth: only the 1 cm quantisation of the recording
+ORACLE_DSF = DistanceSensitivity(edges=(), factors=(1.0,))
+
+
+@dataclass(frozen=True)
+class HazardClass:
+    name: str
+    hazard: str
+    prior: ClassPrior
+
+
+def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str, HazardClass]:
+    """config/hazard_classes.toml → {name: HazardClass}; errors name the key."""
+    problems = Problems()
+    root = Node(data, "", problems)
+    table = root.table("classes")
+    out: dict[str, HazardClass] = {}
+    for name in list(table.data):
+        n = table.table(name)
+        hazard = n.string("hazard", choices=("machine", "person", "vehicle", "foreign_object", "animal", "ignore"))
+        has_prior = n.data.get("height_prior", True)
+        n._used.add("height_prior")
+        if not isinstance(has_prior, bool):
+            n.fail("height_prior", "false (no height prior) or absent", has_prior)
+            has_prior = False
+        need = REQUIRED if has_prior else math.nan
+        h = n.number("height_m", need, min=0, exclusive_min=True, max=200, unit="m")
+        s = n.number("height_sigma_m", need, min=0, exclusive_min=True, max=50, unit="m")
+        off = n.number("contact_offset_m", 0.0, min=0, max=50, unit="m")
+        off_s = n.number("contact_offset_sigma_m", None, min=0, max=50, unit="m")
+        n.finish()
+        if None not in (hazard, off) and (not has_prior or None not in (h, s)):
+            out[name] = HazardClass(name, hazard, ClassPrior(
+                height_m=h if has_prior else math.nan, height_sigma_m=s if has_prior else math.nan,
+                height_prior=has_prior, contact_offset_m=off,
+                contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off))
+    table.finish()
+    root.finish()
+    problems.raise_if_any(source)
+    return out
+
+
+@dataclass(frozen=True)
+class DetectionInput:
+    """A 2D detection as perception needs it (from the detector, or a truth box for oracle runs)."""
+
+    box: tuple[float, float, float, float]
+    class_name: str
+    hazard: str
+    score: float = 1.0
+    height_m: float | None = None
+    height_log_sigma: float | None = None
+    truth_id: int | None = None
+
+
+@dataclass
+class ObjectResult:
+    detection: DetectionInput
+    gcdr: GcdrResult | None = None
+    n_points: int = 0
+    points: np.ndarray | None = field(default=None, repr=False)
+    box3d: Box3D | None = None
+    top: np.ndarray | None = None
+    clearance: HazardMeasurement | None = None
+    track_id: int | None = None
+    skipped: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return not self.skipped and self.clearance is not None and self.clearance.nearest is not None
+
+    def as_dict(self) -> dict[str, Any]:
+        d = self.detection
+        out: dict[str, Any] = {"class": d.class_name, "hazard": d.hazard, "score": round(d.score, 4),
+                               "box2d": [round(float(v), 2) for v in d.box], "truth_id": d.truth_id,
+                               "track_id": self.track_id, "skipped": self.skipped or None,
+                               "n_points": self.n_points}
+        if self.gcdr is not None:
+            out["gcdr"] = self.gcdr.as_dict()
+        if self.box3d is not None:
+            out["box3d"] = self.box3d.as_dict()
+        if self.top is not None:
+            out["top"] = [float(v) for v in self.top]
+        if self.clearance is not None:
+            near = self.clearance.nearest
+            out["nearest"] = near.as_dict() if near else None
+            out["distances"] = {e.element_id: e.as_dict() for e in self.clearance.elements}
+        return out
+
+
+@dataclass
+class FrameResult:
+    seq: int
+    t_capture: float
+    objects: list[ObjectResult]
+    tracks: list[TrackState]
+    anchor: AnchorResult | None
+    motion: MotionResult | None
+    stage_ms: dict[str, float]
+    faults: list[str] = field(default_factory=list)
+
+    @property
+    def nearest(self) -> ObjectResult | None:
+        ok = [o for o in self.objects if o.ok]
+        return min(ok, key=lambda o: o.clearance.nearest.d_low_m) if ok else None
+
+    def as_dict(self) -> dict[str, Any]:
+        a = self.anchor
+        m = self.motion
+        return {
+            "seq": self.seq, "t": self.t_capture,
+            "objects": [o.as_dict() for o in self.objects],
+            "tracks": [_track_dict(t) for t in self.tracks],
+            "anchor": None if a is None else {"a": _num(a.a), "b": _num(a.b), "residual": _num(a.residual),
+                                              "inlier_fraction": _num(a.inlier_fraction), "ok": a.ok,
+                                              "reason": a.reason or None},
+            "motion": None if m is None else {"moved": m.moved, "angle_deg": _num(m.angle_deg), "ok": m.ok,
+                                              "reason": m.reason or None},
+            "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
+            "faults": list(self.faults),
+        }
+
+
+def _num(v: Any) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _track_dict(t: TrackState) -> dict[str, Any]:
+    return {"id": t.track_id, "class": t.hazard_class, "confirmed": t.confirmed, "measured": t.measured,
+            "position": [_num(v) for v in t.position], "velocity": [_num(v) for v in t.velocity],
+            "speed_mps": _num(t.speed_mps), "stationary": t.stationary, "distance_m": _num(t.distance_m),
+            "approach_speed_mps": _num(t.approach_speed_mps), "time_to_breach_s": _num(t.time_to_breach_s),
+            "element": t.element}
+
+
+@dataclass(frozen=True)
+class PerceptionSettings:
+    k_sigma: float = 2.0
+    n_points: int = 512        # PPCDO's cloud (farthest-point sampled)
+    max_points: int = 4096     # clearance is measured on up to this many foreground points
+    motion_every: int = 15
+    motion_threshold_deg: float = 0.3
+    min_anchor_inliers: float = 0.6
+
+
+class Perception:
+    """The per-frame pipeline of one camera. Models are optional so that evaluation can feed
+    oracle boxes / depth; without a depth model and without oracle depth the network cue is
+    absent and GCDR ranges objects from their height prior and ground contact."""
+
+    def __init__(self, site: Site, frame_size: tuple[int, int], classes: dict[str, HazardClass], *,
+                 detector: Any = None, depth_model: Any = None, ppcdo: Any = None,
+                 settings: PerceptionSettings = PerceptionSettings(), tracker: Tracker | None = None,
+                 clock: Callable[[], float] = time.perf_counter):
+        w, h = frame_size
+        cam = site.camera
+        if (w, h) != cam.size:
+            cam = Camera(cam.intrinsics.scaled(w, h), cam.pose)
+        self.site = site.with_camera(cam)
+        self.camera = cam
+        self.classes = classes
+        self.detector = detector
+        self.depth_model = depth_model
+        self.ppcdo = ppcdo
+        self.settings = settings
+        self.tracker = tracker or Tracker()
+        self.clock = clock
+        # Anchoring fits the depth network to what it sees, which through a lattice tower is
+        # mostly the ground behind; segmenting a hazard from the scene must instead treat tower
+        # members (and what lies behind them) as background, or a crane in front of a tower
+        # picks up tower pixels and measures itself onto the tower.
+        self.background = background_depth(self.site, cam)
+        self.background_solid = background_depth(self.site, cam, include_towers=True)
+        self._motion: CameraMotionDetector | None = None
+        self._last_motion: MotionResult | None = None
+        self._frames = 0
+
+    def set_motion_reference(self, image: np.ndarray) -> None:
+        """The commissioning image the camera's pose was calibrated on."""
+        self._motion = CameraMotionDetector(image, self.camera, threshold_deg=self.settings.motion_threshold_deg)
+
+    # -- stages ------------------------------------------------------------------------------------
+    def _detect(self, image: np.ndarray) -> list[DetectionInput]:
+        out = []
+        for d in self.detector.detect(image):
+            if d.hazard == "ignore":
+                continue
+            out.append(DetectionInput(tuple(float(v) for v in d.box), d.class_name, d.hazard, float(d.score),
+                                      d.height_m, d.height_log_sigma))
+        return out
+
+    def _prior(self, det: DetectionInput) -> ClassPrior:
+        known = self.classes.get(det.class_name)
+        return known.prior if known else ClassPrior(height_prior=False)
+
+    def process(self, frame: Frame, *, boxes: list[DetectionInput] | None = None,
+                depth: np.ndarray | None = None) -> FrameResult:
+        """Run every stage on ``frame``. ``boxes`` / ``depth`` (metric, planar, NaN unknown)
+        replace the detector / depth model (oracle evaluation)."""
+        stage: dict[str, float] = {}
+        faults: list[str] = []
+        image = frame.image
+        t0 = self.clock()
+
+        if boxes is None:
+            boxes = self._detect(image) if self.detector is not None else []
+            stage["detect"] = (self.clock() - t0) * 1e3
+        t = self.clock()
+
+        metric = None
+        anchor_result = None
+        if depth is not None:
+            metric = np.asarray(depth, dtype=np.float64)
+        elif self.depth_model is not None:
+            out = self.depth_model.predict(image)
+            stage["depth"] = (self.clock() - t) * 1e3
+            t = self.clock()
+            anchor_result = anchor(out.values, self.background, [b.box for b in boxes],
+                                   metric=(out.kind == "metric"),
+                                   min_inlier_fraction=self.settings.min_anchor_inliers)
+            stage["anchor"] = (self.clock() - t) * 1e3
+            if anchor_result.ok:
+                metric = anchor_result.metric_depth
+            else:
+                faults.append("DEPTH_ANCHOR_FAILED")
+        t = self.clock()
+
+        motion = None
+        if self._motion is not None and self._frames % max(1, self.settings.motion_every) == 0:
+            self._last_motion = self._motion.check(image)
+            stage["motion"] = (self.clock() - t) * 1e3
+            t = self.clock()
+        motion = self._last_motion
+        if motion is not None and motion.moved:
+            faults.append("CAMERA_MOVED")
+
+        if depth is not None:
+            residual = ORACLE_DEPTH_RESIDUAL
+        elif anchor_result is not None and anchor_result.ok:
+            residual = anchor_result.residual
+        else:
+            residual = math.nan
+        oracle = depth is not None
+        objects = [self._object(det, metric, residual, oracle) for det in boxes]
+        stage["objects"] = (self.clock() - t) * 1e3
+        t = self.clock()
+
+        inputs, index = [], []
+        for i, o in enumerate(objects):
+            if not o.ok:
+                continue
+            near = o.clearance.nearest
+            pos = o.box3d.center if o.box3d is not None else np.median(o.points, axis=0)
+            inputs.append(TrackInput(o.detection.box, tuple(float(v) for v in pos), float(o.gcdr.sigma),
+                                     o.detection.class_name, o.detection.score, float(near.distance_m),
+                                     float(near.sigma_m), near.element_id))
+            index.append(i)
+        tracks = self.tracker.update(frame.t_capture, inputs)
+        for tr in tracks:
+            if tr.measured and tr.detection is not None:
+                objects[index[tr.detection]].track_id = tr.track_id
+        stage["track"] = (self.clock() - t) * 1e3
+        stage["total"] = (self.clock() - t0) * 1e3
+        self._frames += 1
+        return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults)
+
+    def _object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
+                oracle_depth: bool = False) -> ObjectResult:
+        res = ObjectResult(det)
+        lifted = None
+        if metric is not None:
+            lifted = lift(det.box, metric, self.camera, self.background_solid, n_points=self.settings.max_points)
+        head = None
+        if det.height_m is not None and det.height_log_sigma is not None:
+            head = (det.height_m, 2.0 * det.height_log_sigma)
+        g = refine(det.box, self.camera, prior=self._prior(det), ground=self.site.ground, height_head=head,
+                   fg_depth=lifted.depth if lifted is not None and lifted.ok else None,
+                   anchor_residual=residual, dsf=ORACLE_DSF if oracle_depth else DEFAULT_DSF,
+                   network_rel_floor=ORACLE_DEPTH_RESIDUAL if oracle_depth else 0.02)
+        res.gcdr = g
+        if not g.ok:
+            res.skipped = g.reason or "no depth cue"
+            return res
+        if lifted is not None and lifted.ok:
+            points, _ = rescale_points(lifted.points, g.z, self.camera)
+        else:
+            points = self._box_plane(det.box, g.z)
+        if self.ppcdo is not None and len(points) >= self.ppcdo.points:
+            points = self.ppcdo.refine(points[farthest_point_sampling(points, self.ppcdo.points)])
+        res.points = points
+        res.n_points = len(points)
+        centre = np.nanmedian(points, axis=0)
+        ground_z = float(self.site.ground.height(np.array([centre[0]]), np.array([centre[1]]))[0])
+        res.box3d = fit_box(points, ground_z=ground_z)
+        res.top = highest_point(points)
+        query = points if len(points) >= 16 or res.box3d is None else np.vstack([points, res.box3d.corners()])
+        footprint = g.z / self.camera.intrinsics.fx
+        res.clearance = measure(self.site.distances, query, self.camera.pose.centre, g.z, g.sigma,
+                                self.settings.k_sigma, footprint_m=footprint)
+        return res
+
+    def _box_plane(self, box, z: float) -> np.ndarray:
+        """Points of a fronto-parallel plane over the box at planar depth z: the object's extent
+        when no depth map says more."""
+        x1, y1, x2, y2 = box
+        us, vs = np.meshgrid(np.linspace(x1, x2, FALLBACK_GRID), np.linspace(y1, y2, FALLBACK_GRID))
+        uv = np.column_stack([us.ravel(), vs.ravel()])
+        return self.camera.unproject(uv, np.full(len(uv), z))
+
+
+def truth_detections(truth: dict[str, Any] | None, classes: dict[str, HazardClass]) -> list[DetectionInput]:
+    """Oracle boxes from a recording's truth: every visible object with a 2D box."""
+    out = []
+    for obj in (truth or {}).get("objects", []):
+        box = obj.get("box2d")
+        if not obj.get("visible", True) or not box:
+            continue
+        cls = obj.get("class", "")
+        hazard = classes[cls].hazard if cls in classes else "machine"
+        out.append(DetectionInput(tuple(float(v) for v in box), cls, hazard, 1.0, truth_id=obj.get("id")))
+    return out
