@@ -783,6 +783,8 @@ class ModbusLink(Link):
                 await asyncio.wait_for(self._stop_event.wait(), self.retry_s)
             except asyncio.TimeoutError:
                 pass
+            if self._stop_event.is_set():
+                return
             if transport.server is not None and not self._alive(transport):
                 # a USB serial adapter unplugged or reset: pymodbus only logs it at debug level
                 # and keeps a dead server; drop it and open the port again

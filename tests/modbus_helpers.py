@@ -182,6 +182,26 @@ def expect(frame: bytes, unit_id: int = 1, last_seq: int = 0) -> Expect:
     return exc(1)  # a config write while locked
 
 
+def read_answers(sock: socket.socket, n: int) -> list[bytes]:
+    """``n`` MBAP responses from a stream (fewer if it times out or closes first)."""
+    data, out = b"", []
+    while len(out) < n:
+        while len(data) >= 6 and len(data) >= 6 + struct.unpack(">H", data[4:6])[0]:
+            size = 6 + struct.unpack(">H", data[4:6])[0]
+            out.append(data[:size])
+            data = data[size:]
+        if len(out) >= n:
+            break
+        try:
+            chunk = sock.recv(4096)
+        except (socket.timeout, TimeoutError, ConnectionError):
+            break
+        if not chunk:
+            break
+        data += chunk
+    return out
+
+
 def read_answer(sock: socket.socket) -> bytes:
     """One MBAP response (or what came before EOF/timeout)."""
     data = b""

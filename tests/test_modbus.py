@@ -28,7 +28,7 @@ from pipeline.unit_config import leaves
 from pipeline.unit_config import ModbusRtuSection, ModbusSection, ModbusTcpSection
 
 from modbus_helpers import (UNLOCK_CODE, PtyLine, StoreServices, expect, free_port, mbap,
-                            read_answer, write_unit_config)
+                            read_answer, read_answers, write_unit_config)
 
 N_CONFIG = sum(1 for p in rm.HOLDING_POINTS if p.config_key)  # 40004.. one register each
 DT = ModbusTcpClient.DATATYPE
@@ -500,7 +500,8 @@ def test_pipelined_requests_are_all_answered_in_order(make_link):
     frames.insert(5, mbap(601, UNIT, struct.pack(">BHH", 4, 0, 0)))   # count 0
     with socket.create_connection(("127.0.0.1", port), timeout=1) as s:
         s.sendall(b"".join(frames))  # one segment
-        answers = [read_answer(s) for _ in frames]
+        answers = read_answers(s, len(frames))
+    assert len(answers) == len(frames)
     for frame, answer in zip(frames, answers):
         want = expect(frame)
         assert answer[:2] == frame[:2] and answer[7] == want.fc, (frame.hex(), answer.hex())
