@@ -397,7 +397,13 @@ class ModbusLink(Link):
             self._executor.shutdown(wait=False, cancel_futures=True)
 
     def connected(self) -> bool:
-        return self._running and bool(self._transports) and all(t.listening for t in self._transports)
+        """True while at least one transport serves the registers (a master can read them).
+        One enabled transport down sets status bit LINK_DOWN; ``transports()`` tells which."""
+        return self._running and any(t.listening for t in self._transports)
+
+    def transports(self) -> dict[str, bool]:
+        """Each enabled transport ("modbus-tcp", "modbus-rtu") and whether it serves now."""
+        return {t.source: t.listening for t in self._transports}
 
     def publish(self, topic: str, payload: dict[str, Any] | bytes,
                 attachment: dict[str, Any] | None = None) -> bool:
@@ -441,7 +447,7 @@ class ModbusLink(Link):
             if (kv := _num(state.get("voltage_kv"))) is not None:
                 self._voltage_kv = kv
                 rm.put(self._hr, rm.point(rm.HOLDING, "voltage_class_kv"), kv)
-            self._snapshot = state
+            self._snapshot = dict(state)
             self._last_state = time.monotonic()
             self._recompute()
 
@@ -472,6 +478,8 @@ class ModbusLink(Link):
 
     def _status_bits(self, now: float) -> int:
         bits = self._faults
+        if self._running and not all(t.listening for t in self._transports):
+            bits |= 1 << rm.StatusBit.LINK_DOWN
         if self._stale(now):
             bits |= 1 << rm.StatusBit.STATE_STALE
         if any(until > now for until in self._unlocked_until.values()):
@@ -550,6 +558,8 @@ class ModbusLink(Link):
     def _fill(self, function_code: int, start: int, registers: list[int], source: str) -> None:
         with self._lock:
             if function_code == 4:
+                # the time-dependent bits (stale, unlocked, transport down) as of this read
+                rm.put(self._ir, rm.point(rm.INPUT, "status"), self._status_bits(time.monotonic()))
                 image = self._ir
             else:
                 image = list(self._hr)

@@ -60,7 +60,8 @@ STATUS_BIT_TEXT = {
     StatusBit.CAMERA_LOST: "no frames from the camera",
     StatusBit.MODEL_FAILED: "a model failed to load or to run",
     StatusBit.CAMERA_MOVED: "the view no longer matches the calibration (camera knocked or moved)",
-    StatusBit.LINK_DOWN: "an outside link (Zenoh, IO board) is down",
+    StatusBit.LINK_DOWN: "an outside link is down (Zenoh, IO board, or the other Modbus"
+                         " transport: TCP or RTU)",
     StatusBit.STORAGE_FULL: "the state disk is full; alarms still go out live",
     StatusBit.IO_BOARD_LOST: "no answer from the IO board",
     StatusBit.DOOR_OPEN: "cabinet door open",

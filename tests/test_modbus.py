@@ -394,11 +394,11 @@ def test_address_rules(make_link, client, store):
 
 
 def test_unlock_times_out(make_link, client, store):
-    link, port = make_link(modbus=ModbusSection(unlock_code=UNLOCK_CODE, unlock_timeout_s=0.4))
+    link, port = make_link(modbus=ModbusSection(unlock_code=UNLOCK_CODE, unlock_timeout_s=1.0))
     c = client(port)
     unlock(c)
     assert not c.write_register(3, 46, device_id=UNIT).isError()
-    time.sleep(0.5)
+    time.sleep(1.1)
     before = files(store)
     rr = c.write_register(3, 50, device_id=UNIT)
     assert rr.isError() and rr.exception_code == 1
@@ -846,19 +846,26 @@ def test_rtu_serial_port_lost_and_back(make_link, tmp_path, caplog):
     first = PtyLine()
     link_path.symlink_to(first.server_port)
     try:
-        link, _ = make_link(tcp=False, rtu_port=str(link_path), rtu_unit=7, retry_s=0.1)
+        link, port = make_link(rtu_port=str(link_path), rtu_unit=7, retry_s=0.1)
+        tcp = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+        assert tcp.connect()
+        status = rm.point(rm.INPUT, "status")
+        assert not read_point(tcp, status) & (1 << rm.StatusBit.LINK_DOWN)
         first.close()
         deadline = time.monotonic() + 3
-        while link.connected() and time.monotonic() < deadline:
+        while link.transports()["modbus-rtu"] and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not link.connected(), "a lost serial port shows as a link down"
+        assert link.transports() == {"modbus-tcp": True, "modbus-rtu": False}
+        assert link.connected(), "TCP still serves the registers"
+        assert read_point(tcp, status) & (1 << rm.StatusBit.LINK_DOWN), "and tells SCADA"
+        tcp.close()
         with PtyLine() as second:
             link_path.unlink()
             link_path.symlink_to(second.server_port)
             deadline = time.monotonic() + 3
-            while not link.connected() and time.monotonic() < deadline:
+            while not link.transports()["modbus-rtu"] and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert link.connected()
+            assert link.transports() == {"modbus-tcp": True, "modbus-rtu": True}
             c = ModbusSerialClient(second.client_port, framer=FramerType.RTU, baudrate=19200,
                                    parity="N", stopbits=1, timeout=0.5, retries=1)
             assert c.connect()
