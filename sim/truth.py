@@ -68,6 +68,7 @@ class Clearance:
         self.kinds.update({t.id: "tower" for t in site.towers})
         self.exact = [SiteDistances(conductors=[(c.id, curves[c.id].sample(0.25))]) for c in site.conductors]
         self.exact += [SiteDistances(towers=[t]) for t in site.towers]
+        self.keepouts = list(site.keepouts)
         self._coarse = []
         for c in site.conductors:
             poly = curves[c.id].sample(8.0)
@@ -89,6 +90,21 @@ class Clearance:
         for t in self.towers:
             d, _ = t.distance(pts)
             out.append((d, 0.0))
+        return out
+
+    def keepout_distances(self, geom: Geometry) -> dict[str, float]:
+        """Distance to each keep-out volume (0 inside), from vertices and face/line samples."""
+        if not self.keepouts:
+            return {}
+        m, ln = geom.mesh, geom.lines
+        pts = [m.vertices, sample_faces(m.vertices[m.faces], 0.5) if m.n_faces else np.zeros((0, 3))]
+        if ln.n:
+            pts.append(sample_segments(ln.a, ln.b, 0.5))
+        P = np.concatenate(pts)
+        out = {}
+        for k in self.keepouts:
+            d, _ = k.distance(P)
+            out[k.name] = round(float(np.min(d)), 4) if len(d) else None
         return out
 
     def samples(self, geom: Geometry) -> list[np.ndarray]:
@@ -131,7 +147,10 @@ class Clearance:
                        "horizontal": round(float(n.horizontal), 4), "vertical": round(float(n.vertical), 4),
                        "point_object": [round(float(v), 4) for v in n.point_object],
                        "point_element": [round(float(v), 4) for v in n.point_element]}
-        return {"distances": dist, "nearest": nearest}
+        out = {"distances": dist, "nearest": nearest}
+        if self.keepouts:
+            out["keepouts"] = self.keepout_distances(geom)
+        return out
 
 
 def bisect_long(tris: np.ndarray, max_edge: float) -> np.ndarray:
