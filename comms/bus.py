@@ -48,6 +48,7 @@ class _LinkState:
     memory: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MEMORY_FALLBACK))
     requeued: set = field(default_factory=set)     # ids put back to pending: marked "resent"
     failures: int = 0
+    backlog: bool = True                           # something may still be owed to this link
     last_error_log: float = 0.0
 
 
@@ -192,7 +193,7 @@ class Bus:
             if not stored:
                 st.memory.append((topic, payload, attachment))
             self._drain(st)
-            ok = ok and not st.memory and self.outbox.pending_count(st.link.name) == 0
+            ok = ok and not st.backlog
         return ok
 
     def flush_pending(self) -> int:
@@ -208,12 +209,14 @@ class Bus:
     def _drain(self, st: _LinkState) -> int:
         link = st.link
         with st.lock:
+            st.backlog = True
             if not self._connected(st):
                 return 0
             self._check_epoch(st)
             sent = 0
+            limit = min(8, self.batch)                 # a link that refuses costs a small read
             while True:
-                entries = self.outbox.pending_entries(link.name, self.batch)
+                entries = self.outbox.pending_entries(link.name, limit)
                 if not entries:
                     break
                 epoch = st.seen_epoch
@@ -229,14 +232,18 @@ class Bus:
                 self._trim_recent(st, now)
                 sent += len(ok_ids)
                 marked = self.outbox.mark_sent(link.name, ok_ids)
-                if len(ok_ids) < len(entries) or not marked or len(entries) < self.batch:
+                if len(ok_ids) < len(entries) or not marked:
+                    return sent
+                if len(entries) < limit:
                     break
+                limit = self.batch
             while st.memory:
                 topic, payload, attachment = st.memory[0]
                 if not self._send(st, topic, payload, attachment):
-                    break
+                    return sent
                 st.memory.popleft()
                 sent += 1
+            st.backlog = False
             return sent
 
     def _check_epoch(self, st: _LinkState) -> None:

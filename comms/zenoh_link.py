@@ -21,6 +21,11 @@ Design notes (zenoh 1.10.2, see reference/libraries.md §1):
 * A put while disconnected is dropped silently by zenoh, so ``publish`` returns False unless the
   session has a router (client) or a router or peer (peer mode) right now; and every transport
   drop bumps ``epoch`` so the bus resends what was accepted just before it (at-least-once).
+* zenoh also drops a put locally when the session knows no matching subscriber, including in the
+  moment right after a (re)connect before the router has told it about the subscribers (seen in
+  the tests: a put accepted without error, never delivered). So for reliable topics ``publish``
+  also returns False until a subscriber matches; the event stays pending, and the matching
+  listener wakes the bus the moment one appears.
 """
 from __future__ import annotations
 
@@ -36,7 +41,7 @@ import zenoh
 from pipeline.schema import ConfigError
 from pipeline.unit_config import ZenohSection
 
-from .link import Link, UnitServices
+from .link import RELIABLE_TOPICS, Link, UnitServices
 from .outbox import to_json
 
 log = logging.getLogger(__name__)
@@ -144,6 +149,7 @@ class ZenohLink(Link):
         self._declared: list[Any] = []
         self._workers: list[threading.Thread] = []
         self._transport_events: Any = None
+        self._matching: list[Any] = []
         self._monitor: threading.Thread | None = None
         self._stop_evt = threading.Event()
         self._stopped = False
@@ -221,6 +227,8 @@ class ZenohLink(Link):
             "objects": s.declare_publisher(self.key("objects"), encoding=_JSON, congestion_control=drop,
                                            priority=zenoh.Priority.DATA_LOW),
         }
+        self._matching = [self._publishers[t].declare_matching_listener(zenoh.handlers.FifoChannel(64))
+                          for t in RELIABLE_TOPICS]
         token = s.liveliness().declare_token(self.base)
         self._declared = [token]
         if self._services is not None:
@@ -257,20 +265,40 @@ class ZenohLink(Link):
                 break
             if ev.kind == zenoh.SampleKind.DELETE:
                 self._epoch += 1
+        matched = False
+        for ml in self._matching:
+            while True:
+                status = ml.try_recv()
+                if status is None:
+                    break
+                matched = matched or status.matching
+        if matched and self._was_connected:
+            self._notify()                       # a subscriber appeared: pending can go out
         now = self.connected()
         if now != self._was_connected:
             self._was_connected = now
             if now:
                 log.info("zenoh: connected (%s)", self._peers_text())
-                cb = self.on_reconnect
-                if cb is not None:
-                    try:
-                        cb()
-                    except Exception:
-                        log.exception("zenoh: on_reconnect")
+                self._notify()
             else:
                 self._epoch += 1
                 log.warning("zenoh: disconnected; reliable events wait in the outbox")
+
+    def _notify(self) -> None:
+        cb = self.on_reconnect
+        if cb is not None:
+            try:
+                cb()
+            except Exception:
+                log.exception("zenoh: on_reconnect")
+
+    def has_subscribers(self, topic: str) -> bool:
+        """Whether the session knows a subscriber (collector, storage) for a reliable topic."""
+        pub = self._publishers.get(topic)
+        try:
+            return pub is not None and bool(pub.matching_status.matching)
+        except Exception:
+            return False
 
     def _peers_text(self) -> str:
         s = self._session
@@ -310,12 +338,13 @@ class ZenohLink(Link):
             t.join(1.0)
 
     def _close(self, session: zenoh.Session) -> None:
-        for d in self._declared:
+        for d in self._declared + self._matching:
             try:
                 d.undeclare()
             except Exception:
                 pass
         self._declared = []
+        self._matching = []
         for p in self._publishers.values():
             try:
                 p.undeclare()
@@ -349,6 +378,8 @@ class ZenohLink(Link):
                 data, enc = to_json(payload).encode(), _JSON
             att = to_json(attachment).encode() if attachment is not None else None
             pub = self._publishers.get(topic)
+            if topic in RELIABLE_TOPICS and not (pub is not None and pub.matching_status.matching):
+                return False                     # zenoh would drop it locally: keep it pending
             if pub is not None:
                 pub.put(data, attachment=att)
             else:

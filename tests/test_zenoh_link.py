@@ -24,7 +24,7 @@ from comms.zenoh_link import ZenohLink, zenoh_config
 from pipeline.schema import ConfigError
 from pipeline.unit_config import ZenohSection, ZenohTls
 
-from zenoh_helpers import (FAST_RETRY, Collector, Router, StoreServices, alarm, client, first_seen,
+from zenoh_helpers import (FAST_RETRY, Collector, Proxy, Router, StoreServices, alarm, client, first_seen,
                            get_replies, have_openssl, make_certs, unique_prefix, wait_until,
                            write_unit_config)
 
@@ -86,15 +86,29 @@ def unit(tmp_path: Path, router: Router) -> Iterator[SimpleNamespace]:
         u.outbox.close()
 
 
-def subscribed(watcher: zenoh.Session, router: Router, key: str, probe_key: str) -> Collector:
+def subscribed(watcher: zenoh.Session, router: Router, key: str, probe_key: str,
+               link: ZenohLink | None = None) -> Collector:
     """A collector on ``key`` whose subscription the router is known to route to (a probe put
-    from the router session arrived)."""
+    from the router session arrived) and, with ``link``, that the unit's session knows about."""
     col = Collector(watcher, key)
     ok = wait_until(lambda: (router.session.put(probe_key, b"{}"), any(
         k == probe_key for k, *_ in col.drain()))[1], 5, 0.05)
     assert ok, "subscriber never became reachable"
+    if link is not None:
+        assert wait_until(lambda: link.has_subscribers("alarm"), 5), "the unit never saw the subscriber"
     col.samples.clear()
     return col
+
+
+def flush_all(bus: Bus, outbox: Outbox, timeout: float = 10.0) -> int:
+    """Flush as the daemon's ticker would, until nothing is pending; the number sent."""
+    sent = [0]
+
+    def step() -> bool:
+        sent[0] += bus.flush_pending()
+        return outbox.pending_count("zenoh") == 0
+    assert wait_until(step, timeout, 0.05), f"{outbox.pending_count('zenoh')} still pending"
+    return sent[0]
 
 
 def alarms_of(col: Collector, base: str) -> list[tuple[int, dict, dict]]:
@@ -106,7 +120,7 @@ def test_alarms_state_at_1hz_and_liveliness(tmp_path: Path, router: Router, watc
     live = watcher.liveliness().declare_subscriber("**", zenoh.handlers.FifoChannel(100), history=True)
     u = start_unit(tmp_path, router, tick_s=1.0, state_source=lambda: {"fps": 14.8, "level": "NONE"})
     try:
-        col = subscribed(watcher, router, f"{u.prefix}/**", f"{u.prefix}/probe")
+        col = subscribed(watcher, router, f"{u.prefix}/**", f"{u.prefix}/probe", u.link)
         assert wait_until(lambda: [str(r.ok.key_expr) for r in
                                    watcher.liveliness().get(f"{u.prefix}/**", timeout=1) if r.ok] == [u.base], 5)
         for s in range(1, 6):
@@ -137,13 +151,15 @@ def test_alarms_state_at_1hz_and_liveliness(tmp_path: Path, router: Router, watc
 
 
 def test_snapshot_objects_and_config_events(unit: SimpleNamespace, router: Router, watcher: zenoh.Session):
-    col = subscribed(watcher, router, f"{unit.prefix}/**", f"{unit.prefix}/probe")
+    col = subscribed(watcher, router, f"{unit.prefix}/**", f"{unit.prefix}/probe", unit.link)
+    assert wait_until(lambda: unit.link.has_subscribers("config"), 5)
     jpeg = b"\xff\xd8\xff\xe0" + bytes(range(256)) * 40 + b"\xff\xd9"
     assert unit.bus.publish("snapshot/42", jpeg, {"seq": 42, "level": "ALARM", "width": 640})
     assert unit.bus.publish("objects", {"tracks": [{"id": 7, "class": "crane"}]})
     assert unit.bus.publish("config", {"schema": "towerwatch.config_change/1", "seq": 43,
                                        "changes": {"alarm.raise_s": {"old": 0.5, "new": 1.0}}})
-    assert wait_until(lambda: len(col.drain()) >= 3, 5)
+    want = {f"{unit.base}/snapshot/42", f"{unit.base}/objects", f"{unit.base}/config/change"}
+    assert wait_until(lambda: want <= {k for k, *_ in col.drain()}, 5)
     by_key = {k: (b, a) for k, b, a, _ in col.samples}
     assert by_key[f"{unit.base}/snapshot/42"] == (jpeg, {"seq": 42, "level": "ALARM", "width": 640})
     assert by_key[f"{unit.base}/objects"][0]["schema"] == "towerwatch.objects/1"
@@ -163,7 +179,13 @@ def test_publish_is_false_while_no_router_then_connects(tmp_path: Path):
         assert bus.publish("alarm", alarm(1)) is False and outbox.pending_count("zenoh") == 1
         with port_router:
             assert wait_until(link.connected, 5), "opened in the background once the router was up"
-            assert bus.flush_pending() == 1
+            watcher = client(port_router.endpoint)
+            try:
+                sub = watcher.declare_subscriber(f"{link.base}/alarm", zenoh.handlers.FifoChannel(10))
+                assert flush_all(bus, outbox) == 1
+                assert wait_until(lambda: sub.try_recv() is not None, 5)
+            finally:
+                watcher.close()
     finally:
         bus.stop()
         outbox.close()
@@ -390,7 +412,7 @@ def test_no_alarm_lost_while_router_down(unit: SimpleNamespace, router: Router, 
     router.start()
     assert wait_until(lambda: unit.link.connected() and watcher.info.routers_zid(), 10)
     col = subscribed(watcher, router, f"{unit.base}/**", f"{unit.base}/probe")
-    assert unit.bus.flush_pending() == 1000
+    assert flush_all(unit.bus, unit.outbox) == 1000
     assert wait_until(lambda: len(alarms_of(col, unit.base)) >= 1000, 10)
     time.sleep(0.2)
     seqs = [s for s, _, _ in alarms_of(col, unit.base)]
@@ -402,7 +424,7 @@ def test_no_alarm_lost_while_router_down(unit: SimpleNamespace, router: Router, 
 
 def test_transport_drop_resends_in_doubt_with_the_same_seq(unit: SimpleNamespace, router: Router,
                                                            watcher: zenoh.Session):
-    col = subscribed(watcher, router, f"{unit.base}/**", f"{unit.base}/probe")
+    col = subscribed(watcher, router, f"{unit.base}/**", f"{unit.base}/probe", unit.link)
     for s in range(1, 4):
         assert unit.bus.publish("alarm", alarm(s))
     assert wait_until(lambda: len(alarms_of(col, unit.base)) == 3, 5)
@@ -412,12 +434,73 @@ def test_transport_drop_resends_in_doubt_with_the_same_seq(unit: SimpleNamespace
     router.start()
     assert wait_until(lambda: unit.link.connected() and watcher.info.routers_zid(), 10)
     col.sub.undeclare()
-    col = subscribed(watcher, router, f"{unit.base}/**", f"{unit.base}/probe")
+    col = subscribed(watcher, router, f"{unit.base}/**", f"{unit.base}/probe", unit.link)
     assert unit.bus.publish("alarm", alarm(4))
     assert wait_until(lambda: len(alarms_of(col, unit.base)) >= 4, 5)
     got = alarms_of(col, unit.base)
     assert [(s, a["resent"]) for s, _, a in got] == [(1, True), (2, True), (3, True), (4, False)]
     assert [b for _, b, _ in got] == [alarm(s) for s in (1, 2, 3, 4)], "a resend is identical"
+
+
+def test_puts_swallowed_by_a_dead_path_are_resent(tmp_path: Path):
+    """The race: the link looks connected, zenoh accepts the puts, and the path is already dead
+    (nobody knows until the lease runs out). Those alarms were marked delivered; the transport
+    drop puts them back and they arrive after the reconnect."""
+    router = Router(lease_ms=1000).start()
+    proxy = Proxy(router.port)
+    watcher = client(router.endpoint)
+    outbox = Outbox(tmp_path / "o.db")
+    prefix = unique_prefix()
+    link = ZenohLink(section(proxy.endpoint, prefix), SITE, UNIT, extra_config={
+        **FAST_RETRY, "transport": {"link": {"tx": {"lease": 1000, "keep_alive": 4}}}}, retry_s=(0.1, 0.5))
+    bus = Bus([link], outbox, tick_s=None)
+    base = f"{prefix}/{SITE}/{UNIT}"
+    try:
+        bus.start(None)
+        assert wait_until(link.connected, 5)
+        col = subscribed(watcher, router, f"{base}/**", f"{base}/probe", link)
+        assert bus.publish("alarm", alarm(1))
+        assert wait_until(lambda: len(alarms_of(col, base)) == 1, 5)
+        proxy.blackhole.set()
+        for s in range(2, 7):
+            assert bus.publish("alarm", alarm(s)), "zenoh accepted it: the link cannot tell yet"
+        assert outbox.pending_count("zenoh") == 0, "so the outbox had them as delivered"
+        assert wait_until(lambda: not link.connected(), 10), "lease expired"
+        assert [s for s, _, _ in alarms_of(col, base)] == [1], "2..6 were lost on the wire"
+        proxy.cut()
+        proxy.blackhole.clear()
+        assert wait_until(link.connected, 10)
+        flush_all(bus, outbox)
+        assert wait_until(lambda: len({s for s, _, _ in alarms_of(col, base)}) == 6, 5)
+        got = alarms_of(col, base)
+        assert first_seen([s for s, _, _ in got]) == [1, 2, 3, 4, 5, 6]
+        assert all(a["resent"] for _, _, a in got[1:]), "the repeats say so"
+        assert [s for s, _, _ in got].count(1) == 2, "1 was in doubt too: a duplicate, same seq"
+    finally:
+        bus.stop()
+        outbox.close()
+        watcher.close()
+        proxy.close()
+        router.stop()
+
+
+def test_no_subscriber_means_not_delivered(tmp_path: Path, router: Router, watcher: zenoh.Session):
+    """zenoh drops a put locally when it knows no subscriber (and, right after a reconnect, before
+    the router told it about them): such alarms stay pending and go out when a collector
+    subscribes, without anyone asking."""
+    u = start_unit(tmp_path, router, tick_s=0.5)
+    try:
+        assert wait_until(u.link.connected, 5)
+        for s in range(1, 4):
+            assert u.bus.publish("alarm", alarm(s)) is False
+        assert u.outbox.pending_count("zenoh") == 3
+        col = Collector(watcher, f"{u.base}/alarm")
+        assert wait_until(lambda: len(alarms_of(col, u.base)) == 3, 5), "pushed once a collector appeared"
+        assert [s for s, _, _ in alarms_of(col, u.base)] == [1, 2, 3]
+        assert u.outbox.pending_count("zenoh") == 0
+    finally:
+        u.bus.stop()
+        u.outbox.close()
 
 
 class UnitProcess:
@@ -500,8 +583,13 @@ def test_no_alarm_lost_with_kill_9_while_router_down(tmp_path: Path, router: Rou
         router.start()
         assert wait_until(watcher.info.routers_zid, 10)
         col = subscribed(watcher, router, f"{base}/**", f"{base}/probe")
-        second.send("flush")                            # the restarted unit resends its outbox
-        assert second.wait_for("done", 20), second.seen[-3:]
+        done = False                                    # the restarted unit resends its outbox
+        for _ in range(40):                             # (flush as the daemon's ticker would)
+            second.send("flush")
+            if second.wait_for("done", 0.5):
+                done = True
+                break
+        assert done, second.seen[-3:]
         assert wait_until(lambda: len({s for s, _, _ in alarms_of(col, base)}) >= 1000, 10)
         time.sleep(0.2)
         seqs, dups = check_once_in_order(col, base, 1000)

@@ -13,6 +13,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -72,9 +73,11 @@ class Router:
     """A Python session in router mode on a fixed 127.0.0.1 port; stop() and start() again
     simulate a router outage."""
 
-    def __init__(self, port: int | None = None, tls: dict[str, Any] | None = None):
+    def __init__(self, port: int | None = None, tls: dict[str, Any] | None = None,
+                 lease_ms: int | None = None):
         self.port = port or free_port()
         self.tls = tls
+        self.lease_ms = lease_ms
         self.session: zenoh.Session | None = None
 
     @property
@@ -82,7 +85,12 @@ class Router:
         return f"{'tls' if self.tls else 'tcp'}/127.0.0.1:{self.port}"
 
     def start(self) -> "Router":
-        extra = {"transport": {"link": {"tls": self.tls}}} if self.tls else {}
+        link: dict[str, Any] = {}
+        if self.tls:
+            link["tls"] = self.tls
+        if self.lease_ms:
+            link["tx"] = {"lease": self.lease_ms, "keep_alive": 4}
+        extra = {"transport": {"link": link}} if link else {}
         deadline = time.monotonic() + 5
         while True:
             try:
@@ -103,6 +111,78 @@ class Router:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
+
+
+class Proxy:
+    """A TCP relay 127.0.0.1:port -> 127.0.0.1:upstream. ``blackhole`` swallows the bytes both
+    ways while the local TCP stack keeps accepting them: the far end "died" and nobody has
+    noticed yet (what a cut cable or a dead router looks like until the lease runs out)."""
+
+    def __init__(self, upstream: int):
+        self.upstream = upstream
+        self.listener = socket.socket()
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind(("127.0.0.1", 0))
+        self.listener.listen(16)
+        self.listener.settimeout(0.1)
+        self.port = self.listener.getsockname()[1]
+        self.blackhole = threading.Event()
+        self.closed = threading.Event()
+        self.socks: list[socket.socket] = []
+        self.swallowed = 0
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def _accept(self) -> None:
+        while not self.closed.is_set():
+            try:
+                down, _ = self.listener.accept()
+            except OSError:
+                continue
+            try:
+                up = socket.create_connection(("127.0.0.1", self.upstream), timeout=2)
+            except OSError:
+                down.close()
+                continue
+            self.socks += [down, up]
+            for a, b in ((down, up), (up, down)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while True:
+                data = src.recv(65536)
+                if not data:
+                    break
+                if self.blackhole.is_set():
+                    self.swallowed += len(data)
+                else:
+                    dst.sendall(data)
+        except OSError:
+            pass
+        for s in (src, dst):
+            try:
+                s.close()
+            except OSError:
+                pass
+
+    def cut(self) -> None:
+        """Drop every relayed connection (new ones are accepted)."""
+        socks, self.socks = self.socks, []
+        for s in socks:
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            s.close()
+
+    def close(self) -> None:
+        self.closed.set()
+        self.cut()
+        self.listener.close()
 
 
 def client(endpoint: str, **extra: Any) -> zenoh.Session:
