@@ -298,12 +298,16 @@ class ModbusLink(Link):
     State keys read from ``publish("state", ...)`` (all optional; a missing one reads as n/a):
     ``faults`` (list of StatusBit names), ``unit_level`` (0..3 or a level name), ``nearest``
     ({distance_m, d_low_m, hazard_class, track_id} or None), ``track_count``,
-    ``last_event_seq``, ``last_event_time``, ``fps``, ``latency_ms``,
-    ``temperatures`` ({cpu_c, camera_c}), ``thresholds_m`` ({alarm, warning, notice}: the
-    thresholds in force), ``voltage_kv``.
+    ``last_event_seq``, ``last_event_time``, ``fps``, ``latency_ms`` (a number, or the
+    Health.snapshot() statistics: p90 is shown), ``temperatures`` ({cpu_c, camera_c}; or
+    top-level ``cpu_temp_c``/``camera_temp_c``), ``thresholds_m`` ({alarm, warning, notice}:
+    the thresholds in force), ``voltage_kv``; fps, latency and temperatures may also sit under
+    ``health``. From the bus's ``comms`` entry: ``storage_ok`` false sets STORAGE_FULL, another
+    link not connected sets LINK_DOWN. A fault name without a bit sets OTHER_FAULT.
     """
 
     name = "modbus"
+    on_reconnect: Callable[[], None] | None = None  # the bus sets it: flush what we missed
 
     def __init__(self, tcp: ModbusTcpSection | None, rtu: ModbusRtuSection | None,
                  modbus: ModbusSection, *, voltage_kv: float | None = None,
@@ -433,9 +437,15 @@ class ModbusLink(Link):
         with self._lock:
             faults = 0
             for name in state.get("faults") or ():
-                bit = rm.StatusBit.__members__.get(str(name).upper())
-                if bit is not None and bit not in (rm.StatusBit.STATE_STALE, rm.StatusBit.WRITES_UNLOCKED):
+                bit = rm.StatusBit.__members__.get(str(name).upper(), rm.StatusBit.OTHER_FAULT)
+                if bit not in (rm.StatusBit.STATE_STALE, rm.StatusBit.WRITES_UNLOCKED):
                     faults |= 1 << bit
+            comms = _dict(state.get("comms"))
+            if comms.get("storage_ok") is False:
+                faults |= 1 << rm.StatusBit.STORAGE_FULL
+            if any(not _dict(v).get("connected", True) for k, v in _dict(comms.get("links")).items()
+                   if k != self.name):
+                faults |= 1 << rm.StatusBit.LINK_DOWN
             self._faults = faults
             level = _level(state.get("unit_level"))
             if level is not None:
@@ -528,11 +538,16 @@ class ModbusLink(Link):
         rm.put(ir, P("track_count"), _num(s.get("track_count")))
         rm.put(ir, P("last_event_seq"), self._last_seq or None)
         rm.put(ir, P("last_event_time"), self._last_time)
-        rm.put(ir, P("fps"), _num(s.get("fps")))
-        rm.put(ir, P("latency_ms"), _num(s.get("latency_ms")))
+        health = _dict(s.get("health"))
+        figure = lambda key: s.get(key, health.get(key))  # noqa: E731
+        rm.put(ir, P("fps"), _num(figure("fps")))
+        latency = figure("latency_ms")
+        if isinstance(latency, dict):  # Health.snapshot() windowed statistics
+            latency = next((latency[k] for k in ("p90", "p50", "max") if _num(latency.get(k)) is not None), None)
+        rm.put(ir, P("latency_ms"), _num(latency))
         temps = _dict(s.get("temperatures"))
-        rm.put(ir, P("cpu_temp"), _num(temps.get("cpu_c")))
-        rm.put(ir, P("camera_temp"), _num(temps.get("camera_c")))
+        rm.put(ir, P("cpu_temp"), _num(temps.get("cpu_c", figure("cpu_temp_c"))))
+        rm.put(ir, P("camera_temp"), _num(temps.get("camera_c", figure("camera_temp_c"))))
         thr = _dict(s.get("thresholds_m"))
         rm.put(ir, P("alarm_threshold_dm"), _num(thr.get("alarm")))
         rm.put(ir, P("warning_threshold_dm"), _num(thr.get("warning")))
@@ -772,7 +787,13 @@ class ModbusLink(Link):
                     server = transport.build(self._devices(transport))
                     server.decoder = _RequestDecoder()
                     await server.serve_forever(background=True)
+                    was_up = self.connected()
                     transport.server, transport.listening = server, True
+                    if not was_up and self.on_reconnect is not None:
+                        try:
+                            self.on_reconnect()
+                        except Exception as exc:
+                            log.error("modbus: on_reconnect failed: %s", exc)
                     failures = 0
                     log.info("modbus: serving %s, unit id %d", transport.describe, transport.unit_id)
                 except Exception as exc:

@@ -54,6 +54,8 @@ class StatusBit(IntEnum):
     TEMPERATURE_HIGH = 10
     STATE_STALE = 11       # set by the Modbus link: no unit state for more than stale_after_s
     WRITES_UNLOCKED = 12   # set by the Modbus link: a master holds write access (TCP or RTU)
+    DEPTH_ANCHOR_FAILED = 13
+    OTHER_FAULT = 14       # a fault name without a bit of its own (newer software)
 
 
 STATUS_BIT_TEXT = {
@@ -72,6 +74,9 @@ STATUS_BIT_TEXT = {
     StatusBit.STATE_STALE: "the unit published no state for more than 5 s: the registers are stale"
                            " and the heartbeat has stopped",
     StatusBit.WRITES_UNLOCKED: "holding-register writes are unlocked on TCP or RTU",
+    StatusBit.DEPTH_ANCHOR_FAILED: "the depth map could not be anchored to the site: distances are"
+                                   " less certain (wider sigma) until it is",
+    StatusBit.OTHER_FAULT: "a fault without a bit of its own; the unit's log and Zenoh state name it",
 }
 
 

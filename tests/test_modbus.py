@@ -13,6 +13,7 @@ import socket
 import struct
 import subprocess
 import time
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -111,7 +112,8 @@ UNIT_EVENT = {"seq": 41, "time": 1765432100.2, "scope": "unit", "track_id": 17,
               "hazard_class": "excavator", "level": 2, "previous_level": 1}
 
 EXPECTED = {  # engineering values the client must decode after KNOWN_STATE and the two events
-    (rm.INPUT, "status"): (1 << rm.StatusBit.CAMERA_MOVED) | (1 << rm.StatusBit.CONFIG_UNVERIFIED_RULE),
+    (rm.INPUT, "status"): (1 << rm.StatusBit.CAMERA_MOVED) | (1 << rm.StatusBit.CONFIG_UNVERIFIED_RULE)
+                          | (1 << rm.StatusBit.OTHER_FAULT),
     (rm.INPUT, "unit_level"): 2,
     (rm.INPUT, "active_alarms"): 0b11011,  # NOTICE, WARNING, UNACKNOWLEDGED, MACHINERY
     (rm.INPUT, "nearest_distance_m"): 7.25,
@@ -255,6 +257,29 @@ def test_no_hazard_reads_as_the_documented_na_values(make_link, client):
     assert words("nearest_class") == [0] and words("nearest_track_id") == [0xFFFF, 0xFFFF]
     assert words("cpu_temp") == [0x8000] and words("latency_ms") == [0xFFFF]
     assert words("last_event_seq") == [0, 0]
+
+
+def test_state_in_the_shapes_the_daemon_produces(make_link, client):
+    """Health.snapshot() figures at top level or under "health", the bus's "comms" entry."""
+    link, port = make_link()
+    c = client(port)
+    link.publish("state", {"health": {"fps": 9.87, "latency_ms": {"n": 5, "p50": 80.0, "p90": 120.4},
+                                      "cpu_temp_c": 61.04, "camera_temp_c": 48.0},
+                           "faults": ["DEPTH_ANCHOR_FAILED", "IO_BOARD_LOST"],
+                           "comms": {"storage_ok": False,
+                                     "links": {"modbus": {"connected": True},
+                                               "zenoh": {"connected": False}}}})
+    P = partial(rm.point, rm.INPUT)
+    assert read_point(c, P("fps")) == pytest.approx(9.87)
+    assert read_point(c, P("latency_ms")) == 120
+    assert read_point(c, P("cpu_temp")) == pytest.approx(61.0)
+    assert read_point(c, P("camera_temp")) == pytest.approx(48.0)
+    bits = rm.StatusBit
+    assert read_point(c, P("status")) == sum(1 << b for b in (bits.DEPTH_ANCHOR_FAILED, bits.IO_BOARD_LOST,
+                                                             bits.STORAGE_FULL, bits.LINK_DOWN))
+    link.publish("state", {"cpu_temp_c": -5.0, "latency_ms": 33, "faults": []})
+    assert read_point(c, P("cpu_temp")) == pytest.approx(-5.0) and read_point(c, P("latency_ms")) == 33
+    assert read_point(c, P("status")) == 0
 
 
 def test_heartbeat_counts_once_a_second(make_link, client):
@@ -536,15 +561,17 @@ def test_busy_port_is_retried_not_fatal(services, client, caplog):
     port = blocker.getsockname()[1]
     link = ModbusLink(ModbusTcpSection(True, "127.0.0.1", port, UNIT), None, ModbusSection(),
                       retry_s=0.1)
+    woken = []
+    link.on_reconnect = lambda: woken.append(True)  # what the bus does
     try:
         link.start(services)
-        assert not link.connected()
+        assert not link.connected() and not woken
         assert any("cannot serve" in r.getMessage() for r in caplog.records)
         blocker.close()
         deadline = time.monotonic() + 3
         while not link.connected() and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert link.connected()
+        assert link.connected() and woken == [True], "the bus is told to flush what we missed"
         assert not client(port).read_input_registers(0, count=1, device_id=UNIT).isError()
     finally:
         blocker.close()
