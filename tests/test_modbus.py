@@ -905,3 +905,27 @@ def test_rtu_serial_port_lost_and_back(make_link, tmp_path, caplog):
         first.close()
     assert any("lost; reopening" in r.getMessage() for r in caplog.records)
     no_tracebacks(caplog)
+
+
+def test_behind_the_bus(tmp_path, services, client):
+    """The daemon's path: Bus (store first, fan out) -> ModbusLink -> registers."""
+    from comms.bus import Bus
+    from comms.outbox import Outbox
+
+    outbox = Outbox(tmp_path / "outbox.db")
+    port = free_port()
+    link = ModbusLink(ModbusTcpSection(True, "127.0.0.1", port, UNIT), None,
+                      services.store.config.links.modbus, voltage_kv=110)
+    bus = Bus([link], outbox, tick_s=0.1, state_source=lambda: dict(KNOWN_STATE))
+    try:
+        bus.start(services)
+        assert bus.publish("alarm", {"schema": "towerwatch.alarm/1", **TRACK_EVENT})
+        assert bus.publish("alarm", {"schema": "towerwatch.alarm/1", **UNIT_EVENT})
+        time.sleep(0.3)  # a few state ticks
+        c = client(port)
+        check_every_point(c)
+        assert bus.status()["links"]["modbus"] == {"connected": True, "pending": 0}
+    finally:
+        bus.stop()
+        outbox.close()
+    assert not link.connected()
