@@ -1,7 +1,9 @@
 """`towerwatch eval REC --results DIR [--json]`: score a replay against the recording's truth.
 
 distance: per matched object and frame, |d − d_true| / d_true, d taken over the same elements the
-truth measures (conductors and towers), banded by the object's range from the camera;
+truth measures (conductors and towers) with each wire on its nominal curve (the twin's wires hang
+there; alarms use the sag envelope's worst case instead), banded by the object's range from the
+camera;
 alarms: a true breach is the truth distance under the ALARM threshold for ≥ 1 s; it is alarmed
 when the unit level is ALARM within 1 s of the breach starting; a false alarm is a unit entry into
 ALARM whose ALARM period (± 2 s) never had a truth object within the ALARM threshold + 1 m;
@@ -144,7 +146,8 @@ def evaluate(rec: Recording, results: list[dict], events: list[dict], alarm_m, c
         for t_obj, r_obj in pairs:
             d_true = t_obj["nearest"]["distance"]
             dists = r_obj.get("distances") or {}
-            ds = [v["distance_m"] for k, v in dists.items() if k in t_obj.get("distances", {}) and v["distance_m"] is not None]
+            ds = [v.get("nominal_m", v["distance_m"]) for k, v in dists.items()
+                  if k in t_obj.get("distances", {}) and v.get("nominal_m", v["distance_m"]) is not None]
             if not ds or d_true <= 0:
                 continue
             rng = float(np.linalg.norm(np.asarray(t_obj["box3d"]["center"]) - np.asarray(camera_centre)))

@@ -26,9 +26,11 @@ class ElementClearance:
     point_element: np.ndarray
     horizontal_m: float
     vertical_m: float
+    nominal_m: float = float("nan")
 
     def as_dict(self) -> dict:
         return {"element": self.element_id, "kind": self.kind, "distance_m": _num(self.distance_m),
+                "nominal_m": _num(self.nominal_m),
                 "sigma_m": _num(self.sigma_m), "d_low_m": _num(self.d_low_m),
                 "point_object": [_num(v) for v in self.point_object],
                 "point_element": [_num(v) for v in self.point_element],
@@ -76,7 +78,8 @@ def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> n
 
 def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndarray,
             depth_m: float, depth_sigma_m: float, k_sigma: float = 2.0,
-            min_sigma_m: float = 0.05, footprint_m: float = 0.0) -> HazardMeasurement:
+            min_sigma_m: float = 0.05, footprint_m: float = 0.0,
+            nominal: SiteDistances | None = None) -> HazardMeasurement:
     """Clearance of ``points`` (the object's refined cloud plus its box corners, site frame) to
     every element. ``depth_m``/``depth_sigma_m``: the object's fused planar depth and its σ.
 
@@ -84,7 +87,11 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
     estimate fails when the object could pass the conductor within that range), floored at
     ``min_sigma_m`` for the calibration and geometry errors a depth σ does not carry, and combined
     with ``footprint_m``: the size of one pixel at the object's range, since an object's true
-    nearest point can lie between the pixel centres it was sampled at."""
+    nearest point can lie between the pixel centres it was sampled at.
+
+    ``distance_m`` is to the sag envelope's worst case (what alarms use); with ``nominal`` given,
+    ``nominal_m`` is the distance to each wire's nominal curve, the measurement to score against
+    a wire whose actual sag is known (the twin's truth)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     centre = np.asarray(camera_centre, dtype=float)
@@ -96,18 +103,19 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
         return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
     near = distances.query(scale_along_rays(pts, centre, max(depth_m - sig, 0.1 * depth_m) / depth_m))
     far = distances.query(scale_along_rays(pts, centre, (depth_m + sig) / depth_m))
+    nominal_d = {e.element_id: e.distance for e in nominal.query(pts).elements} if nominal is not None else {}
     out = []
     for e, en, ef in zip(base.elements, near.elements, far.elements):
         s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), min_sigma_m),
                            footprint_m))
-        out.append(_clearance(e, s, k_sigma))
+        out.append(_clearance(e, s, k_sigma, nominal_d.get(e.element_id, float("nan"))))
     return HazardMeasurement(tuple(out))
 
 
-def _clearance(e, sigma: float, k_sigma: float) -> ElementClearance:
+def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan")) -> ElementClearance:
     d_low = max(e.distance - k_sigma * sigma, 0.0) if np.isfinite(sigma) else (0.0 if np.isfinite(e.distance) else np.inf)
     return ElementClearance(e.element_id, e.kind, e.distance, sigma, d_low, e.point_object,
-                            e.point_element, e.horizontal, e.vertical)
+                            e.point_element, e.horizontal, e.vertical, nominal_m)
 
 
 def report_to_clearances(report: DistanceReport) -> HazardMeasurement:

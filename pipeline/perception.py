@@ -35,6 +35,7 @@ class HazardClass:
     name: str
     hazard: str
     prior: ClassPrior
+    back_extent_m: float = 0.5
 
 
 def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str, HazardClass]:
@@ -56,12 +57,13 @@ def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str
         s = n.number("height_sigma_m", need, min=0, exclusive_min=True, max=50, unit="m")
         off = n.number("contact_offset_m", 0.0, min=0, max=50, unit="m")
         off_s = n.number("contact_offset_sigma_m", None, min=0, max=50, unit="m")
+        back = n.number("back_extent_m", 0.5, min=0, max=50, unit="m")
         n.finish()
-        if None not in (hazard, off) and (not has_prior or None not in (h, s)):
+        if None not in (hazard, off, back) and (not has_prior or None not in (h, s)):
             out[name] = HazardClass(name, hazard, ClassPrior(
                 height_m=h if has_prior else math.nan, height_sigma_m=s if has_prior else math.nan,
                 height_prior=has_prior, contact_offset_m=off,
-                contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off))
+                contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off), back)
     table.finish()
     root.finish()
     problems.raise_if_any(source)
@@ -325,10 +327,24 @@ class Perception:
         res.box3d = fit_box(points, ground_z=ground_z)
         res.top = highest_point(points)
         query = points if len(points) >= 16 or res.box3d is None else np.vstack([points, res.box3d.corners()])
+        query = np.vstack([query, self._pushed_back(query, self._back_extent(det))])
         footprint = g.z / self.camera.intrinsics.fx
         res.clearance = measure(self.site.distances, query, self.camera.pose.centre, g.z, g.sigma,
-                                self.settings.k_sigma, footprint_m=footprint)
+                                self.settings.k_sigma, footprint_m=footprint,
+                                nominal=self.site.nominal_distances)
         return res
+
+    def _back_extent(self, det: DetectionInput) -> float:
+        known = self.classes.get(det.class_name)
+        return known.back_extent_m if known else 0.5
+
+    def _pushed_back(self, points: np.ndarray, extent: float) -> np.ndarray:
+        """The visible points moved ``extent`` metres further along their viewing rays: where
+        the object's unseen back surface may be."""
+        c = self.camera.pose.centre
+        rel = points - c
+        r = np.linalg.norm(rel, axis=1, keepdims=True)
+        return c + rel * (1.0 + extent / np.maximum(r, 1e-6))
 
     def _box_plane(self, box, z: float) -> np.ndarray:
         """Points of a fronto-parallel plane over the box at planar depth z: the object's extent

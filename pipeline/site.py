@@ -80,6 +80,16 @@ class Site:
             keepouts=list(self.keepouts),
         )
 
+    @cached_property
+    def nominal_distances(self) -> SiteDistances:
+        """The same elements with each conductor on its nominal curve only: the best estimate of
+        where the wire hangs, for measurement accuracy; alarms use ``distances``."""
+        return SiteDistances(
+            conductors=[(c.id, c.curve.sample(0.5)) for c in self.conductors],
+            towers=list(self.towers),
+            keepouts=list(self.keepouts),
+        )
+
     def conductor(self, conductor_id: str) -> Conductor:
         for c in self.conductors:
             if c.id == conductor_id:

@@ -1,0 +1,115 @@
+"""Perception on twin frames with oracle inputs, and its behaviour on bad input."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_host.models_loader import load_hazard_classes
+from pipeline.frame import Frame
+from pipeline.perception import DetectionInput, Perception, truth_detections
+from sim.scenario import load
+from sim.twin import Twin
+
+CLASSES = load_hazard_classes()
+
+
+def twin_frames(name: str, step: int, size=(640, 360), seed: int = 5):
+    tw = Twin(load(name), seed=seed, size=size)
+    for i in range(0, tw.n_frames, step):
+        f = tw.render(i)
+        depth = np.where(np.isfinite(f.depth), f.depth, np.nan).astype(np.float32)
+        yield tw, Frame(i + 1, 1.7e9 + f.t, f.image, depth=depth, truth=f.truth)
+
+
+def oracle_errors(name: str, step: int) -> list[tuple[float, float, float, float]]:
+    """(measured d, true d, range from camera, one pixel's footprint there) of every visible
+    object, d to the wires' nominal curves (where the twin hangs them)."""
+    out, perception = [], None
+    for tw, frame in twin_frames(name, step):
+        if perception is None:
+            perception = Perception(tw.site, tw.size, CLASSES)
+        boxes = truth_detections(frame.truth, CLASSES)
+        result = perception.process(frame, boxes=boxes, depth=frame.depth)
+        truth = {o["id"]: o for o in frame.truth["objects"]}
+        for obj in result.objects:
+            t = truth[obj.detection.truth_id]
+            x1, y1, x2, y2 = obj.detection.box
+            if min(x2 - x1, y2 - y1) < 4:  # slivers at the image edge: skipped, with the reason
+                assert not obj.ok and obj.skipped
+                continue
+            assert obj.ok, obj.skipped
+            d = min(e.nominal_m for e in obj.clearance.elements if e.element_id in t["distances"])
+            rng = np.linalg.norm(np.asarray(t["box3d"]["center"]) - perception.camera.pose.centre)
+            footprint = obj.gcdr.z / perception.camera.intrinsics.fx
+            out.append((d, t["nearest"]["distance"], rng, footprint))
+    return out
+
+
+@pytest.mark.parametrize("scenario", ["crane_breach", "excavator_pass"])
+def test_oracle_boxes_and_depth_measure_within_one_percent(scenario):
+    """With truth boxes and depth the remaining error is the pipeline's own geometry (lifting,
+    rescaling, distance). Relative error is scored where it means something (d_true ≥ 5 m);
+    nearer, the bound is absolute: the object's nearest point is only known to the pixel it
+    was sampled at, so |d − d_true| stays within one pixel's footprint at the object's range."""
+    rows = np.asarray(oracle_errors(scenario, step=10))
+    d, d_true, rng, footprint = rows.T
+    rel = np.abs(d - d_true) / d_true
+    far = d_true >= 5.0
+    print(f"{scenario}: n={len(rows)} median rel {np.median(rel):.4f}, at d_true>=5 m {np.median(rel[far]):.4f}; "
+          f"max |err| {np.max(np.abs(d - d_true)):.3f} m; range {rng.min():.0f}-{rng.max():.0f} m")
+    assert far.sum() >= 10
+    assert np.median(rel[far]) <= 0.01
+    near = ~far
+    assert np.all(np.abs(d - d_true)[near] <= footprint[near] + 0.05)
+
+
+@pytest.fixture(scope="module")
+def one_frame():
+    tw = Twin(load("excavator_pass"), seed=1, size=(320, 180))
+    f = tw.render(tw.n_frames // 2)
+    frame = Frame(1, 1.7e9, f.image, depth=np.where(np.isfinite(f.depth), f.depth, np.nan).astype(np.float32),
+                  truth=f.truth)
+    return Perception(tw.site, tw.size, CLASSES), frame
+
+
+@pytest.mark.parametrize("case", ["nan", "inf", "zeros", "empty_boxes", "border", "tiny", "outside"])
+def test_bad_inputs_give_defined_results(one_frame, case):
+    perception, frame = one_frame
+    h, w = frame.image.shape[:2]
+    boxes = truth_detections(frame.truth, CLASSES) or [DetectionInput((100, 80, 140, 120), "excavator", "machine")]
+    depth = frame.depth
+    if case == "nan":
+        depth = np.full_like(depth, np.nan)
+    elif case == "inf":
+        depth = np.full_like(depth, np.inf)
+    elif case == "zeros":
+        depth = np.zeros_like(depth)
+    elif case == "empty_boxes":
+        boxes = []
+    elif case == "border":
+        boxes = [DetectionInput((0, 0, 40, h), "person", "person")]
+    elif case == "tiny":
+        boxes = [DetectionInput((50, 50, 51, 51), "person", "person")]
+    elif case == "outside":
+        boxes = [DetectionInput((w + 10, h + 10, w + 50, h + 60), "car", "vehicle")]
+    result = perception.process(frame, boxes=boxes, depth=depth)
+    assert len(result.objects) == len(boxes)
+    for obj in result.objects:
+        if not obj.ok:
+            assert obj.skipped, "a dropped object says why"
+        else:
+            near = obj.clearance.nearest
+            assert math.isfinite(near.distance_m) and near.sigma_m > 0
+    result.as_dict()  # JSON-ready whatever happened
+
+
+def test_without_depth_gcdr_ranges_from_geometry(one_frame):
+    """No depth model and no oracle depth: height prior / ground contact still give a range."""
+    perception, frame = one_frame
+    boxes = truth_detections(frame.truth, CLASSES)
+    assert boxes
+    result = perception.process(frame, boxes=boxes)
+    obj = result.objects[0]
+    assert obj.ok and "network" not in obj.gcdr.used and obj.gcdr.used
