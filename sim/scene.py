@@ -439,11 +439,17 @@ class StaticScene:
         fb = FrameBuffer.blank(r.W, r.H)
         r.draw_mesh(fb, m, Light(), colors=np.ones((m.n_faces, 3), np.float32))
         depth = fb.depth.reshape(-1).astype(float)
-        hit = np.isfinite(depth)
         o = r.centre
+        t_all = depth / dz
+        # rays the coarse mesh missed near the camera (faces crossing the near plane are not
+        # drawn): start from the ground height under the camera
+        down = ~np.isfinite(depth) & (dirs[:, 2] < -1e-3)
+        h0 = float(g.height(o[0], o[1]))
+        t_all[down] = (o[2] - h0) / -dirs[down, 2]
+        hit = np.isfinite(t_all) & (t_all > 0)
         d = dirs[hit]
-        t = depth[hit] / dz[hit]
-        for _ in range(6):
+        t = t_all[hit]
+        for _ in range(8):
             p = o + t[:, None] * d
             h = g.height(p[:, 0], p[:, 1])
             n = g.normal_at(p[:, 0], p[:, 1])
@@ -452,8 +458,14 @@ class StaticScene:
             fp = d[:, 2] - np.einsum("ij,ij->i", grad, d[:, :2])
             fp = np.where(np.abs(fp) < 1e-6, -1e-6, fp)
             t = np.maximum(t - f / fp, 0.1)
+        p = o + t[:, None] * d
+        good = np.abs(p[:, 2] - g.height(p[:, 0], p[:, 1])) < 0.005
         out = np.full(len(depth), np.inf)
-        out[hit] = t * dz[hit]
+        idx = np.flatnonzero(hit)
+        out[idx[good]] = t[good] * dz[hit][good]
+        # not converged (grazing rays far out): keep the coarse mesh's depth
+        bad = idx[~good]
+        out[bad] = np.where(np.isfinite(depth[bad]), depth[bad], np.inf)
         return out.astype(np.float32)
 
     def ground_colors(self, P: np.ndarray, depth: np.ndarray, r: Rasterizer) -> np.ndarray:
