@@ -156,9 +156,23 @@ class Twin:
         image = post_process(fb.rgb, fb.depth, self.scenario.conditions, rng)
         truth = self.truth_at(t, fb.ids, placed) if with_truth else {}
         if with_truth:
+            for obj, p in zip(truth["objects"], placed):
+                obj["occlusion"] = self._occlusion(r, p, fb.ids)
+        if with_truth:
             truth["camera"] = {"yaw_deg": round(cam.pose.yaw_deg, 6), "pitch_deg": round(cam.pose.pitch_deg, 6),
                                "roll_deg": round(cam.pose.roll_deg, 6)}
         return RenderedFrame(index, t, image, fb.depth, fb.ids, truth)
+
+    @staticmethod
+    def _occlusion(r: Rasterizer, p: PlacedActor, ids: np.ndarray) -> float | None:
+        """Share of the actor's in-image mesh pixels hidden by something in front (scenery or
+        another actor); None when none of its mesh falls inside the image."""
+        cov = r.coverage(p.geom.mesh)
+        total = int(cov.sum())
+        if total == 0:
+            return None
+        seen = int(np.count_nonzero(cov & (ids == p.ident)))
+        return round(1.0 - seen / total, 4)
 
     # ---------------------------------------------------------------------------- output
     def write(self, out: str | Path, frames: int | None = None, with_depth: bool = False,

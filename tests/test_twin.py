@@ -243,3 +243,13 @@ def test_distances_cover_every_element_and_nearest_is_their_minimum(rendered):
     assert obj["distances"][n["element"]] == n["distance"]
     assert set(obj["keypoints"]) >= {"boom_tip", "hook", "top"}
     assert len(obj["box3d"]["size"]) == 3
+
+
+def test_occlusion_counts_what_hides_an_actor():
+    # a car parked just behind a dump truck, on the same line of sight
+    near = {"class": "dump_truck", "id": 1, "path": [[0.0, -24.0, -50.0, 90.0]]}
+    far = {"class": "car", "id": 2, "path": [[0.0, -22.8, -42.0, 90.0]]}
+    tw = Twin(scenario([near, far]), seed=0)
+    objs = {o["id"]: o for o in tw.render(0).truth["objects"]}
+    assert objs[1]["occlusion"] == 0.0
+    assert objs[2]["occlusion"] > 0.2
