@@ -77,16 +77,21 @@ class Clearance:
             self._coarse.append((poly[:-1], poly[1:], slack))
         self.towers = list(site.towers)
 
-    def _per_point(self, pts: np.ndarray) -> list[np.ndarray]:
-        out = []
+    def _coarse_distance(self, pts: np.ndarray, k: int) -> np.ndarray:
+        """Distance from points to conductor k's coarse polyline (within its slack of exact)."""
+        a, b, _ = self._coarse[k]
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         diag = float(np.linalg.norm(hi - lo))
-        for a, b, slack in self._coarse:
-            # segments whose bounding box can come within reach of the points' box
-            slo, shi = np.minimum(a, b), np.maximum(a, b)
-            gap = np.linalg.norm(np.maximum(0, np.maximum(slo - hi, lo - shi)), axis=1)
-            near = gap <= gap.min() + diag + 1e-6
-            out.append((_brute_segments(pts, a[near], b[near]), slack))
+        # segments whose bounding box can come within reach of the points' box
+        slo, shi = np.minimum(a, b), np.maximum(a, b)
+        gap = np.linalg.norm(np.maximum(0, np.maximum(slo - hi, lo - shi)), axis=1)
+        near = gap <= gap.min() + diag + 1e-6
+        return _brute_segments(pts, a[near], b[near])
+
+    def _per_point(self, pts: np.ndarray) -> list[np.ndarray]:
+        out = []
+        for k, (_, _, slack) in enumerate(self._coarse):
+            out.append((self._coarse_distance(pts, k), slack))
         for t in self.towers:
             d, _ = t.distance(pts)
             out.append((d, 0.0))
@@ -97,14 +102,22 @@ class Clearance:
         if not self.keepouts:
             return {}
         m, ln = geom.mesh, geom.lines
-        pts = [m.vertices, sample_faces(m.vertices[m.faces], 0.5) if m.n_faces else np.zeros((0, 3))]
-        if ln.n:
-            pts.append(sample_segments(ln.a, ln.b, 0.5))
-        P = np.concatenate(pts)
+        V = np.concatenate([m.vertices] + ([ln.a, ln.b] if ln.n else []))
+        if len(V) == 0:
+            return {k.name: None for k in self.keepouts}
+        lo, hi = V.min(axis=0), V.max(axis=0)
         out = {}
         for k in self.keepouts:
-            d, _ = k.distance(P)
-            out[k.name] = round(float(np.min(d)), 4) if len(d) else None
+            fp = k.prism.footprint
+            plo = np.r_[fp.min(axis=0), k.prism.z_min]
+            phi = np.r_[fp.max(axis=0), k.prism.z_max]
+            gap = float(np.linalg.norm(np.maximum(0, np.maximum(plo - hi, lo - phi))))
+            sp = float(np.clip(gap / 4.0, 0.25, 4.0))          # coarser when far: error ~ sp²/(4·gap)
+            pts = [V, sample_faces(m.vertices[m.faces], sp) if m.n_faces else np.zeros((0, 3))]
+            if ln.n:
+                pts.append(sample_segments(ln.a, ln.b, sp))
+            d, _ = k.distance(np.concatenate(pts))
+            out[k.name] = round(float(np.min(d)), 4)
         return out
 
     def samples(self, geom: Geometry) -> list[np.ndarray]:
@@ -138,6 +151,13 @@ class Clearance:
 
     def distances(self, geom: Geometry) -> dict:
         per = self.samples(geom)
+        # conductors: only samples that the coarse polyline puts within twice its slack of the
+        # best can hold the exact minimum; query those against the fine polyline
+        for k, (_, _, slack) in enumerate(self._coarse):
+            p = per[k]
+            if len(p) > 64:
+                dc = self._coarse_distance(p, k)
+                per[k] = p[dc <= dc.min() + 2.0 * slack + 1e-9]
         elements = [sd.query(p).elements[0] for sd, p in zip(self.exact, per)]
         dist = {e.element_id: round(float(e.distance), 4) for e in elements}
         n = min(elements, key=lambda e: e.distance) if elements else None
