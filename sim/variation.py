@@ -28,9 +28,15 @@ def lighting(c: Conditions) -> tuple[Light, Sky]:
         sky = Sky(np.array([0.92, 0.62, 0.42]), np.array([0.25, 0.32, 0.55]), np.array([0.75, 0.55, 0.50]))
         return light, sky
     el = c.sun_elevation_deg
-    light = Light(sun_dir=sun_direction(c.sun_azimuth_deg, el), sun_rgb=np.array([1.0, 0.96, 0.88]) * 0.85,
-                  ambient_rgb=np.array([0.36, 0.40, 0.47]))
-    sky = Sky(np.array([0.80, 0.85, 0.92]), np.array([0.36, 0.55, 0.86]), np.array([0.96, 0.96, 0.97]))
+    wet = float(np.clip(c.rain, 0.0, 1.0))
+    # rain comes with overcast: weaker direct sun, greyer sky
+    light = Light(sun_dir=sun_direction(c.sun_azimuth_deg, el),
+                  sun_rgb=np.array([1.0, 0.96, 0.88]) * 0.85 * (1.0 - 0.7 * wet),
+                  ambient_rgb=np.array([0.36, 0.40, 0.47]) * (1.0 + 0.15 * wet))
+    grey = np.array([0.62, 0.64, 0.67])
+    sky = Sky(np.array([0.80, 0.85, 0.92]) * (1 - wet) + grey * wet,
+              np.array([0.36, 0.55, 0.86]) * (1 - wet) + grey * 0.85 * wet,
+              np.array([0.96, 0.96, 0.97]) * (1 - 0.35 * wet))
     return light, sky
 
 
