@@ -22,14 +22,23 @@ registers is all-or-nothing. Exception codes:
     06 SERVER_DEVICE_BUSY   unlock refused for 60 s after 5 wrong codes in a row
     0B GATEWAY_TARGET_FAILED_TO_RESPOND   (TCP) a unit id other than links.modbus_tcp.unit_id
 
+Write access (the unlock register) belongs to one master: a TCP client's IP address, or the RTU
+line; five wrong codes lock the unlock register of that transport for a minute.
+
 On RTU a request for another unit id (or broadcast, id 0) gets no answer at all: the line is
 shared, another slave owns that address. pymodbus' own handling of an unknown id (a traceback,
 then SERVER_DEVICE_FAILURE) is never reached: a catch-all device (id 0) refuses such requests, and
 every request class checks its unit id before it touches the datastore.
+
+Three pymodbus 3.16 behaviours are corrected here (each has a test): pipelined TCP requests were
+dropped after the first (_TcpHandler), RTU line noise could leave the server deaf to retries
+(_RtuHandler: silence resynchronises), and a vanished serial port left a dead server that
+reported nothing (the link reopens it).
 """
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import logging
 import math
 import re
@@ -234,6 +243,10 @@ class _RtuHandler(ServerRequestHandler):
         super().datagram_received(data, addr)
 
 
+# the TCP master whose request is being answered (its IP address): write access is per master
+_PEER: contextvars.ContextVar[str | None] = contextvars.ContextVar("modbus_peer", default=None)
+
+
 class _TcpHandler(ServerRequestHandler):
     """pymodbus decodes one frame per received chunk, keeps one request slot and empties its
     receive buffer whenever it sends: of several requests in one TCP segment only the first was
@@ -257,12 +270,22 @@ class _TcpHandler(ServerRequestHandler):
         return used
 
     async def handle_request(self) -> None:
+        token = _PEER.set(self._peer_ip())
         try:
             await super().handle_request()
         finally:
+            _PEER.reset(token)
             self._busy = False
             if self.recv_buffer:
                 self.datagram_received(b"", self.last_addr)
+
+
+    def _peer_ip(self) -> str | None:
+        try:
+            peer = self.transport.get_extra_info("peername")
+            return str(peer[0]) if peer else None
+        except Exception:
+            return None
 
 
 class _TcpServer(ModbusTcpServer):
@@ -581,8 +604,14 @@ class ModbusLink(Link):
                 rm.put(image, rm.point(rm.HOLDING, "unlock"), self._unlock_left(source))
             registers[:len(image)] = image  # both blocks start at address 0 (start == 0)
 
+    @staticmethod
+    def _who(source: str) -> str:
+        """Whose write access: the RTU line, or one TCP master (by IP address)."""
+        peer = _PEER.get()
+        return f"{source} {peer}" if peer else source
+
     def _unlock_left(self, source: str) -> int:
-        left = self._unlocked_until.get(source, 0.0) - time.monotonic()
+        left = self._unlocked_until.get(self._who(source), 0.0) - time.monotonic()
         return max(0, math.ceil(left)) if left > 0 else 0
 
     async def _action(self, source: str, function_code: int, start: int, address: int,
@@ -628,7 +657,7 @@ class ModbusLink(Link):
         if first.name == "acknowledge":
             return self._acknowledge(source, first.decode_raw(parts[0][1]))
         now = time.monotonic()
-        if self._unlocked_until.get(source, 0.0) <= now:
+        if self._unlocked_until.get(self._who(source), 0.0) <= now:
             self._refused(source, "write while locked", ExcCodes.ILLEGAL_FUNCTION)
             return ExcCodes.ILLEGAL_FUNCTION
         with self._lock:
@@ -644,7 +673,7 @@ class ModbusLink(Link):
         except ConfigError as exc:
             self._refused(source, f"config {changes}: {exc}", ExcCodes.ILLEGAL_VALUE)
             return ExcCodes.ILLEGAL_VALUE
-        log.info("%s: config changed: %s", source, changes)
+        log.info("%s: config changed: %s", self._who(source), changes)
         if isinstance(new_config, dict):
             with self._lock:
                 rm.encode_config(self._hr, new_config, self._voltage_kv)
@@ -660,7 +689,7 @@ class ModbusLink(Link):
         now = time.monotonic()
         with self._lock:
             if value == 0:
-                self._unlocked_until.pop(source, None)
+                self._unlocked_until.pop(self._who(source), None)
                 self._recompute()
                 return None
             if self.modbus.unlock_code == 0:
@@ -682,9 +711,9 @@ class ModbusLink(Link):
                     self._refused(source, "unlock: wrong code", ExcCodes.ILLEGAL_VALUE)
                 return ExcCodes.ILLEGAL_VALUE
             self._unlock_failures[source] = 0
-            self._unlocked_until[source] = now + self.modbus.unlock_timeout_s
+            self._unlocked_until[self._who(source)] = now + self.modbus.unlock_timeout_s
             self._recompute()
-        log.info("%s: writes unlocked for %.0f s", source, self.modbus.unlock_timeout_s)
+        log.info("%s: writes unlocked for %.0f s", self._who(source), self.modbus.unlock_timeout_s)
         return None
 
     def _acknowledge(self, source: str, seq: int) -> ExcCodes | None:

@@ -53,7 +53,7 @@ class StatusBit(IntEnum):
     CLOCK_UNSYNCED = 9
     TEMPERATURE_HIGH = 10
     STATE_STALE = 11       # set by the Modbus link: no unit state for more than stale_after_s
-    WRITES_UNLOCKED = 12   # set by the Modbus link: a master holds write access (TCP or RTU)
+    WRITES_UNLOCKED = 12   # set by the Modbus link: a master holds write access
     DEPTH_ANCHOR_FAILED = 13
     OTHER_FAULT = 14       # a fault name without a bit of its own (newer software)
 
@@ -73,7 +73,7 @@ STATUS_BIT_TEXT = {
     StatusBit.TEMPERATURE_HIGH: "CPU or camera temperature above its limit",
     StatusBit.STATE_STALE: "the unit published no state for more than 5 s: the registers are stale"
                            " and the heartbeat has stopped",
-    StatusBit.WRITES_UNLOCKED: "holding-register writes are unlocked on TCP or RTU",
+    StatusBit.WRITES_UNLOCKED: "a master (TCP or RTU) holds write access (40001)",
     StatusBit.DEPTH_ANCHOR_FAILED: "the depth map could not be anchored to the site: distances are"
                                    " less certain (wider sigma) until it is",
     StatusBit.OTHER_FAULT: "a fault without a bit of its own; the unit's log and Zenoh state name it",
@@ -317,10 +317,10 @@ INPUT_POINTS: tuple[Point, ...] = (
 )
 
 HOLDING_POINTS: tuple[Point, ...] = (
-    _hr(0, "unlock", "u16", "write the unlock code (links.modbus.unlock_code) to allow writes for"
-        " links.modbus.unlock_timeout_s on this transport; write 0 to lock again. Reads the"
-        " seconds of write access left (0 = locked), never the code", unit="s", writable=True,
-        command=True),
+    _hr(0, "unlock", "u16", "write the unlock code (links.modbus.unlock_code) to allow writes from"
+        " this master (TCP: its IP address; RTU: the line) for links.modbus.unlock_timeout_s;"
+        " write 0 to lock again. Reads the seconds of write access left (0 = locked), never the"
+        " code", unit="s", writable=True, command=True),
     _hr(1, "acknowledge", "u32", "write the sequence number of the last alarm event you have seen"
         " (30013-30014) to acknowledge it and every earlier one; reads the acknowledged sequence"
         " number. Needs no unlock: it changes no setting and silences nothing", writable=True,

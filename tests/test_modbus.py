@@ -929,3 +929,26 @@ def test_behind_the_bus(tmp_path, services, client):
         bus.stop()
         outbox.close()
     assert not link.connected()
+
+
+def test_write_access_belongs_to_the_master_that_unlocked(make_link, store):
+    link, port = make_link()
+    a = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+    b = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0, source_address=("127.0.0.2", 0))
+    try:
+        assert a.connect() and b.connect()
+        unlock(a)
+        before = files(store)
+        rr = b.write_register(3, 46, device_id=UNIT)
+        assert rr.isError() and rr.exception_code == 1, "another master stays locked"
+        assert files(store) == before
+        assert b.read_holding_registers(0, count=1, device_id=UNIT).registers == [0]
+        assert a.read_holding_registers(0, count=1, device_id=UNIT).registers[0] > 0
+        assert b.read_input_registers(1, count=1, device_id=UNIT).registers[0] & (1 << rm.StatusBit.WRITES_UNLOCKED)
+        a.close()  # a new connection from the same master keeps its access
+        a = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+        assert a.connect()
+        assert not a.write_register(3, 46, device_id=UNIT).isError()
+    finally:
+        a.close()
+        b.close()
