@@ -25,6 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="measure speed and memory on this machine")
     p.add_argument("--site", default=str(DEFAULT_SITE), help="site file for the geometry figures")
     p.add_argument("--repeat", type=int, default=7, help="timed repetitions per figure")
+    p.add_argument("--recording", help="recording to run the pipeline on (default: render "
+                                       "crane_breach at 640x360 into a temporary folder)")
+    p.add_argument("--frames", type=int, default=150, help="pipeline frames to time")
+    p.add_argument("--config", default=None, help="unit config whose models to use (default: bundled)")
+    p.add_argument("--geometry-only", action="store_true", help="skip the pipeline figures")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 
@@ -64,11 +69,15 @@ def geometry_figures(site_path: str, repeat: int) -> dict[str, dict[str, float]]
 
 
 def run(args: argparse.Namespace) -> int:
-    result = {
+    result: dict = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "processor": platform.machine()},
         "geometry": geometry_figures(args.site, args.repeat),
     }
+    if not args.geometry_only:
+        from .bench_pipeline import pipeline_figures
+
+        result.update(pipeline_figures(args.recording, args.frames, args.config))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if args.json:
         print(json.dumps(result, indent=2))
@@ -78,5 +87,13 @@ def run(args: argparse.Namespace) -> int:
         if name.startswith("_"):
             continue
         print(f"  {name:<36} median {fig['median']:9.2f} ms   p90 {fig['p90']:9.2f} ms")
+    if "fps" in result:
+        print(f"pipeline on {result['recording']} ({result['frames']} frames, {result['inputs']})")
+        for name, fig in result["stages_ms"].items():
+            print(f"  {name:<36} median {fig['median']:9.2f} ms   p90 {fig['p90']:9.2f} ms")
+        print(f"  frames/s {result['fps']:.1f}; outside inference {100 * result['outside_inference_share']:.0f} % "
+              f"of frame time")
+        b = result["baseline"]
+        print(f"  baseline {b['name']}: {b['fps']:.1f} frames/s; speed-up {result['speedup_vs_baseline']:.1f}x")
     print(f"  peak RSS {result['peak_rss_mb']:.0f} MB")
     return 0

@@ -101,15 +101,33 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
     sig = float(depth_sigma_m) if np.isfinite(depth_sigma_m) and depth_sigma_m >= 0 else np.inf
     if np.isinf(sig):
         return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
-    near = distances.query(scale_along_rays(pts, centre, max(depth_m - sig, 0.1 * depth_m) / depth_m))
-    far = distances.query(scale_along_rays(pts, centre, (depth_m + sig) / depth_m))
-    nominal_d = {e.element_id: e.distance for e in nominal.query(pts).elements} if nominal is not None else {}
+    cand = _candidates(pts, base, reach_m=sig * 1.5 + 2.0)
+    near = distances.query(scale_along_rays(cand, centre, max(depth_m - sig, 0.1 * depth_m) / depth_m))
+    far = distances.query(scale_along_rays(cand, centre, (depth_m + sig) / depth_m))
+    nominal_d = {e.element_id: e.distance for e in nominal.query(cand).elements} if nominal is not None else {}
     out = []
     for e, en, ef in zip(base.elements, near.elements, far.elements):
         s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), min_sigma_m),
                            footprint_m))
         out.append(_clearance(e, s, k_sigma, nominal_d.get(e.element_id, float("nan"))))
     return HazardMeasurement(tuple(out))
+
+
+def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: int = 256) -> np.ndarray:
+    """The object points around each element's nearest approach: where the nearest point can be
+    once the object moves by its depth σ (a small rigid scaling), so the σ and nominal-curve
+    queries need not run over the whole cloud."""
+    keep = np.zeros(len(pts), dtype=bool)
+    for e in base.elements:
+        if e.point_index < 0:
+            continue
+        d2 = np.sum((pts - pts[e.point_index]) ** 2, axis=1)
+        close = np.flatnonzero(d2 <= reach_m * reach_m)
+        if len(close) > limit:
+            close = close[np.argsort(d2[close])[:limit]]
+        keep[close] = True
+        keep[e.point_index] = True
+    return pts[keep]
 
 
 def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan")) -> ElementClearance:
