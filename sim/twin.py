@@ -22,7 +22,7 @@ from .mesh import Lines, Mesh
 from .raster import Rasterizer
 from .recording import RecordingWriter
 from .scenario import Scenario
-from .scene import StaticLayer, StaticScene
+from .scene import StaticLayer, StaticScene, sample_tex
 from .truth import Clearance, object_truth
 from .variation import camera_offsets, lighting, post_process
 
@@ -47,6 +47,7 @@ class PlacedActor:
     heading: float
     geom: A.Geometry
     key: tuple = ()
+    origin: np.ndarray | None = None       # where the actor stands (site frame)
 
 
 class Twin:
@@ -102,7 +103,7 @@ class Twin:
             geom = A.place(geom, x, y, z, h, a.ident)
             key = (a.ident, round(x, 6), round(y, 6), round(z, 6), round(h, 6),
                    tuple(sorted((k, round(v, 6)) for k, v in joints.items())))
-            out.append(PlacedActor(a, a.cls, a.ident, h, geom, key))
+            out.append(PlacedActor(a, a.cls, a.ident, h, geom, key, np.array([x, y, z])))
         return out
 
     def clearance_of(self, pa: PlacedActor) -> dict:
@@ -151,6 +152,7 @@ class Twin:
                     shadow = cov.astype(np.float32)
                 fb.rgb -= layer.ground_direct * shadow[..., None]
             r.draw_mesh(fb, mesh, L)
+            self._weather_actors(r, fb, placed)
             r.draw_lines(fb, lines, L)
         rng = np.random.default_rng([self.seed, index, 17])
         image = post_process(fb.rgb, fb.depth, self.scenario.conditions, rng)
@@ -162,6 +164,35 @@ class Twin:
             truth["camera"] = {"yaw_deg": round(cam.pose.yaw_deg, 6), "pitch_deg": round(cam.pose.pitch_deg, 6),
                                "roll_deg": round(cam.pose.roll_deg, 6)}
         return RenderedFrame(index, t, image, fb.depth, fb.ids, truth)
+
+    def _weather_actors(self, r: Rasterizer, fb, placed: list[PlacedActor]) -> None:
+        """Surface texture on actor pixels, fixed to the actor's own frame so it moves with it:
+        fine wear/dirt noise, and mud and grime darkening towards the ground."""
+        flat = fb.ids.reshape(-1)
+        pix = np.flatnonzero(flat)
+        if pix.size == 0:
+            return
+        dirs, dz = r.pixel_rays()
+        depth = fb.depth.reshape(-1)[pix].astype(float)
+        P = r.centre + (depth / dz[pix])[:, None] * dirs[pix]
+        gain = np.ones(pix.size, np.float32)
+        ids = flat[pix]
+        tex_a, tex_b = self.scene.tex[0], self.scene.tex[1]
+        for p in placed:
+            sel = ids == p.ident
+            if not sel.any():
+                continue
+            R = A.heading_rotation(p.heading)
+            local = (P[sel] - p.origin) @ R
+            n1 = sample_tex(tex_a, local[:, 0] + 0.6 * local[:, 2], local[:, 1] - 0.4 * local[:, 2], 2.5)
+            n2 = sample_tex(tex_b, local[:, 0] * 1.3 + local[:, 2], local[:, 1] + 0.8 * local[:, 2], 9.0)
+            g = 1.0 + 0.05 * n1 + 0.04 * n2
+            if p.cls not in A.FLYING and p.cls != "person":
+                h = local[:, 2]
+                g *= 1.0 - 0.22 * np.clip(1.0 - h / 1.2, 0.0, 1.0)
+            gain[sel] = g
+        rgb = fb.rgb.reshape(-1, 3)
+        rgb[pix] *= gain[:, None]
 
     @staticmethod
     def _occlusion(r: Rasterizer, p: PlacedActor, ids: np.ndarray) -> float | None:
