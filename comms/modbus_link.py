@@ -566,7 +566,8 @@ class ModbusLink(Link):
         rm.put(ir, P("fps"), _num(figure("fps")))
         latency = figure("latency_ms")
         if isinstance(latency, dict):  # Health.snapshot() windowed statistics
-            latency = next((latency[k] for k in ("p90", "p50", "max") if _num(latency.get(k)) is not None), None)
+            latency = next((latency[k] for k in ("p90", "p50", "max")
+                            if _num(latency.get(k)) is not None), None)
         rm.put(ir, P("latency_ms"), _num(latency))
         temps = _dict(s.get("temperatures"))
         rm.put(ir, P("cpu_temp"), _num(temps.get("cpu_c", figure("cpu_temp_c"))))

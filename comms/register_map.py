@@ -534,7 +534,8 @@ def markdown_table() -> str:
     for table, title in ((INPUT, "Input registers (FC04, read-only)"),
                          (HOLDING, "Holding registers (FC03 read, FC06/FC16 write)")):
         lines += [f"### {title}", "",
-                  "| number | wire address | name | type | unit | scale | raw range | n/a | R/W | config key | description |",
+                  "| number | wire address | name | type | unit | scale | raw range | n/a | R/W |"
+                  " config key | description |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for p in (p for p in POINTS if p.table == table):
             num = f"{p.number}" if p.width == 1 else f"{p.number}-{p.number + 1}"

@@ -780,7 +780,8 @@ def random_frame(rng: random.Random) -> bytes:
         frame = full[:rng.randrange(1, len(full))]
     else:
         frame = mbap(tid, uid, request()) + bytes(rng.randrange(256) for _ in range(rng.randint(1, 8)))
-    if frame[7:8] == b"\x06" and frame[8:10] == b"\x00\x00" and frame[10:12] == struct.pack(">H", UNLOCK_CODE):
+    if frame[7:8] == b"\x06" and frame[8:10] == b"\x00\x00" \
+            and frame[10:12] == struct.pack(">H", UNLOCK_CODE):
         frame = frame[:10] + struct.pack(">H", UNLOCK_CODE + 1) + frame[12:]
     return frame
 
@@ -944,7 +945,8 @@ def test_write_access_belongs_to_the_master_that_unlocked(make_link, store):
         assert files(store) == before
         assert b.read_holding_registers(0, count=1, device_id=UNIT).registers == [0]
         assert a.read_holding_registers(0, count=1, device_id=UNIT).registers[0] > 0
-        assert b.read_input_registers(1, count=1, device_id=UNIT).registers[0] & (1 << rm.StatusBit.WRITES_UNLOCKED)
+        status = b.read_input_registers(1, count=1, device_id=UNIT).registers[0]
+        assert status & (1 << rm.StatusBit.WRITES_UNLOCKED)
         a.close()  # a new connection from the same master keeps its access
         a = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
         assert a.connect()
