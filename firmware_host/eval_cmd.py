@@ -27,6 +27,8 @@ from pipeline.site import load_site_text
 from sim.recording import Recording, RecordingError
 
 from .config_cmd import DEFAULT_CONFIG
+from .models_loader import load_hazard_classes
+from .processing import ALARM_HAZARDS
 
 RANGE_BANDS = ((0, 10), (10, 40), (40, 80), (80, 120), (120, 1e9))
 BREACH_MIN_S = 1.0
@@ -56,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     table = load_clearance_file()
     alarm_m = lambda cls: thresholds_for(store.config.alarm, table, site.voltage_kv, cls).alarm_m  # noqa: E731
-    score = evaluate(rec, results, events, alarm_m, site.camera.pose.centre)
+    classes = load_hazard_classes()
+    alarmable = {name for name, c in classes.items() if c.hazard in ALARM_HAZARDS}
+    score = evaluate(rec, results, events, alarm_m, site.camera.pose.centre, alarmable)
     if args.json:
         print(json.dumps(score, indent=2))
     else:
@@ -126,7 +130,10 @@ def _alarm_intervals(timeline: list[tuple[float, str]], t_end: float) -> list[In
     return out
 
 
-def evaluate(rec: Recording, results: list[dict], events: list[dict], alarm_m, camera_centre) -> dict[str, Any]:
+def evaluate(rec: Recording, results: list[dict], events: list[dict], alarm_m, camera_centre,
+             alarmable: set[str] | None = None) -> dict[str, Any]:
+    """``alarmable``: the classes whose breaches count (default all); others (birds) are scored
+    for distance and detection only."""
     truth = rec.truth_by_seq
     rows_by_seq = {r["seq"]: r for r in results}
     times = {e.seq: e.t for e in rec.frame_index}
@@ -136,7 +143,7 @@ def evaluate(rec: Recording, results: list[dict], events: list[dict], alarm_m, c
     for seq, row in sorted(rows_by_seq.items()):
         t_objs = [o for o in truth.get(seq, {}).get("objects", []) if o.get("visible") and o.get("box2d")]
         for o in truth.get(seq, {}).get("objects", []):
-            if o.get("nearest"):
+            if o.get("nearest") and (alarmable is None or o.get("class") in alarmable):
                 per_object.setdefault(o["id"], []).append((times.get(seq, row["t"]), o["nearest"]["distance"], o["class"]))
         r_objs = row.get("objects", [])
         pairs = match(t_objs, r_objs)

@@ -19,6 +19,9 @@ from pipeline.unit_config import AlarmSection, ModelsSection
 
 from .models_loader import Models, load_depth, load_detector, load_hazard_classes, load_ppcdo
 
+# Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
+ALARM_HAZARDS = frozenset({"machine", "vehicle", "person", "foreign_object"})
+
 
 def load_models(section: ModelsSection, resolve, *, detector: str | None = None,
                 depth: str | None = None, ppcdo: str | None = None, use_config: bool = True) -> Models:
@@ -68,6 +71,10 @@ class UnitProcessor:
         self.oracle_depth = oracle_depth
         self._reference_set = False
 
+    def hazard_kind(self, hazard_class: str) -> str:
+        known = self.classes.get(hazard_class)
+        return known.hazard if known else "machine"  # an unknown class is treated as a hazard
+
     def thresholds(self, hazard_class: str | None = None) -> Thresholds:
         return self.policy.thresholds(hazard_class)
 
@@ -84,7 +91,8 @@ class UnitProcessor:
         if self.oracle_depth and depth is None:
             raise ValueError(f"frame {frame.seq}: --oracle-depth needs a recording with depth/")
         result = self.perception.process(frame, boxes=boxes, depth=depth)
-        measurements = [m for t in result.tracks if (m := t.to_measurement()) is not None]
+        measurements = [m for t in result.tracks if (m := t.to_measurement()) is not None
+                        and self.hazard_kind(m.hazard_class) in ALARM_HAZARDS]
         events = self.policy.update(frame.t_capture, measurements)
         return StepOutput(result, events, self.policy.track_levels(), self.policy.unit_level)
 
