@@ -370,7 +370,8 @@ class ZenohLink(Link):
             return False
         try:
             if isinstance(payload, (bytes, bytearray, memoryview)):
-                data, enc = bytes(payload), (_JPEG if topic.startswith("snapshot/") else zenoh.Encoding.ZENOH_BYTES)
+                data = bytes(payload)
+                enc = _JPEG if topic.startswith("snapshot/") else zenoh.Encoding.ZENOH_BYTES
             else:
                 if "schema" not in payload:
                     payload = {"schema": DEFAULT_SCHEMAS.get(topic, f"towerwatch.{topic.split('/')[0]}/1"),

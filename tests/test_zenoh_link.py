@@ -121,8 +121,9 @@ def test_alarms_state_at_1hz_and_liveliness(tmp_path: Path, router: Router, watc
     u = start_unit(tmp_path, router, tick_s=1.0, state_source=lambda: {"fps": 14.8, "level": "NONE"})
     try:
         col = subscribed(watcher, router, f"{u.prefix}/**", f"{u.prefix}/probe", u.link)
-        assert wait_until(lambda: [str(r.ok.key_expr) for r in
-                                   watcher.liveliness().get(f"{u.prefix}/**", timeout=1) if r.ok] == [u.base], 5)
+        def tokens() -> list[str]:
+            return [str(r.ok.key_expr) for r in watcher.liveliness().get(f"{u.prefix}/**", timeout=1) if r.ok]
+        assert wait_until(lambda: tokens() == [u.base], 5)
         for s in range(1, 6):
             assert u.bus.publish("alarm", alarm(s))
         assert wait_until(lambda: len(alarms_of(col, u.base)) == 5, 5)
@@ -243,6 +244,7 @@ INVALID_SETS = [
     (b'[1, 2]', "JSON object"),
     (b'"alarm.raise_s=1"', "JSON object"),
     (b'{}', "JSON object"),
+    (b'{"alarm.raise_s": 1, "note": "' + b"x" * 70_000 + b'"}', "byte limit"),
 ]
 
 
@@ -373,6 +375,25 @@ def test_mutual_tls(certs: tuple[Path, Path]):
             with pytest.raises(zenoh.ZError):
                 client(r.endpoint, transport={"link": {"tls": tls}}).close()
         sub.undeclare()
+    finally:
+        for link in links:
+            link.stop()
+        r.stop()
+
+
+def test_user_password(tmp_path: Path):
+    users = tmp_path / "users.txt"
+    users.write_text("u1:s3cret\n")
+    r = Router(auth={"usrpwd": {"dictionary_file": str(users)}}).start()
+    prefix = unique_prefix()
+    links = [make_link(r.endpoint, prefix, user=user, password=pw)
+             for user, pw in (("u1", "s3cret"), ("u1", "wrong"), ("", ""))]
+    try:
+        for link in links:
+            link.start(None)
+        assert wait_until(links[0].connected, 5), "right password: connected"
+        time.sleep(1.0)
+        assert not links[1].connected() and not links[2].connected(), "wrong or no password: refused"
     finally:
         for link in links:
             link.stop()

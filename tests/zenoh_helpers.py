@@ -8,7 +8,6 @@ uses a Python callback (FIFO channels only), so a forgotten session cannot hang 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -74,10 +73,11 @@ class Router:
     simulate a router outage."""
 
     def __init__(self, port: int | None = None, tls: dict[str, Any] | None = None,
-                 lease_ms: int | None = None):
+                 lease_ms: int | None = None, auth: dict[str, Any] | None = None):
         self.port = port or free_port()
         self.tls = tls
         self.lease_ms = lease_ms
+        self.auth = auth
         self.session: zenoh.Session | None = None
 
     @property
@@ -90,7 +90,10 @@ class Router:
             link["tls"] = self.tls
         if self.lease_ms:
             link["tx"] = {"lease": self.lease_ms, "keep_alive": 4}
-        extra = {"transport": {"link": link}} if link else {}
+        transport: dict[str, Any] = {"link": link} if link else {}
+        if self.auth:
+            transport["auth"] = self.auth
+        extra = {"transport": transport} if transport else {}
         deadline = time.monotonic() + 5
         while True:
             try:
