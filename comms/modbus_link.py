@@ -76,6 +76,7 @@ log = logging.getLogger(__name__)
 SOURCE_TCP = "modbus-tcp"
 SOURCE_RTU = "modbus-rtu"
 MAX_UNLOCK_FAILURES = 5
+MAX_TRACKS = 1000
 UNLOCK_LOCKOUT_S = 60.0
 LEVEL_NAMES = {"NONE": 0, "NOTICE": 1, "WARNING": 2, "ALARM": 3}
 
@@ -357,7 +358,8 @@ class ModbusLink(Link):
         self._unit_level = 0
         self._tracks: dict[Any, tuple[str | None, int]] = {}
         self._snapshot: dict[str, Any] = {}
-        self._last_seq = 0
+        self._last_seq = 0          # shown in 30013: the newest seq heard of (event or state)
+        self._applied_seq = 0       # the newest alarm event applied to the registers
         self._last_time: float | None = None
         self._raise_seq = 0
         self._acked_seq = 0
@@ -473,6 +475,8 @@ class ModbusLink(Link):
             level = _level(state.get("unit_level"))
             if level is not None:
                 self._unit_level = level
+            if state.get("track_count") == 0:
+                self._tracks.clear()  # nothing tracked: no category can be at a level
             seq = state.get("last_event_seq")
             if isinstance(seq, int) and not isinstance(seq, bool) and seq > self._last_seq:
                 self._last_seq = seq
@@ -492,10 +496,12 @@ class ModbusLink(Link):
         if level is None:
             raise ValueError(f"alarm event {seq}: bad level {event.get('level')!r}")
         with self._lock:
-            if seq <= self._last_seq:
+            if seq <= self._applied_seq:
                 return  # a replay of what the registers already show
-            self._last_seq = seq
-            self._last_time = _num(event.get("time"))
+            self._applied_seq = seq
+            if seq >= self._last_seq:
+                self._last_seq = seq
+                self._last_time = _num(event.get("time"))
             if event.get("scope") == "unit":
                 self._unit_level = level
                 previous = _level(event.get("previous_level"))
@@ -503,10 +509,11 @@ class ModbusLink(Link):
                     self._raise_seq = seq
             elif event.get("scope") == "track":
                 tid = event.get("track_id")
-                if level == 0:
-                    self._tracks.pop(tid, None)
-                else:
+                self._tracks.pop(tid, None)
+                if level > 0:
                     self._tracks[tid] = (event.get("hazard_class"), level)
+                    while len(self._tracks) > MAX_TRACKS:  # a track whose clear never came
+                        self._tracks.pop(next(iter(self._tracks)))
             self._recompute()
 
     def _status_bits(self, now: float) -> int:

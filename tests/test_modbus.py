@@ -472,6 +472,24 @@ def test_acknowledge(make_link, client):
     assert read_point(c, rm.point(rm.INPUT, "unit_level")) == 3
 
 
+def test_events_behind_the_state_still_apply_and_tracks_clear(make_link, client):
+    """The state may already name a newer seq (a config event, a backlog still being resent):
+    an alarm event the registers have not applied yet is still applied."""
+    link, port = make_link()
+    c = client(port)
+    link.publish("state", {**KNOWN_STATE, "last_event_seq": 50, "last_event_time": 1765432200.0})
+    publish_known(link)  # events 40 and 41 arrive after it
+    alarms = rm.point(rm.INPUT, "active_alarms")
+    assert read_point(c, alarms) & (1 << rm.AlarmBit.MACHINERY)
+    assert read_point(c, rm.point(rm.INPUT, "last_event_seq")) == 50
+    link.publish("alarm", {**TRACK_EVENT, "seq": 51, "level": 0, "reason": "lost"})
+    assert not read_point(c, alarms) & (1 << rm.AlarmBit.MACHINERY)
+    link.publish("alarm", {**TRACK_EVENT, "seq": 52, "track_id": 18, "hazard_class": "kite"})
+    assert read_point(c, alarms) & (1 << rm.AlarmBit.AIRBORNE)
+    link.publish("state", {**KNOWN_STATE, "track_count": 0})
+    assert not read_point(c, alarms) & (1 << rm.AlarmBit.AIRBORNE), "no track, no category"
+
+
 def test_config_changed_elsewhere_shows_in_holding_registers(make_link, client, store):
     link, port = make_link()
     c = client(port)
