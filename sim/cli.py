@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--list", action="store_true", help="list the bundled scenarios, one line each")
     p.add_argument("--out", type=Path, help="recording folder to write (replaced if it holds a recording)")
     p.add_argument("--seed", type=int, default=0, help="random seed (scenery, styles, noise); default 0")
-    p.add_argument("--frames", type=int, default=None, help="render only the first N frames")
+    p.add_argument("--frames", type=int, default=None,
+                   help="render only the first N frames (with --dataset: frames per scene, default 1)")
     p.add_argument("--size", type=_size, default=None, help="image size WxH (default: the scenario's)")
     p.add_argument("--with-depth", action="store_true", help="also write metric depth PNGs")
     p.add_argument("--with-masks", action="store_true", help="also write instance-id mask PNGs")

@@ -144,3 +144,15 @@ def test_dataset_writes_random_scenes_with_truth(tmp_path):
         for o in f.truth["objects"]:
             assert o["class"] in CLASSES and set(o["distances"]) and o["nearest"]["distance"] >= 0
         load_site_text(rec.site_text)
+
+
+def test_register_adds_the_sim_subcommand(capsys):
+    import argparse
+
+    from sim.cli import register
+
+    parser = argparse.ArgumentParser(prog="towerwatch")
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["sim", "--list"])
+    assert args.func(args) == 0
+    assert "crane_breach" in capsys.readouterr().out
