@@ -189,6 +189,9 @@ class Bus:
             return all([self._send(st, topic, payload, attachment) for st in self._links.values()])
         stored = self.outbox.add(payload, kind=topic, attachment=attachment)
         ok = True
+        if not stored:                                 # storage failing: keep it in memory
+            attachment = {**(attachment or {}), "seq": payload["seq"], "kind": topic,
+                          "stream": self.outbox.stream_id, "resent": False}
         for st in self._links.values():
             if not stored:
                 st.memory.append((topic, payload, attachment))

@@ -156,6 +156,7 @@ def test_storage_failure_still_sends_live_and_keeps_in_memory(outbox: Outbox):
     a.up = True
     bus.flush_pending()
     assert a.seqs() == [1, 2], "unstored events still reach a link that comes back"
+    assert a.sent[1][2]["seq"] == 2 and a.sent[1][2]["stream"] == outbox.stream_id
 
 
 def test_transport_drop_resends_recent_deliveries(outbox: Outbox):
