@@ -21,7 +21,14 @@ def annotate(image: np.ndarray, truth: dict, scale: float = 1.0) -> np.ndarray:
     img = image.copy()
     font = cv2.FONT_HERSHEY_SIMPLEX
     fs = 0.34
-    for o in truth.get("objects", []):
+    taken: list[tuple[int, int, int, int]] = []
+    H, W = img.shape[:2]
+
+    def free(r):
+        return all(r[2] <= t[0] or r[0] >= t[2] or r[3] <= t[1] or r[1] >= t[3] for t in taken)
+
+    objs = sorted(truth.get("objects", []), key=lambda o: (o.get("box2d") or [0, 0])[1])
+    for o in objs:
         n = o.get("nearest")
         d = n["distance"] if n else None
         col = _color(d)
@@ -32,9 +39,17 @@ def annotate(image: np.ndarray, truth: dict, scale: float = 1.0) -> np.ndarray:
         cv2.rectangle(img, (x1, y1), (max(x2, x1 + 1), max(y2, y1 + 1)), col, 1, cv2.LINE_AA)
         label = f"{o['class']} {d:.1f}m>{n['element']}" if n else o["class"]
         (tw, th), _ = cv2.getTextSize(label, font, fs, 1)
-        ty = y1 - 3 if y1 - th - 4 >= 0 else y2 + th + 3
-        tx = min(max(0, x1), img.shape[1] - tw - 1)
-        cv2.rectangle(img, (tx - 1, ty - th - 2), (tx + tw + 1, ty + 2), (0, 0, 0), -1)
+        tx = min(max(0, x1), W - tw - 1)
+        # first free slot: above the box, below it, then further up or down
+        cands = [y1 - 3, y2 + th + 3] + [y1 - 3 - k * (th + 4) for k in range(1, 6)] + \
+                [y2 + th + 3 + k * (th + 4) for k in range(1, 6)]
+        ty = next((c for c in cands if th + 2 <= c <= H - 2 and free((tx - 1, c - th - 2, tx + tw + 1, c + 2))),
+                  max(th + 2, y1 - 3))
+        rect = (tx - 1, ty - th - 2, tx + tw + 1, ty + 2)
+        taken.append(rect)
+        if ty < y1:
+            cv2.line(img, (tx + 2, ty + 2), (min(max(x1, tx + 2), x2), y1), col, 1)
+        cv2.rectangle(img, rect[:2], rect[2:], (0, 0, 0), -1)
         cv2.putText(img, label, (tx, ty), font, fs, col, 1, cv2.LINE_AA)
     return img
 

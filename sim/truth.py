@@ -69,6 +69,7 @@ class Clearance:
         self.exact = [SiteDistances(conductors=[(c.id, curves[c.id].sample(0.25))]) for c in site.conductors]
         self.exact += [SiteDistances(towers=[t]) for t in site.towers]
         self.keepouts = list(site.keepouts)
+        self._keepout_sets = [SiteDistances(keepouts=[k]) for k in self.keepouts]
         self._coarse = []
         for c in site.conductors:
             poly = curves[c.id].sample(8.0)
@@ -97,27 +98,25 @@ class Clearance:
             out.append((d, 0.0))
         return out
 
-    def keepout_distances(self, geom: Geometry) -> dict[str, float]:
-        """Distance to each keep-out volume (0 inside), from vertices and face/line samples."""
+    def keepout_elements(self, geom: Geometry) -> list:
+        """ElementDistance to each keep-out volume (0 inside), from vertices and face/line
+        samples (spacing grows with the gap, the error staying under a few millimetres)."""
         if not self.keepouts:
-            return {}
+            return []
         m, ln = geom.mesh, geom.lines
         V = np.concatenate([m.vertices] + ([ln.a, ln.b] if ln.n else []))
-        if len(V) == 0:
-            return {k.name: None for k in self.keepouts}
-        lo, hi = V.min(axis=0), V.max(axis=0)
-        out = {}
-        for k in self.keepouts:
+        lo, hi = (V.min(axis=0), V.max(axis=0)) if len(V) else (np.zeros(3), np.zeros(3))
+        out = []
+        for k, sd in zip(self.keepouts, self._keepout_sets):
             fp = k.prism.footprint
             plo = np.r_[fp.min(axis=0), k.prism.z_min]
             phi = np.r_[fp.max(axis=0), k.prism.z_max]
             gap = float(np.linalg.norm(np.maximum(0, np.maximum(plo - hi, lo - phi))))
-            sp = float(np.clip(gap / 4.0, 0.25, 4.0))          # coarser when far: error ~ sp²/(4·gap)
+            sp = sample_spacing(gap)
             pts = [V, sample_faces(m.vertices[m.faces], sp) if m.n_faces else np.zeros((0, 3))]
             if ln.n:
                 pts.append(sample_segments(ln.a, ln.b, sp))
-            d, _ = k.distance(np.concatenate(pts))
-            out[k.name] = round(float(np.min(d)), 4)
+            out.append(sd.query(np.concatenate(pts)).elements[0])
         return out
 
     def samples(self, geom: Geometry) -> list[np.ndarray]:
@@ -159,6 +158,7 @@ class Clearance:
                 dc = self._coarse_distance(p, k)
                 per[k] = p[dc <= dc.min() + 2.0 * slack + 1e-9]
         elements = [sd.query(p).elements[0] for sd, p in zip(self.exact, per)]
+        elements += self.keepout_elements(geom)
         dist = {e.element_id: round(float(e.distance), 4) for e in elements}
         n = min(elements, key=lambda e: e.distance) if elements else None
         nearest = None
@@ -167,10 +167,7 @@ class Clearance:
                        "horizontal": round(float(n.horizontal), 4), "vertical": round(float(n.vertical), 4),
                        "point_object": [round(float(v), 4) for v in n.point_object],
                        "point_element": [round(float(v), 4) for v in n.point_element]}
-        out = {"distances": dist, "nearest": nearest}
-        if self.keepouts:
-            out["keepouts"] = self.keepout_distances(geom)
-        return out
+        return {"distances": dist, "nearest": nearest}
 
 
 def bisect_long(tris: np.ndarray, max_edge: float) -> np.ndarray:
@@ -222,7 +219,8 @@ def _split(a: np.ndarray, b: np.ndarray, max_len: float) -> tuple[np.ndarray, np
 
 def box3d(geom: Geometry, heading_deg: float) -> dict:
     """Oriented box around the whole geometry, axes along the actor's heading: centre (site
-    frame), size [l, w, h] (l along the heading), yaw_deg = compass heading."""
+    frame), size [l, w, h] (l along the heading), and yaw_deg as docs/recording.md defines it:
+    the heading counter-clockwise from east (compass heading h gives 90 - h)."""
     pts = [geom.mesh.vertices]
     if geom.lines.n:
         pts += [geom.lines.a, geom.lines.b]
@@ -232,7 +230,7 @@ def box3d(geom: Geometry, heading_deg: float) -> dict:
     lo, hi = local.min(axis=0), local.max(axis=0)
     c = R @ (0.5 * (lo + hi))
     return {"center": [round(float(v), 4) for v in c], "size": [round(float(v), 4) for v in hi - lo],
-            "yaw_deg": round(float(heading_deg) % 360.0, 4)}
+            "yaw_deg": round((90.0 - float(heading_deg)) % 360.0, 4)}
 
 
 def mask_box(ids: np.ndarray, ident: int) -> tuple[list[int] | None, int, bool]:

@@ -236,13 +236,15 @@ def test_same_scenario_and_seed_give_identical_frames_and_truth(tmp_path):
 def test_distances_cover_every_element_and_nearest_is_their_minimum(rendered):
     tw, f, _ = rendered["mobile_crane"]
     obj = f.truth["objects"][0]
-    ids = {c.id for c in tw.site.conductors} | {t.id for t in tw.site.towers}
+    ids = {c.id for c in tw.site.conductors} | {t.id for t in tw.site.towers} | {k.name for k in tw.site.keepouts}
     assert set(obj["distances"]) == ids
     n = obj["nearest"]
     assert n["distance"] == min(obj["distances"].values())
     assert obj["distances"][n["element"]] == n["distance"]
     assert set(obj["keypoints"]) >= {"boom_tip", "hook", "top"}
     assert len(obj["box3d"]["size"]) == 3
+    # docs/recording.md: yaw counter-clockwise from east; the crane was placed at compass 60
+    assert obj["box3d"]["yaw_deg"] == pytest.approx(30.0)
 
 
 def test_occlusion_counts_what_hides_an_actor():
