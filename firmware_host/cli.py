@@ -14,6 +14,7 @@ SUBCOMMAND_MODULES = (
     "firmware_host.kitti_cmd",
     "firmware_host.replay",
     "firmware_host.eval_cmd",
+    "firmware_host.daemon",
     "sim.cli",
 )
 

@@ -1,0 +1,279 @@
+"""`towerwatch run --config FILE`: the unit's host process (DESIGN §3).
+
+capture thread (the source) → bounded queue → this loop: perception + alarm policy → bus (outbox
+first for events, then Zenoh / Modbus) and the IO board. Faults are states that go out on every
+link; the loop keeps alarming on whatever still works. systemd: READY=1 once models and links
+are up, WATCHDOG=1 from this loop only, STATUS= with fps and state, STOPPING=1 on the way out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+
+from comms.bus import Bus
+from comms.config_store import ConfigChange, ConfigStore
+from comms.outbox import Outbox
+from pipeline.events import EventSequence, Level
+from pipeline.schema import ConfigError
+from pipeline.unit_config import UnitConfig
+
+from . import sdnotify
+from .annotate import annotate
+from .config_cmd import DEFAULT_CONFIG
+from .health import Health, status_line
+from .processing import UnitProcessor, load_models, nearest_distance
+from .sources import make_source
+
+log = logging.getLogger("towerwatch.daemon")
+
+SEQ_MARK_KEY = "event_seq_mark"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the unit (the systemd service's command)")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config TOML")
+    p.add_argument("--state-dir", help="override unit.state_dir")
+    p.add_argument("--source", help="override [source] uri (a recording folder for replay)")
+    p.add_argument("--fast", action="store_true", help="replay as fast as possible (not real time)")
+    p.add_argument("--exit-at-end", action="store_true", help="stop when a replay ends (demo, tests)")
+    p.add_argument("--oracle-boxes", action="store_true", help="evaluation: truth boxes (replay only)")
+    p.add_argument("--oracle-depth", action="store_true", help="evaluation: truth depth (replay only)")
+    p.set_defaults(func=run)
+
+
+class Services:
+    """What links may ask of the unit: config get/set through the one change path, history."""
+
+    def __init__(self, store: ConfigStore, outbox: Outbox):
+        self.store = store
+        self.outbox = outbox
+
+    def get_config(self) -> dict[str, Any]:
+        return self.store.config.as_dict()
+
+    def set_config(self, changes: dict[str, Any], source: str) -> dict[str, Any]:
+        self.store.apply(changes, source=source)
+        return self.store.config.as_dict()
+
+    def events_since(self, seq: int, limit: int = 1000) -> list[dict[str, Any]]:
+        return self.outbox.since(seq, limit)
+
+
+class Daemon:
+    def __init__(self, store: ConfigStore, *, source_uri: str | None = None, fast: bool = False,
+                 oracle_boxes: bool = False, oracle_depth: bool = False,
+                 dai_factory: Callable[[], Any] | None = None,
+                 notify: Callable[..., bool] = sdnotify.notify):
+        self.store = store
+        self.notify = notify
+        cfg = store.config
+        self.site = store.site()
+        src_cfg = cfg.source
+        if source_uri is not None or fast:
+            from dataclasses import replace
+
+            src_cfg = replace(src_cfg, uri=source_uri or src_cfg.uri, realtime=src_cfg.realtime and not fast)
+        self.source_cfg = src_cfg
+        self.models = load_models(cfg.models, store.resolve, use_config=not oracle_boxes)
+        store.state_dir.mkdir(parents=True, exist_ok=True)
+        self.outbox = Outbox(store.state_dir / "outbox.sqlite", cfg.storage.outbox_max_mb, cfg.storage.retention_days)
+        mark = _int(self.outbox.take_meta(SEQ_MARK_KEY))
+        if mark is not None:
+            self.outbox.set_meta(SEQ_MARK_KEY, mark)  # read, not consume: a crash now keeps it
+        start = EventSequence.resume(mark, self.outbox.max_seq())
+        self.sequence = EventSequence(start, reserve=self._reserve_seq)
+        self.processor = UnitProcessor(self.site, (src_cfg.width, src_cfg.height), cfg.alarm, self.models,
+                                       sequence=self.sequence, oracle_boxes=oracle_boxes,
+                                       oracle_depth=oracle_depth)
+        self.source = make_source(src_cfg, dai_factory=dai_factory,
+                                  **({"with_depth": True} if oracle_depth and src_cfg.kind == "replay" else {}))
+        self.links = self._make_links(cfg)
+        self.ioboard = self._make_ioboard(cfg)
+        self.health = Health()
+        self.bus = Bus(self.links, self.outbox, state_source=self.state)
+        self.services = Services(store, self.outbox)
+        self.watchdog = sdnotify.Watchdog()
+        self.stop_event = threading.Event()
+        self.faults: set[str] = set()
+        self._last: dict[str, Any] = {"unit_level": Level.NONE, "nearest": None, "track_count": 0}
+        self._last_event: tuple[int | None, float | None] = (None, None)
+        self._snapshots = store.state_dir / "snapshots"
+        self.exit_at_end = False
+        store.on_change(self._on_config_change)
+
+    # -- construction helpers --------------------------------------------------------------------
+    def _reserve_seq(self, mark: int) -> None:
+        if not self.outbox.set_meta(SEQ_MARK_KEY, mark):
+            raise RuntimeError("cannot persist the event sequence mark")
+
+    def _make_links(self, cfg: UnitConfig) -> list:
+        links = []
+        if cfg.links.zenoh.enabled:
+            from comms.zenoh_link import ZenohLink
+
+            links.append(ZenohLink(cfg.links.zenoh, self.site.site_id, self.site.unit_id, self.store.resolve))
+        if cfg.links.modbus_tcp.enabled or cfg.links.modbus_rtu.enabled:
+            from comms.modbus_link import ModbusLink
+
+            links.append(ModbusLink.from_config(cfg, voltage_kv=self.site.voltage_kv))
+        return links
+
+    def _make_ioboard(self, cfg: UnitConfig):
+        if not cfg.ioboard.enabled:
+            return None
+        from .ioboard import IoBoard
+
+        return IoBoard(cfg.ioboard.port, cfg.ioboard.baudrate)
+
+    # -- state -----------------------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        snap = self.health.snapshot()
+        st = self.source.status()
+        faults = set(self.faults)
+        if st.fault:
+            faults.add(st.fault)
+        if self.ioboard is not None and self.ioboard.status().fault:
+            faults.add(self.ioboard.status().fault)
+        th = self.processor.thresholds(None)
+        seq, t = self._last_event
+        return {
+            "site_id": self.site.site_id, "unit_id": self.site.unit_id, "time": time.time(),
+            "faults": sorted(faults), "unit_level": int(self._last["unit_level"]),
+            "unit_level_name": Level(self._last["unit_level"]).name,
+            "nearest": self._last["nearest"], "track_count": self._last["track_count"],
+            "last_event_seq": seq, "last_event_time": t, "fps": snap.get("fps"),
+            "latency_ms": snap.get("latency_ms"), "temperatures": {"cpu_c": snap.get("cpu_temp_c"),
+                                                                   "camera_c": st.temperature_c},
+            "thresholds_m": {"alarm": th.alarm_m, "warning": th.warning_m, "notice": th.notice_m},
+            "rule": {"id": th.rule_id, "verified": th.verified, "status": th.status},
+            "voltage_kv": self.site.voltage_kv, "source": {"connected": st.connected, "frames": st.frames,
+                                                           "drops": st.drops, "reconnects": st.reconnects},
+            "health": snap,
+        }
+
+    def _on_config_change(self, config: UnitConfig, change: ConfigChange) -> None:
+        self.processor.set_alarm_config(config.alarm)
+        event = {"schema": "towerwatch.config/1", "seq": self.sequence.next(), "time": change.time,
+                 "site_id": self.site.site_id, "unit_id": self.site.unit_id, **change.as_dict()}
+        self.bus.publish("config", event)
+        log.info("config changed by %s: %s", change.source, json.dumps(change.as_dict()["changes"]))
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self) -> int:
+        self.bus.start(self.services)
+        if self.ioboard is not None:
+            self.ioboard.start()
+        self.source.start()
+        self.notify("READY=1", f"STATUS=running: {self.site.site_id}/{self.site.unit_id}")
+        log.info("unit %s/%s running: %d link(s), source %s", self.site.site_id, self.site.unit_id,
+                 len(self.links), self.source_cfg.kind)
+        last_status = 0.0
+        try:
+            while not self.stop_event.is_set():
+                self.watchdog.kick()
+                frame = self.source.read(timeout=0.5)
+                t_read = time.monotonic()
+                if frame is None:
+                    if self.source.status().ended and self.exit_at_end:
+                        break
+                    continue
+                self._process(frame, t_read)
+                if time.monotonic() - last_status > 2.0:
+                    last_status = time.monotonic()
+                    self.notify(f"STATUS={status_line(self.health.snapshot(), tuple(sorted(self.faults)))}")
+        finally:
+            self.shutdown()
+        return 0
+
+    def _process(self, frame, t_read: float) -> None:
+        try:
+            step = self.processor.step(frame)
+        except Exception:  # a model that fails at run time is a fault, not a crash
+            log.exception("processing frame %d failed", frame.seq)
+            self.faults.add("MODEL_FAILED")
+            return
+        self.faults.discard("MODEL_FAILED")
+        r = step.result
+        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED"):
+            (self.faults.add if f in r.faults else self.faults.discard)(f)
+        for name, ms in r.stage_ms.items():
+            self.health.stage(name, ms / 1000.0)
+        d, s, near = nearest_distance(r)
+        self._last = {"unit_level": step.unit_level, "track_count": sum(1 for t in r.tracks if t.confirmed),
+                      "nearest": None if near is None else {
+                          "distance_m": d, "sigma_m": s, "d_low_m": near.clearance.nearest.d_low_m,
+                          "hazard_class": near.detection.class_name, "track_id": near.track_id,
+                          "element": near.clearance.nearest.element_id}}
+        for ev in step.events:
+            payload = ev.to_dict()
+            self.bus.publish("alarm", payload)
+            self._last_event = (ev.seq, ev.time)
+            if ev.scope == "unit":
+                self._snapshot(frame, step, payload)
+        if self.ioboard is not None:
+            self.ioboard.set_level(step.unit_level)
+        self.bus.publish("objects", {"schema": "towerwatch.objects/1", "seq": frame.seq, "t": frame.t_capture,
+                                     "tracks": r.as_dict()["tracks"]})
+        self.health.frame()
+        self.health.latency(time.monotonic() - t_read)
+
+    def _snapshot(self, frame, step, event: dict[str, Any]) -> None:
+        img = annotate(frame.image, step.result, self.processor.perception.camera, step.levels, step.unit_level)
+        ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        if not ok:
+            return
+        data = jpg.tobytes()
+        self.bus.publish(f"snapshot/{event['seq']}", data, attachment={"event": event})
+        try:
+            self._snapshots.mkdir(parents=True, exist_ok=True)
+            (self._snapshots / f"{event['seq']:010d}.jpg").write_bytes(data)
+            keep = self.store.config.storage.snapshot_keep
+            old = sorted(self._snapshots.glob("*.jpg"))[:-keep or None] if keep else []
+            for p in old:
+                p.unlink(missing_ok=True)
+        except OSError as exc:
+            log.warning("snapshot not kept on disk: %s", exc)
+
+    def shutdown(self) -> None:
+        self.notify("STOPPING=1")
+        self.source.stop()
+        if self.ioboard is not None:
+            self.ioboard.stop()
+        self.bus.stop()
+        self.outbox.close()
+        log.info("unit stopped")
+
+
+def _int(v: Any) -> int | None:
+    try:
+        return int(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        store = ConfigStore(args.config, state_dir=args.state_dir)
+        daemon = Daemon(store, source_uri=args.source, fast=args.fast, oracle_boxes=args.oracle_boxes,
+                        oracle_depth=args.oracle_depth)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"towerwatch run: {exc}", file=sys.stderr)
+        return 2
+    daemon.exit_at_end = args.exit_at_end
+
+    def stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        daemon.stop_event.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    return daemon.run()
