@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--with-masks", action="store_true", help="also write instance-id mask PNGs")
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the scenario")
     p.add_argument("--preview-frames", type=int, default=6, help="frames on the contact sheet (default 6)")
-    p.add_argument("--preview-max-kb", type=int, default=300,
+    p.add_argument("--preview-max-kb", type=int, default=280,
                    help="quantise the sheet's colours until the PNG is under this size (0: never)")
     p.add_argument("--dataset", type=Path, help="write a randomised training set into this folder")
     p.add_argument("--count", type=int, default=10, help="scenes in the training set (default 10)")
