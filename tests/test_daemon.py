@@ -1,0 +1,153 @@
+"""`towerwatch run` as systemd runs it: start-up errors, SIGTERM, and a replayed breach reaching
+Zenoh and Modbus through real links on 127.0.0.1."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sim.scenario import load
+from sim.twin import Twin
+
+from conftest import CONFIG_DIR
+from zenoh_helpers import Router, free_port, zconfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def unit_toml(tmp: Path, recording: Path, *, zport: int | None = None, mport: int | None = None,
+              realtime: bool = False, models: str = "", extra: str = "") -> Path:
+    site = CONFIG_DIR / "sites" / "span_110kv.toml"
+    text = f"""[unit]
+site = "{site}"
+state_dir = "{tmp / 'state'}"
+[source]
+kind = "replay"
+uri = "{recording}"
+realtime = {str(realtime).lower()}
+width = 320
+height = 180
+[models]
+detector = "{models}"
+depth = ""
+[links.zenoh]
+enabled = {str(zport is not None).lower()}
+connect = ["tcp/127.0.0.1:{zport or 7447}"]
+[links.modbus_tcp]
+enabled = {str(mport is not None).lower()}
+host = "127.0.0.1"
+port = {mport or 502}
+{extra}"""
+    path = tmp / "unit.toml"
+    path.write_text(text)
+    return path
+
+
+def towerwatch(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "firmware_host.cli", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def short_recording(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "excavator_pass"
+    Twin(load("excavator_pass"), seed=3, size=(320, 180)).write(out, frames=60, with_depth=True)
+    return out
+
+
+def test_corrupt_model_is_a_clear_start_up_error(tmp_path, short_recording):
+    model = tmp_path / "det.onnx"
+    model.write_bytes(b"this is not an onnx file")
+    manifest = tmp_path / "det.json"
+    manifest.write_text(json.dumps({
+        "name": "det", "version": "1", "kind": "detector", "file": "det.onnx",
+        "input": {"name": "images", "width": 64, "height": 64, "colour": "rgb", "scale": 1 / 255,
+                  "letterbox": True},
+        "output": {"name": "output0", "decoder": "yolov8"},
+        "classes": [{"name": "mobile_crane", "hazard": "machine", "height_prior": False}]}))
+    cfg = unit_toml(tmp_path, short_recording, models=str(manifest))
+    p = towerwatch("run", "--config", str(cfg))
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 2
+    assert "det.onnx" in err and "cannot load the ONNX model" in err
+    assert "Traceback" not in err
+
+
+def test_missing_site_file_is_named(tmp_path, short_recording):
+    cfg = unit_toml(tmp_path, short_recording)
+    cfg.write_text(cfg.read_text().replace("span_110kv.toml", "nowhere.toml"))
+    p = towerwatch("run", "--config", str(cfg))
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and "nowhere.toml" in err and "not found" in err
+
+
+def test_sigterm_stops_cleanly_and_keeps_events(tmp_path, short_recording):
+    cfg = unit_toml(tmp_path, short_recording, realtime=True, mport=free_port())
+    p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth")
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (tmp_path / "state" / "outbox.sqlite").exists():
+            time.sleep(0.1)
+        time.sleep(2.0)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=10)
+        assert p.returncode == 0
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    _, err = p.communicate()
+    assert "unit stopped" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario,expect_alarm", [("crane_breach", True), ("birds_flyby", False)])
+def test_replayed_scenario_on_zenoh_and_modbus(tmp_path, scenario, expect_alarm):
+    import zenoh
+    from pymodbus.client import ModbusTcpClient
+
+    import comms.register_map as rm
+
+    rec = tmp_path / scenario
+    Twin(load(scenario), seed=4, size=(320, 180)).write(rec, with_depth=True)
+    mport = free_port()
+    with Router() as router:
+        sub_session = zenoh.open(zconfig("client", connect=[router.endpoint]))
+        alarms = sub_session.declare_subscriber("towerwatch/**/alarm", zenoh.handlers.FifoChannel(10000))
+        cfg = unit_toml(tmp_path, rec, zport=router.port, mport=mport)
+        p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth", "--exit-at-end")
+        levels = set()
+        client = ModbusTcpClient("127.0.0.1", port=mport, timeout=1)
+        level_p = rm.point(rm.INPUT, "unit_level")
+        deadline = time.monotonic() + 300
+        while p.poll() is None and time.monotonic() < deadline:
+            if client.connected or client.connect():
+                rr = client.read_input_registers(0, count=rm.TABLE_SIZE[rm.INPUT], device_id=1)
+                if not rr.isError():
+                    levels.add(int(rm.get(list(rr.registers), level_p)))
+            time.sleep(0.2)
+        client.close()
+        p.wait(timeout=30)
+        received = []
+        while (s := alarms.try_recv()) is not None:
+            received.append(json.loads(s.payload.to_bytes()))
+        alarms.undeclare()
+        sub_session.close()
+    assert p.returncode == 0
+    unit = [e for e in received if e["scope"] == "unit"]
+    if expect_alarm:
+        assert any(e["level"] == "ALARM" for e in unit), unit
+        assert 3 in levels, f"Modbus never showed ALARM: {levels}"
+        assert unit[-1]["level"] != "ALARM", "the alarm clears once the crane retracts"
+        seqs = [e["seq"] for e in received]
+        assert seqs == sorted(set(seqs)), "each event once, in order"
+    else:
+        assert not any(e["level"] == "ALARM" for e in unit)
+        assert 3 not in levels
