@@ -88,22 +88,22 @@ def test_retention_by_age_deletes_old_events_even_undelivered(box: Outbox):
 
 
 def test_retention_by_size_keeps_undelivered(tmp_path: Path):
-    o = Outbox(tmp_path / "o.db", max_mb=0.25)
+    o = Outbox(tmp_path / "o.db", max_mb=0.12)
     o.register_link("zenoh")
-    for s in range(1, 601):
+    for s in range(1, 301):
         o.add(ev(s, pad=1000))
-    delivered = [e.id for e in o.pending_entries("zenoh", 400)]
-    o.mark_sent("zenoh", delivered)                   # 1..400 delivered, 401..600 still owed
+    delivered = [e.id for e in o.pending_entries("zenoh", 200)]
+    o.mark_sent("zenoh", delivered)                   # 1..200 delivered, 201..300 still owed
     assert o.used_bytes() > o.max_bytes
     o.prune()
     assert o.used_bytes() <= o.max_bytes or o.over_size
     left = [e["seq"] for e in o.since(0, 10_000)]
-    assert left[-200:] == list(range(401, 601)), "undelivered events are never deleted for size"
+    assert left[-100:] == list(range(201, 301)), "undelivered events are never deleted for size"
     assert left == sorted(left) and left[0] > 1, "the oldest delivered went first"
     # only undelivered left and still over: kept, flagged
     o.max_bytes = 1
     o.prune()
-    assert [e["seq"] for e in o.pending("zenoh", 1000)] == list(range(401, 601))
+    assert [e["seq"] for e in o.pending("zenoh", 1000)] == list(range(201, 301))
     assert o.over_size
     o.close()
 

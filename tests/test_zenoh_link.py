@@ -640,8 +640,9 @@ def test_no_alarm_lost_with_kill_9_while_sending(tmp_path: Path, router: Router,
         time.sleep(0.3)
         seqs, dups = check_once_in_order(col, base, 1000)
         # in doubt after the kill: what the first process had handed to zenoh in its last 20 s
-        print(f"kill -9 while sending: {dups} duplicate(s), all marked resent")
-        assert dups <= 410, f"{dups} duplicates"
+        resumed = int(second.seen[0].split()[1])
+        print(f"kill -9 while sending: {dups} duplicate(s) of {resumed - 1} sent before, all marked resent")
+        assert dups <= resumed - 1, "only what the killed process had sent can repeat"
         (ok, events, _), = get_replies(watcher, f"{base}/events?since=0")
         assert [e["seq"] for e in events] == list(range(1, 1001)), "history: once each, in order"
     finally:
