@@ -156,3 +156,27 @@ def test_register_adds_the_sim_subcommand(capsys):
     args = parser.parse_args(["sim", "--list"])
     assert args.func(args) == 0
     assert "crane_breach" in capsys.readouterr().out
+
+
+def test_conditions_change_the_picture_as_they_should():
+    from sim.scenario import Conditions
+    from sim.variation import camera_offsets, post_process
+
+    rng = np.random.default_rng(0)
+    rgb = np.full((40, 60, 3), 0.5, np.float32)
+    rgb[:, :, 0] = 0.8
+    depth = np.full((40, 60), 20.0, np.float32)
+    depth[:, 30:] = 2000.0
+    night = post_process(rgb.copy(), depth, Conditions(time_of_day="night_ir", noise=0.0), rng)
+    assert np.array_equal(night[..., 0], night[..., 1]) and np.array_equal(night[..., 1], night[..., 2])
+    hazy = post_process(rgb.copy(), depth, Conditions(haze=0.6, noise=0.0), rng).astype(int)
+    clear = post_process(rgb.copy(), depth, Conditions(haze=0.0, noise=0.0), rng).astype(int)
+    # haze pulls the far half towards the pale haze colour (blue rises), hardly the near half
+    assert abs(hazy[:, :30, 0] - clear[:, :30, 0]).mean() < 12
+    assert (hazy[:, 30:, 0] - clear[:, 30:, 0]).mean() > 40
+    noisy = post_process(rgb.copy(), depth, Conditions(noise=0.05), rng).astype(int)
+    assert noisy.std() > clear.std() + 5
+    sway = Conditions(sway_deg=0.1)
+    angles = [camera_offsets(sway, [], t, seed=1) for t in np.linspace(0, 10, 50)]
+    yaw = np.array([a[0] for a in angles])
+    assert 0.0 < np.abs(yaw).max() <= 0.1 + 1e-9 and yaw.std() > 0.01
