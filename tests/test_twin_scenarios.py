@@ -175,7 +175,7 @@ def test_conditions_change_the_picture_as_they_should():
     assert abs(hazy[:, :30, 0] - clear[:, :30, 0]).mean() < 12
     assert (hazy[:, 30:, 0] - clear[:, 30:, 0]).mean() > 40
     noisy = post_process(rgb.copy(), depth, Conditions(noise=0.05), rng).astype(int)
-    assert noisy.std() > clear.std() + 5
+    assert noisy[:, :30, 1].std() > clear[:, :30, 1].std() + 5
     sway = Conditions(sway_deg=0.1)
     angles = [camera_offsets(sway, [], t, seed=1) for t in np.linspace(0, 10, 50)]
     yaw = np.array([a[0] for a in angles])
