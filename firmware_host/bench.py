@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=150, help="pipeline frames to time")
     p.add_argument("--config", default=None, help="unit config whose models to use (default: bundled)")
     p.add_argument("--geometry-only", action="store_true", help="skip the pipeline figures")
+    p.add_argument("--soak-frames", type=int, default=0,
+                   help="also run this many frames through the looped recording and report the "
+                        "RSS / file-descriptor / fps curve (36000 = one hour at 10 fps)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 
@@ -78,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
         from .bench_pipeline import pipeline_figures
 
         result.update(pipeline_figures(args.recording, args.frames, args.config))
+    if args.soak_frames:
+        from .bench_pipeline import soak
+
+        result["soak"] = soak(args.recording, args.soak_frames, args.config)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if args.json:
         print(json.dumps(result, indent=2))
@@ -95,5 +102,11 @@ def run(args: argparse.Namespace) -> int:
               f"of frame time")
         b = result["baseline"]
         print(f"  baseline {b['name']}: {b['fps']:.1f} frames/s; speed-up {result['speedup_vs_baseline']:.1f}x")
+    if "soak" in result:
+        sk = result["soak"]
+        print(f"soak: {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "
+              f"fds {sk['fds_first_last']}")
+        for c in sk["curve"]:
+            print(f"  frame {c['frame']:>7}  RSS {c['rss_mb']:7.1f} MB  fds {c['fds']}  {c['fps']:.1f} frames/s")
     print(f"  peak RSS {result['peak_rss_mb']:.0f} MB")
     return 0

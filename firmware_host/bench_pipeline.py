@@ -119,3 +119,39 @@ def naive_baseline_fps(site: Site, size: tuple[int, int], frames: list) -> float
         times.append(time.perf_counter() - t0)
     del bg
     return 1.0 / statistics.median(times) if times else 0.0
+
+
+def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500) -> dict:
+    """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
+    as it goes, so a leak shows as a slope (DESIGN §7: memory flat over a long replay)."""
+    from .health import count_fds, read_rss_bytes
+    from .models_loader import Models
+
+    with tempfile.TemporaryDirectory(prefix="towerwatch-soak-") as tmp:
+        rec_path = _recording(recording, Path(tmp))
+        rec = Recording(rec_path)
+        store = ConfigStore(config or DEFAULT_CONFIG, state_dir=Path(tmp) / "state")
+        site = load_site_text(rec.site_text, str(rec_path / "site.toml"))
+        proc = UnitProcessor(site, rec.size, store.config.alarm, Models(), oracle_boxes=True, oracle_depth=True)
+        curve = []
+        done, t_last, n_last = 0, time.perf_counter(), 0
+        offset = 0.0
+        span = (rec.frame_index[-1].t - rec.frame_index[0].t) + 1.0 / (rec.fps or 10.0)
+        while done < frames:
+            for f in rec.frames(with_depth=True):
+                f.t_capture += offset
+                proc.step(f)
+                done += 1
+                if done % sample_every == 0 or done == frames:
+                    now = time.perf_counter()
+                    curve.append({"frame": done, "rss_mb": (read_rss_bytes() or 0) / 2 ** 20,
+                                  "fds": count_fds(), "fps": (done - n_last) / max(now - t_last, 1e-9)})
+                    t_last, n_last = now, done
+                if done >= frames:
+                    break
+            offset += span
+    rss = [c["rss_mb"] for c in curve]
+    half = len(rss) // 2
+    return {"frames": done, "curve": curve,
+            "rss_growth_mb": (statistics.median(rss[half:]) - statistics.median(rss[:half])) if half else 0.0,
+            "fds_first_last": [curve[0]["fds"], curve[-1]["fds"]] if curve else None}
