@@ -162,7 +162,7 @@ class Daemon:
 
     def _on_config_change(self, config: UnitConfig, change: ConfigChange) -> None:
         self.processor.set_alarm_config(config.alarm)
-        event = {"schema": "towerwatch.config/1", "seq": self.sequence.next(), "time": change.time,
+        event = {"schema": "towerwatch.config_change/1", "seq": self.sequence.next(), "time": change.time,
                  "site_id": self.site.site_id, "unit_id": self.site.unit_id, **change.as_dict()}
         self.bus.publish("config", event)
         log.info("config changed by %s: %s", change.source, json.dumps(change.as_dict()["changes"]))

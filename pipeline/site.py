@@ -117,8 +117,8 @@ def site_from_dict(data: dict[str, Any], source: str = "") -> Site:
     root = Node(data, "", problems)
     warnings: list[str] = []
 
-    site_id = root.string("site_id")
-    unit_id = root.string("unit_id")
+    site_id = _key_segment(root, "site_id")
+    unit_id = _key_segment(root, "unit_id")
     name = root.string("name", "")
     voltage_kv = root.number("voltage_kv", min=0, exclusive_min=True, max=1200, unit="kV",
                              expected="a line voltage in kV, in (0, 1200]")
@@ -138,6 +138,15 @@ def site_from_dict(data: dict[str, Any], source: str = "") -> Site:
                 ground=ground, towers=tuple(towers), conductors=tuple(conductors),
                 keepouts=tuple(keepouts), calibration=calibration, warnings=tuple(warnings),
                 source=source)
+
+
+def _key_segment(node: Node, key: str) -> str | None:
+    """An id that becomes one segment of the unit's Zenoh key ``towerwatch/{site}/{unit}``."""
+    value = node.string(key)
+    if value is not None and (any(c in value for c in "*$?#/ \t") or value.startswith("@")):
+        node.fail(key, "an id without spaces or any of * $ ? # / (it becomes a Zenoh key segment)", value)
+        return None
+    return value
 
 
 def _unique_ids(problems: Problems, table: str, ids: list[str | None]) -> None:

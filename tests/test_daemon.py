@@ -128,10 +128,13 @@ def test_replayed_scenario_on_zenoh_and_modbus(tmp_path, scenario, expect_alarm)
         level_p = rm.point(rm.INPUT, "unit_level")
         deadline = time.monotonic() + 300
         while p.poll() is None and time.monotonic() < deadline:
-            if client.connected or client.connect():
-                rr = client.read_input_registers(0, count=rm.TABLE_SIZE[rm.INPUT], device_id=1)
-                if not rr.isError():
-                    levels.add(int(rm.get(list(rr.registers), level_p)))
+            try:
+                if client.connected or client.connect():
+                    rr = client.read_input_registers(0, count=rm.TABLE_SIZE[rm.INPUT], device_id=1)
+                    if not rr.isError():
+                        levels.add(int(rm.get(list(rr.registers), level_p)))
+            except Exception:  # the unit is starting or has just stopped
+                client.close()
             time.sleep(0.2)
         client.close()
         p.wait(timeout=30)

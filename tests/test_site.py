@@ -200,3 +200,8 @@ def test_point_inside_the_envelope_sheet_is_measured_exactly():
     assert site.distances.query(on_sheet).by_id("A").distance == pytest.approx(0.0, abs=1e-9)
     beside = on_sheet + np.array([[-0.3, 0.0, 0.0]])  # 0.3 m west of phase A, away from B
     assert site.distances.query(beside).by_id("A").distance == pytest.approx(0.3, abs=1e-6)
+
+
+@pytest.mark.parametrize("bad", ["demo 110", "a/b", "x*", "@admin"])
+def test_ids_must_be_zenoh_key_segments(bad):
+    assert "site_id:" in errors({**copy.deepcopy(BASE), "site_id": bad})
