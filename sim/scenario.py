@@ -147,6 +147,7 @@ class Conditions:
     jpeg_quality: int = 90
     sway_deg: float = 0.0
     sway_hz: float = 0.3
+    light_drift: float = 0.0        # slow brightness change (passing clouds), fraction of exposure
 
 
 @dataclass

@@ -24,7 +24,7 @@ from .recording import RecordingWriter
 from .scenario import Scenario
 from .scene import StaticLayer, StaticScene, sample_tex
 from .truth import Clearance, object_truth
-from .variation import camera_offsets, lighting, post_process
+from .variation import camera_offsets, exposure_at, lighting, post_process
 
 DEPTH_UNIT_M = 0.01
 
@@ -155,7 +155,10 @@ class Twin:
             self._weather_actors(r, fb, placed)
             r.draw_lines(fb, lines, L)
         rng = np.random.default_rng([self.seed, index, 17])
-        image = post_process(fb.rgb, fb.depth, self.scenario.conditions, rng)
+        cond = self.scenario.conditions
+        if cond.light_drift > 0:
+            cond = replace(cond, exposure=exposure_at(cond, t, self.seed))
+        image = post_process(fb.rgb, fb.depth, cond, rng)
         truth = self.truth_at(t, fb.ids, placed) if with_truth else {}
         if with_truth:
             for obj, p in zip(truth["objects"], placed):

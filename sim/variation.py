@@ -72,6 +72,17 @@ def camera_offsets(c: Conditions, bumps: list[Bump], t: float, seed: int) -> tup
     return dy, dp, dr
 
 
+def exposure_at(c: Conditions, t: float, seed: int) -> float:
+    """Exposure at time t: the set exposure, slowly modulated by ``light_drift`` (clouds passing
+    the sun) with seeded phases."""
+    if c.light_drift <= 0:
+        return c.exposure
+    ph = np.random.default_rng([seed, 577]).random(2) * 2 * np.pi
+    w = 2 * np.pi * t
+    m = 0.65 * math.sin(w / 37.0 + ph[0]) + 0.35 * math.sin(w / 11.0 + ph[1])
+    return float(c.exposure * (1.0 + c.light_drift * m))
+
+
 def post_process(rgb: np.ndarray, depth: np.ndarray, c: Conditions, rng: np.random.Generator) -> np.ndarray:
     """Linear float RGB (H, W, 3) -> uint8 BGR with the frame's weather and sensor effects."""
     img = rgb
