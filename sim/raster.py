@@ -72,10 +72,18 @@ class FrameBuffer:
         return FrameBuffer(self.rgb.copy(), self.depth.copy(), self.ids.copy())
 
 
+def mul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """a @ m for row arrays (N, 3) times (3, 3) or (3,), without BLAS: on a small shared
+    machine a threaded BLAS call on such thin arrays is several times slower than one core."""
+    a = np.asarray(a, float)
+    m = np.asarray(m, float)
+    return np.einsum("ij,jk->ik" if m.ndim == 2 else "ij,j->i", a, m)
+
+
 _RAY_CACHE: dict = {}
 
 
-def _camera_rays(camera: Camera) -> np.ndarray:
+def camera_rays(camera: Camera) -> np.ndarray:
     """Unit ray directions in the camera frame for every pixel centre (H*W, 3): they depend on
     the lens only, so a swaying camera reuses them (the undistortion is the costly part)."""
     key = camera.intrinsics
@@ -129,7 +137,7 @@ class Rasterizer:
 
     # ----------------------------------------------------------------------------- projection
     def to_camera(self, points) -> np.ndarray:
-        return (np.asarray(points, float) - self.centre) @ self.R_cw
+        return mul(np.asarray(points, float).reshape(-1, 3) - self.centre, self.R_cw)
 
     def project_camera(self, pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame points (N, 3) -> pixel coordinates (N, 2) (NaN behind the near plane)."""
@@ -151,8 +159,8 @@ class Rasterizer:
         """Unit ray directions in the site frame for every pixel centre (H*W, 3) and the camera z
         component of each (planar depth = distance along the ray x that component); cached."""
         if self._rays is None:
-            d = _camera_rays(self.camera)
-            self._rays = (d @ self.camera.pose.R_wc, d[:, 2].copy())
+            d = camera_rays(self.camera)
+            self._rays = (mul(d, self.camera.pose.R_wc), d[:, 2].copy())
         return self._rays
 
     # ----------------------------------------------------------------------------- triangles
@@ -251,7 +259,7 @@ class Rasterizer:
         to_cam = self.centre - centroid
         flip = np.einsum("ij,ij->i", n, to_cam) < 0
         n[flip] *= -1
-        lam = np.clip(n @ light.sun_dir, 0.0, None)
+        lam = np.clip(mul(n, light.sun_dir), 0.0, None)
         # sky light: more for up-facing faces
         sky = 0.75 + 0.25 * n[:, 2]
         shade = lam[:, None] * light.sun_rgb + sky[:, None] * light.ambient_rgb
@@ -293,8 +301,8 @@ class Rasterizer:
                   (np.array([-1.0, 0.0, self.x_lim]), 0.0), (np.array([1.0, 0.0, self.x_lim]), 0.0),
                   (np.array([0.0, -1.0, self.y_lim]), 0.0), (np.array([0.0, 1.0, self.y_lim]), 0.0))
         for n, off in planes:
-            da = pa @ n + off
-            db = pb @ n + off
+            da = mul(pa, n) + off
+            db = mul(pb, n) + off
             keep &= ~((da < 0) & (db < 0))
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = da / (da - db)
@@ -319,7 +327,7 @@ class Rasterizer:
         if shade:
             d = lines.b[sel] - lines.a[sel]
             d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-            facing = np.sqrt(np.clip(1.0 - (d @ light.sun_dir) ** 2, 0.0, 1.0))
+            facing = np.sqrt(np.clip(1.0 - mul(d, light.sun_dir) ** 2, 0.0, 1.0))
             s = 0.6 * facing[:, None] * light.sun_rgb + 0.9 * light.ambient_rgb
             if light.headlight > 0:
                 dist = np.linalg.norm(0.5 * (pa + pb), axis=1)

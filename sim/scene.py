@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.catenary import Catenary
 
 from .mesh import Lines, Mesh, box, cone, cylinder, prism, sphere, subdivide
-from .raster import FrameBuffer, Light, Rasterizer
+from .raster import FrameBuffer, Light, Rasterizer, mul
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,7 +407,7 @@ class StaticScene:
         if g.kind == "plane":
             n = g.normal
             with np.errstate(divide="ignore", invalid="ignore"):
-                denom = dirs @ n
+                denom = mul(dirs, n)
                 t = -(o @ n + g.d) / denom
             t = np.where((denom < -1e-9) & (t > 0), t, np.inf)
             return (t * dz).astype(np.float32)
@@ -438,7 +438,18 @@ class StaticScene:
         m = subdivide(m, 400.0)
         fb = FrameBuffer.blank(r.W, r.H)
         r.draw_mesh(fb, m, Light(), colors=np.ones((m.n_faces, 3), np.float32))
-        depth = fb.depth.reshape(-1).astype(float)
+        return self.refine_ground_depth(r, fb.depth.reshape(-1))
+
+    def refine_ground_depth(self, r: Rasterizer, guess: np.ndarray) -> np.ndarray:
+        """Exact ground planar depth (H*W,) from a first guess (inf where none): Newton steps
+        on the ground model along each pixel's ray; rays without a guess that point down start
+        from the ground height under the camera. Where Newton does not converge the guess is
+        kept."""
+        g = self.site.ground
+        dirs, dz = r.pixel_rays()
+        if g.kind == "plane":
+            return self.ground_depth(r)
+        depth = np.asarray(guess, float).reshape(-1)
         o = r.centre
         t_all = depth / dz
         # rays the coarse mesh missed near the camera (faces crossing the near plane are not
@@ -540,7 +551,7 @@ class StaticScene:
             P = r.centre + t[:, None] * dirs[is_g]
             alb = self.ground_colors(P, gdepth[is_g], r)
             n = self.site.ground.normal_at(P[:, 0], P[:, 1])
-            lam = np.clip(n @ light.sun_dir, 0, None)
+            lam = np.clip(mul(n, light.sun_dir), 0, None)
             amb = alb * light.ambient_rgb
             dirc = alb * (lam[:, None] * light.sun_rgb)
             if light.headlight > 0:

@@ -12,14 +12,15 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
-from pipeline.camera import Camera, Pose
+from pipeline.camera import Camera, Intrinsics, Pose
 from pipeline.site import load_site_text
 
 from . import actors as A
 from .mesh import Lines, Mesh
-from .raster import Rasterizer
+from .raster import FrameBuffer, Rasterizer, camera_rays, mul
 from .recording import RecordingWriter
 from .scenario import Scenario
 from .scene import StaticLayer, StaticScene, sample_tex
@@ -27,6 +28,8 @@ from .truth import Clearance, object_truth
 from .variation import camera_offsets, exposure_at, lighting, post_process
 
 DEPTH_UNIT_M = 0.01
+WARP_MARGIN = 12          # pixels of extra canvas around the base render for camera sway
+WARP_MAX_DEG = 0.6        # sway beyond this re-renders the scene instead of resampling it
 
 
 @dataclass
@@ -70,6 +73,7 @@ class Twin:
         self.intrinsics = intr
         self._static: dict[tuple, tuple[Rasterizer, StaticLayer]] = {}
         self._dist_cache: dict[tuple, dict] = {}
+        self._base = None
 
     @property
     def n_frames(self) -> int:
@@ -127,11 +131,59 @@ class Twin:
         hit = self._static.get(key)
         if hit is None:
             r = Rasterizer(cam)
-            hit = (r, self.scene.render(r, self.light, self.sky))
+            layer = None
+            if self.scenario.conditions.sway_deg > 0:
+                layer = self._warped_static(r)
+            if layer is None:
+                layer = self.scene.render(r, self.light, self.sky)
+            hit = (r, layer)
             if len(self._static) > 8:
                 self._static.clear()
             self._static[key] = hit
         return hit
+
+    def _base_static(self):
+        """The scene rendered once from the unmoved camera on a canvas WARP_MARGIN pixels wider
+        on every side (same lens: the principal point moves with the margin)."""
+        if self._base is None:
+            k = self.intrinsics
+            m = WARP_MARGIN
+            canvas = Intrinsics(k.width + 2 * m, k.height + 2 * m, k.fx, k.fy, k.cx + m, k.cy + m, k.dist)
+            cam = Camera(canvas, self.site.camera.pose)
+            r = Rasterizer(cam)
+            self._base = (r, self.scene.render(r, self.light, self.sky))
+        return self._base
+
+    def _warped_static(self, r: Rasterizer) -> StaticLayer | None:
+        """The static layer for a slightly rotated camera (sway) by resampling the base canvas
+        along each pixel's true ray: colours bilinear, ids and masks nearest, depth converted to
+        the new camera's planar depth, and ground depth recomputed exactly on the ground model.
+        None if the camera turned too far for the canvas margin."""
+        rb, base = self._base_static()
+        Rrel = r.R_cw.T @ rb.R_cw          # output camera frame -> base camera frame (row vectors)
+        ang = math.degrees(math.acos(float(np.clip((np.trace(Rrel) - 1) / 2, -1.0, 1.0))))
+        if ang > WARP_MAX_DEG:
+            return None
+        d_out = camera_rays(r.camera)                      # (H*W, 3), output camera frame
+        d_base = mul(d_out, r.R_cw.T @ rb.R_cw)            # same rays in the base camera frame
+        uv, _ = rb.project_camera(d_base)
+        H, W = r.H, r.W
+        mx = uv[:, 0].astype(np.float32).reshape(H, W)
+        my = uv[:, 1].astype(np.float32).reshape(H, W)
+        fb0 = base.fb
+        rgb = cv2.remap(fb0.rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        direct = cv2.remap(base.ground_direct, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        zb = cv2.remap(fb0.depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        ground = cv2.remap(base.ground.astype(np.uint8), mx, my, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_REPLICATE).astype(bool)
+        # base planar depth -> distance along the ray -> planar depth of the output camera
+        with np.errstate(invalid="ignore"):
+            depth = (zb.reshape(-1) / d_base[:, 2] * d_out[:, 2]).astype(np.float32)
+        gd = self.scene.refine_ground_depth(r, np.where(ground.reshape(-1), depth, np.inf))
+        g = ground.reshape(-1) & np.isfinite(gd)
+        depth[g] = gd[g]
+        fb = FrameBuffer(rgb, depth.reshape(H, W), np.zeros((H, W), np.uint16))
+        return StaticLayer(fb, ground, np.where(ground[..., None], direct, 0).astype(np.float32))
 
     def render(self, index: int, with_truth: bool = True) -> RenderedFrame:
         t = self.time_of(index)

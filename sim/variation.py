@@ -111,7 +111,7 @@ def post_process(rgb: np.ndarray, depth: np.ndarray, c: Conditions, rng: np.rand
         img = img * (1 - 0.12 * c.rain) + (0.35 * c.rain * layer)[..., None]
     img = img * c.exposure
     if c.time_of_day == "night_ir":
-        grey = img @ np.array([0.3, 0.59, 0.11], np.float32)
+        grey = np.einsum("ijk,k->ij", img, np.array([0.3, 0.59, 0.11], np.float32))
         grey = np.clip(grey * 1.6, 0, None)
         bright = np.clip(grey - 0.75, 0, None)
         if bright.any():

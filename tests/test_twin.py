@@ -255,3 +255,22 @@ def test_occlusion_counts_what_hides_an_actor():
     objs = {o["id"]: o for o in tw.render(0).truth["objects"]}
     assert objs[1]["occlusion"] == 0.0
     assert objs[2]["occlusion"] > 0.2
+
+
+def test_swaying_camera_resamples_the_scene_with_exact_ground_depth():
+    from sim.raster import Rasterizer
+
+    sc = scenario([], size=(320, 180), conditions={"sway_deg": 0.15, "sway_hz": 0.5})
+    tw = Twin(sc, seed=3)
+    cam = tw.camera_at(1.3)
+    assert abs(cam.pose.yaw_deg - tw.site.camera.pose.yaw_deg) > 0.01
+    r = Rasterizer(cam)
+    warped = tw._warped_static(r)
+    full = tw.scene.render(r, tw.light, tw.sky)
+    assert warped is not None
+    g = warped.ground & np.isfinite(warped.fb.depth)
+    ys, xs = np.nonzero(g)
+    P = cam.unproject(np.column_stack([xs, ys]).astype(float), warped.fb.depth[ys, xs].astype(float))
+    assert np.max(np.abs(P[:, 2] - tw.site.ground.height(P[:, 0], P[:, 1]))) <= 0.05
+    assert (warped.ground == full.ground).mean() > 0.99
+    assert np.abs(warped.fb.rgb - full.fb.rgb).mean() < 0.02
