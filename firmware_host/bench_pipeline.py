@@ -63,10 +63,16 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None) -> 
         seqs = [e.seq for e in rec.frame_index]
         busy = [q for q in seqs if any(o.get("visible") for o in rec.truth_by_seq.get(q, {}).get("objects", []))]
         wanted = set((busy or seqs)[-frames:])
-        picked = [f for f in rec.frames(with_depth=True) if f.seq in wanted]
         stages: dict[str, list[float]] = {}
         wall = []
-        for f in picked:
+        baseline_frames = []
+        n_picked = 0
+        for f in rec.frames(with_depth=True):  # streamed: the bench must not hold frames in memory
+            if f.seq not in wanted:
+                continue
+            n_picked += 1
+            if len(baseline_frames) < 20:
+                baseline_frames.append(f)
             t0 = time.perf_counter()
             out = proc.step(f)
             wall.append((time.perf_counter() - t0) * 1e3)
@@ -75,11 +81,11 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None) -> 
         stages["policy+glue"] = [w - t for w, t in zip(wall, stages["total"])]
         total = statistics.median(wall)
         inference = sum(statistics.median(stages[k]) for k in INFERENCE_STAGES if k in stages)
-        baseline_fps = naive_baseline_fps(site, rec.size, picked[: min(20, len(picked))])
+        baseline_fps = naive_baseline_fps(site, rec.size, baseline_frames)
         fps = 1000.0 / total
         return {
             "recording": str(rec_path) if recording else "crane_breach (rendered, 640x360)",
-            "frames": len(picked),
+            "frames": n_picked,
             "inputs": ("oracle boxes + oracle depth (no bundled models: model stages not measured"
                        + (f"; {why}" if why else "") + ")") if oracle else "bundled models",
             "fps": fps,

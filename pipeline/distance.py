@@ -272,6 +272,27 @@ def band_distance(points: np.ndarray, loose: Catenary, tight: Catenary) -> tuple
     return d, closest
 
 
+def _aabb_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0.0), axis=1)
+
+
+def _nearest_solid(element, q: np.ndarray) -> tuple[int, float, np.ndarray]:
+    """The point of ``q`` nearest a tower or keep-out, exactly, evaluating only the points whose
+    distance to the element's bounding box (a lower bound) does not exceed the best found."""
+    prisms = element.body if hasattr(element, "body") else [element.prism]
+    lo = np.array([min(p.footprint[:, 0].min() for p in prisms), min(p.footprint[:, 1].min() for p in prisms),
+                   min(p.z_min for p in prisms)])
+    hi = np.array([max(p.footprint[:, 0].max() for p in prisms), max(p.footprint[:, 1].max() for p in prisms),
+                   max(p.z_max for p in prisms)])
+    lb = _aabb_distance(q, lo, hi)
+    i0 = int(np.argmin(lb))
+    d0, _ = element.distance(q[i0:i0 + 1])
+    cand = np.flatnonzero(lb <= d0[0] + 1e-9)
+    d, closest = element.distance(q[cand])
+    j = int(np.argmin(d))
+    return int(cand[j]), float(d[j]), closest[j].copy()
+
+
 class SiteDistances:
     """Distance queries against a site's conductors (the worst case over each phase's sag
     envelope), towers and keep-out volumes. Element ids must be unique.
@@ -329,9 +350,7 @@ class SiteDistances:
                     if d_band[j] < dist:
                         k, dist, elem = j, float(d_band[j]), closest[j].copy()
             else:
-                d, closest = element.distance(q)
-                k = int(np.argmin(d))
-                dist, elem = float(d[k]), closest[k].copy()
+                k, dist, elem = _nearest_solid(element, q)
             obj = q[k].copy()
             report.elements.append(ElementDistance(
                 eid, kind, dist, int(idx[k]), obj, elem,
