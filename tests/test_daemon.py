@@ -121,6 +121,7 @@ def test_replayed_scenario_on_zenoh_and_modbus(tmp_path, scenario, expect_alarm)
     with Router() as router:
         sub_session = zenoh.open(zconfig("client", connect=[router.endpoint]))
         alarms = sub_session.declare_subscriber("towerwatch/**/alarm", zenoh.handlers.FifoChannel(10000))
+        snaps = sub_session.declare_subscriber("towerwatch/**/snapshot/*", zenoh.handlers.FifoChannel(1000))
         cfg = unit_toml(tmp_path, rec, zport=router.port, mport=mport)
         p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth", "--exit-at-end")
         levels = set()
@@ -141,7 +142,11 @@ def test_replayed_scenario_on_zenoh_and_modbus(tmp_path, scenario, expect_alarm)
         received = []
         while (s := alarms.try_recv()) is not None:
             received.append(json.loads(s.payload.to_bytes()))
+        snapshots = []
+        while (s := snaps.try_recv()) is not None:
+            snapshots.append((str(s.key_expr), s.payload.to_bytes()))
         alarms.undeclare()
+        snaps.undeclare()
         sub_session.close()
     assert p.returncode == 0
     unit = [e for e in received if e["scope"] == "unit"]
@@ -151,6 +156,53 @@ def test_replayed_scenario_on_zenoh_and_modbus(tmp_path, scenario, expect_alarm)
         assert unit[-1]["level"] != "ALARM", "the alarm clears once the crane retracts"
         seqs = [e["seq"] for e in received]
         assert seqs == sorted(set(seqs)), "each event once, in order"
+        # each unit level change: a JPEG of the annotated frame on snapshot/{seq} and on disk
+        assert {int(k.rsplit("/", 1)[1]) for k, _ in snapshots} == {e["seq"] for e in unit}
+        assert all(jpg[:2] == b"\xff\xd8" for _, jpg in snapshots)
+        on_disk = sorted((tmp_path / "state" / "snapshots").glob("*.jpg"))
+        assert len(on_disk) == len(unit)
     else:
         assert not any(e["level"] == "ALARM" for e in unit)
         assert 3 not in levels
+
+
+def test_camera_lost_is_a_published_fault_and_the_unit_recovers(tmp_path):
+    """The OAK dies mid-run: state says CAMERA_LOST within 2 s, the camera comes back, frames
+    are processed again; the daemon never exits."""
+    import threading
+
+    from comms.config_store import ConfigStore
+    from fake_dai import FakeDai
+    from firmware_host.daemon import Daemon
+
+    cfg = unit_toml(tmp_path, tmp_path, extra="")
+    cfg.write_text(cfg.read_text().replace('kind = "replay"', 'kind = "depthai"').replace(f'uri = "{tmp_path}"', 'uri = ""'))
+    fake = FakeDai(fps=20)
+    daemon = Daemon(ConfigStore(cfg), oracle_boxes=True, dai_factory=lambda: fake, notify=lambda *a: True)
+    runner = threading.Thread(target=daemon.run, daemon=True)
+    runner.start()
+    try:
+        def frames() -> int:
+            return daemon.state()["source"]["frames"]
+
+        def wait(pred, timeout):
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                if pred():
+                    return True
+                time.sleep(0.05)
+            return False
+
+        assert wait(lambda: frames() > 5, 20)
+        fake.kill("closed")
+        t0 = time.monotonic()
+        assert wait(lambda: "CAMERA_LOST" in daemon.state()["faults"], 5)
+        assert time.monotonic() - t0 < 2.0
+        before = frames()
+        fake.plug()
+        assert wait(lambda: "CAMERA_LOST" not in daemon.state()["faults"] and frames() > before + 5, 20)
+        assert runner.is_alive()
+    finally:
+        daemon.stop_event.set()
+        runner.join(timeout=10)
+    assert not runner.is_alive()
