@@ -1,0 +1,108 @@
+"""What the trainers share: threads, seeding, resumable checkpoints, ONNX export, timing."""
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+MODELS_DIR = REPO / "models"
+CKPT_DIR = MODELS_DIR / "checkpoints"
+OPSET = 17
+
+
+def torch_or_exit():
+    try:
+        import torch
+    except ImportError:  # the unit and CI have no torch; training needs it
+        raise SystemExit("models.train needs PyTorch: .venv/bin/pip install torch==2.13.0 "
+                         "(CPU build)") from None
+    return torch
+
+
+def setup(threads: int, seed: int) -> None:
+    torch = torch_or_exit()
+    torch.set_num_threads(max(1, int(threads)))
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass                                    # already set in this process
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def save_checkpoint(path: str | Path, model, optim, step: int, config: dict,
+                    history: list | None = None, extra: dict | None = None) -> Path:
+    """model + optimiser + step + the run's config (data, seeds, hyper-parameters) + loss
+    history, written atomically so a killed run never leaves a torn checkpoint."""
+    torch = torch_or_exit()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {"model": model.state_dict(), "optim": optim.state_dict() if optim else None,
+             "step": int(step), "config": config, "history": history or [],
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()},
+             "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if extra:
+        state.update(extra)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    torch = torch_or_exit()
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def restore_rng(state: dict) -> None:
+    torch = torch_or_exit()
+    rng = state.get("rng") or {}
+    if "torch" in rng:
+        torch.set_rng_state(rng["torch"])
+    if "numpy" in rng:
+        np.random.set_state(rng["numpy"])
+
+
+def count_params(model) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+def export_onnx(model, example, path: str | Path, input_names, output_names,
+                dynamic_axes=None) -> Path:
+    """TorchScript-based export at opset 17 (no onnxscript / dynamo needed)."""
+    torch = torch_or_exit()
+    path = Path(path)
+    model.eval()
+    kwargs = dict(input_names=list(input_names), output_names=list(output_names),
+                  opset_version=OPSET, do_constant_folding=True, dynamic_axes=dynamic_axes)
+    with torch.no_grad():
+        try:
+            torch.onnx.export(model, example, str(path), dynamo=False, **kwargs)
+        except TypeError:                         # older torch: no dynamo keyword
+            torch.onnx.export(model, example, str(path), **kwargs)
+    import onnx
+    m = onnx.load(str(path))
+    onnx.checker.check_model(m)
+    return path
+
+
+def write_json(path: str | Path, data: dict) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(data, indent=1) + "\n")
+    return path
+
+
+def ms_per_run(fn, warmup: int = 3, runs: int = 20) -> float:
+    for _ in range(warmup):
+        fn()
+    t = time.perf_counter()
+    for _ in range(runs):
+        fn()
+    return 1000.0 * (time.perf_counter() - t) / runs

@@ -1,0 +1,240 @@
+"""Training data from the twin: render seeded random scenes (sim.dataset.random_scenario) and
+held-out named scenarios into an on-disk cache of small .npz files, one per scene.
+
+Each scene file holds F frames of one randomised scene (the static scene is rendered once per
+camera pose, so extra frames of the same scene are cheap; actors move between them):
+
+    images   (F, H, W, 3) uint8 BGR          (what the unit's camera gives)
+    depth    (F, H, W)    float16 planar metres, +inf = sky
+    obj_frame (M,) int16   frame index of each visible object
+    obj_cls   (M,) int16   class index in CLASSES
+    obj_box   (M, 4) float32 x1, y1, x2, y2 (continuous pixels: mask extents, x2 = last px + 1)
+    obj_height (M,) float32 the object's physical 3D height (m), from its posed geometry
+    obj_range  (M,) float32 camera-centre to object-origin distance (m)
+    obj_trunc  (M,) bool    the visible mask touches the image border
+    meta       JSON text: split, seed, scene index, scenario name, conditions, generator version
+
+Splits never share seeds: ``train`` uses seed TRAIN_SEED, ``heldout`` uses HELDOUT_SEED (another
+random-scene stream) and ``named`` renders the bundled named scenarios (sim/scenarios/*.toml),
+which no training scene is drawn from. Building is resumable: a scene whose file exists is
+skipped, and files are written atomically (tmp + rename), so a killed build just continues.
+
+    python -m models.train.data --out out/models_data --split train --scenes 200 --frames 4
+    python -m models.train.data --out out/models_data --split heldout --scenes 40
+    python -m models.train.data --out out/models_data --split named --frames 8
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+CLASSES = ("mobile_crane", "excavator", "pump_truck", "tower_crane", "dump_truck", "car",
+           "person", "kite", "balloon", "bird")
+TRAIN_SEED = 1
+HELDOUT_SEED = 2            # random scenes, a seed no training run uses
+NAMED_SEED = 5
+NAMED_HELDOUT = ("crane_breach", "excavator_pass", "night_crane_breach", "haze_excavator",
+                 "pump_truck_under_line", "dump_truck_tipping", "people_under_line",
+                 "tower_crane_slew", "birds_flyby", "traffic_far", "kite_on_line", "empty_day")
+DEFAULT_SIZE = (512, 288)
+MIN_BOX_PX = 2.0            # objects whose visible box is thinner than this are not labelled
+DATA_VERSION = 1
+DATA_DIR = REPO / "out" / "models_data"   # git-ignored (out/); rebuilt from seeds
+
+
+def generator_version() -> str:
+    """The git commit of sim/ (the twin generator) plus a dirty flag, for the model cards."""
+    try:
+        h = subprocess.run(["git", "log", "-1", "--format=%h", "--", "sim"], cwd=REPO,
+                           capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "sim"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (h or "unknown") + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _objects(tw, t: float, ids: np.ndarray, frame_k: int) -> list[tuple]:
+    """(frame, class, box, height, range, truncated) per visible actor, from the instance mask
+    and the posed geometry (skips the twin's clearance truth: not needed for training)."""
+    from sim.truth import box3d, mask_box
+    cam = tw.camera_at(t)
+    centre = np.asarray(cam.pose.centre, dtype=float)
+    out = []
+    for p in tw.actors_at(t):
+        if p.cls not in CLASSES:
+            continue
+        box, n, trunc = mask_box(ids, p.ident)
+        if box is None:
+            continue
+        x1, y1, x2, y2 = box[0], box[1], box[2] + 1, box[3] + 1
+        if min(x2 - x1, y2 - y1) < MIN_BOX_PX:
+            continue
+        b3 = box3d(p.geom, p.heading)
+        out.append((frame_k, CLASSES.index(p.cls), (x1, y1, x2, y2), float(b3["size"][2]),
+                    float(np.linalg.norm(np.asarray(p.origin) - centre)), bool(trunc)))
+    return out
+
+
+def _f16(d: np.ndarray) -> np.ndarray:
+    """float16 depth: finite values clipped to 60000 m so they stay finite; inf stays inf."""
+    d = np.asarray(d, np.float32)
+    return np.where(np.isfinite(d), np.minimum(d, 60000.0), d).astype(np.float16)
+
+
+def _save(path: Path, images, depths, objs, meta) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    o = list(zip(*objs)) if objs else [[], [], [], [], [], []]
+    np.savez_compressed(
+        tmp, images=np.stack(images), depth=_f16(np.stack(depths)),
+        obj_frame=np.asarray(o[0], np.int16), obj_cls=np.asarray(o[1], np.int16),
+        obj_box=np.asarray(o[2], np.float32).reshape(-1, 4),
+        obj_height=np.asarray(o[3], np.float32), obj_range=np.asarray(o[4], np.float32),
+        obj_trunc=np.asarray(o[5], bool), meta=np.asarray(json.dumps(meta)))
+    os.replace(tmp, path)
+
+
+def render_random_scene(index: int, seed: int, frames: int, stride: int,
+                        size: tuple[int, int]) -> tuple[list, list, list, dict]:
+    from sim.dataset import random_scenario, toml_dumps
+    from sim.scenario import from_dict
+    from sim.twin import Twin
+    data, site_data = random_scenario(index, seed, frames * stride, size)
+    sc = from_dict(data, source=data["name"], site_text=toml_dumps(site_data))
+    tw = Twin(sc, seed=seed * 100003 + index, size=size)
+    images, depths, objs = [], [], []
+    for k in range(frames):
+        f = tw.render(k * stride, with_truth=False)
+        images.append(f.image)
+        depths.append(f.depth)
+        objs += _objects(tw, f.t, f.ids, k)
+    meta = {"scenario": data["name"], "conditions": data["conditions"],
+            "classes_placed": [a["class"] for a in data["actors"]]}
+    return images, depths, objs, meta
+
+
+def render_named(name: str, seed: int, frames: int, size: tuple[int, int]):
+    from sim.scenario import load
+    from sim.twin import Twin
+    sc = load(name)
+    tw = Twin(sc, seed=seed, size=size)
+    n = tw.n_frames
+    picks = np.linspace(0, n - 1, frames).round().astype(int) if frames > 1 else [n // 2]
+    images, depths, objs = [], [], []
+    for k, i in enumerate(picks):
+        f = tw.render(int(i), with_truth=False)
+        images.append(f.image)
+        depths.append(f.depth)
+        objs += _objects(tw, f.t, f.ids, k)
+    return images, depths, objs, {"scenario": name, "frame_indices": [int(i) for i in picks]}
+
+
+def build(out: str | Path, split: str, scenes: int = 100, frames: int = 4, stride: int = 15,
+          size: tuple[int, int] = DEFAULT_SIZE, start: int = 0, seed: int | None = None,
+          log=print) -> dict:
+    """Render (or skip, if present) scenes [start, start+scenes) of ``split`` into out/split/.
+    Returns counts and the measured frames per minute of what was rendered now."""
+    out = Path(out) / split
+    out.mkdir(parents=True, exist_ok=True)
+    gen = generator_version()
+    t0 = time.perf_counter()
+    made = skipped = n_frames = n_objs = 0
+    if split == "named":
+        jobs = [(i, name) for i, name in enumerate(NAMED_HELDOUT)]
+        seed = NAMED_SEED if seed is None else seed
+    else:
+        seed = (TRAIN_SEED if split == "train" else HELDOUT_SEED) if seed is None else seed
+        jobs = [(i, None) for i in range(start, start + scenes)]
+    for i, name in jobs:
+        path = out / (f"{name}.npz" if name else f"scene_s{seed}_{i:05d}.npz")
+        if path.exists():
+            skipped += 1
+            continue
+        if name:
+            images, depths, objs, meta = render_named(name, seed, frames, size)
+        else:
+            images, depths, objs, meta = render_random_scene(i, seed, frames, stride, size)
+        meta.update({"split": split, "seed": seed, "index": i, "size": list(size),
+                     "frames": len(images), "stride": stride, "generator": gen,
+                     "data_version": DATA_VERSION, "classes": list(CLASSES)})
+        _save(path, images, depths, objs, meta)
+        made += 1
+        n_frames += len(images)
+        n_objs += len(objs)
+        if made % 10 == 0:
+            el = time.perf_counter() - t0
+            log(f"{split}: {made} scenes, {n_frames} frames, {60 * n_frames / el:.1f} frames/min")
+    el = time.perf_counter() - t0
+    res = {"split": split, "made": made, "skipped": skipped, "frames": n_frames, "objects": n_objs,
+           "seconds": round(el, 1), "frames_per_min": round(60 * n_frames / el, 1) if n_frames else None,
+           "generator": gen, "size": list(size)}
+    log(json.dumps(res))
+    return res
+
+
+@dataclass
+class FrameSet:
+    """All frames of the scene files under a folder, in memory (uint8 images, float16 depth)."""
+
+    images: np.ndarray
+    depth: np.ndarray
+    targets: list[dict]      # per frame: cls (k,), box (k, 4), height (k,), range (k,), trunc (k,)
+    metas: list[dict]
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def load_frames(folder: str | Path, limit: int | None = None, with_depth: bool = True) -> FrameSet:
+    files = sorted(Path(folder).glob("*.npz"))
+    files = [f for f in files if not f.name.endswith(".tmp.npz")]
+    images, depths, targets, metas = [], [], [], []
+    for f in files:
+        z = np.load(f)
+        meta = json.loads(str(z["meta"]))
+        fr = z["obj_frame"]
+        for k in range(len(z["images"])):
+            sel = fr == k
+            images.append(z["images"][k])
+            if with_depth:
+                depths.append(z["depth"][k])
+            targets.append({"cls": z["obj_cls"][sel].astype(np.int64), "box": z["obj_box"][sel],
+                            "height": z["obj_height"][sel], "range": z["obj_range"][sel],
+                            "trunc": z["obj_trunc"][sel]})
+            metas.append(meta)
+            if limit and len(images) >= limit:
+                break
+        if limit and len(images) >= limit:
+            break
+    if not images:
+        raise FileNotFoundError(f"{folder}: no scene files (build them with models.train.data)")
+    return FrameSet(np.stack(images), np.stack(depths) if with_depth else np.zeros(0), targets,
+                    metas)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(DATA_DIR))
+    ap.add_argument("--split", choices=("train", "heldout", "named"), default="train")
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--start", type=int, default=0)
+    ap.add_argument("--frames", type=int, default=4, help="frames per scene")
+    ap.add_argument("--stride", type=int, default=15, help="twin frames between kept frames")
+    ap.add_argument("--size", default=f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}")
+    ap.add_argument("--seed", type=int, default=None)
+    a = ap.parse_args(argv)
+    w, h = (int(v) for v in a.size.lower().split("x"))
+    build(a.out, a.split, a.scenes, a.frames, a.stride, (w, h), a.start, a.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,300 @@
+"""The bundled depth network: a compact U-Net predicting relative inverse depth (the MiDaS
+contract: larger = nearer, unknown scale and shift, sky -> 0), so the unit anchors it to the
+site exactly as it would a production MiDaS / Depth Anything model (DESIGN §2.1).
+
+Architecture ("twdepth-s"): encoder of strided conv-BN-SiLU stages with residual depthwise
+blocks to stride 16, a decoder of upsample + skip concat + conv back to stride 2, a 1x1 head and
+a bilinear upsample to the input size; softplus keeps the output >= 0.
+Loss: the scale-and-shift-invariant loss of MiDaS (Ranftl et al. 2020): per image the
+least-squares scale s and shift t aligning the prediction to the target disparity 1/z (sky = 0)
+are solved in closed form and the mean absolute residual is taken, plus a multi-scale gradient
+matching term on the aligned residual.
+Evaluation: AbsRel of depth after per-frame scale/shift alignment in inverse depth, over pixels
+with finite truth between 1 m and 400 m.
+
+    python -m models.train.depth --steps 600                # new run
+    python -m models.train.depth --resume --steps 3000      # continue
+    python -m models.train.depth --eval-only --export
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .common import (CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
+                     restore_rng, save_checkpoint, setup, torch_or_exit)
+from .data import DATA_DIR, load_frames
+
+torch = torch_or_exit()
+import torch.nn as nn                     # noqa: E402
+import torch.nn.functional as F          # noqa: E402
+
+from .detector import DWBlock, conv      # noqa: E402
+
+INPUT_W, INPUT_H = 256, 144
+NAME = "twdepth-s"
+VERSION = "0.1.0"
+EVAL_MIN_M, EVAL_MAX_M = 1.0, 400.0
+
+
+class TwDepth(nn.Module):
+    def __init__(self, width=(24, 40, 64, 96)):
+        super().__init__()
+        w = width
+        self.e1 = nn.Sequential(conv(3, w[0], 3, 2), DWBlock(w[0]))              # /2
+        self.e2 = nn.Sequential(conv(w[0], w[1], 3, 2), DWBlock(w[1]))           # /4
+        self.e3 = nn.Sequential(conv(w[1], w[2], 3, 2), DWBlock(w[2]), DWBlock(w[2]))  # /8
+        self.e4 = nn.Sequential(conv(w[2], w[3], 3, 2), DWBlock(w[3]), DWBlock(w[3]))  # /16
+        self.d3 = nn.Sequential(conv(w[3] + w[2], w[2]), DWBlock(w[2]))
+        self.d2 = nn.Sequential(conv(w[2] + w[1], w[1]), DWBlock(w[1]))
+        self.d1 = nn.Sequential(conv(w[1] + w[0], w[0]), DWBlock(w[0]))
+        self.head = nn.Conv2d(w[0], 1, 1)
+
+    def forward(self, x):
+        f1 = self.e1(x)
+        f2 = self.e2(f1)
+        f3 = self.e3(f2)
+        f4 = self.e4(f3)
+        up = lambda a, b: F.interpolate(a, size=b.shape[-2:], mode="bilinear",
+                                        align_corners=False)
+        y = self.d3(torch.cat([up(f4, f3), f3], 1))
+        y = self.d2(torch.cat([up(y, f2), f2], 1))
+        y = self.d1(torch.cat([up(y, f1), f1], 1))
+        y = F.interpolate(self.head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return F.softplus(y)
+
+
+# ----------------------------------------------------------------------------------- data
+def prepare(fs):
+    """Images resized to the network input (uint8 BGR) and target disparity 1/z (sky 0,
+    unknown NaN), at the network's input size."""
+    imgs, disp = [], []
+    for img, d in zip(fs.images, fs.depth):
+        imgs.append(cv2.resize(img, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA))
+        z = d.astype(np.float32)
+        inv = np.where(np.isposinf(z), 0.0, np.where(np.isfinite(z) & (z > 0), 1.0 / np.maximum(z, 1e-3), np.nan))
+        known = np.isfinite(inv).astype(np.float32)
+        inv0 = np.nan_to_num(inv, nan=0.0).astype(np.float32)
+        num = cv2.resize(inv0, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
+        den = cv2.resize(known, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
+        disp.append(np.where(den > 0.99, num / np.maximum(den, 1e-6), np.nan).astype(np.float32))
+    return np.stack(imgs), np.stack(disp)
+
+
+def to_tensor(images_bgr):
+    x = torch.from_numpy(np.ascontiguousarray(images_bgr[..., ::-1]))
+    return x.permute(0, 3, 1, 2).float() / 255.0
+
+
+# ----------------------------------------------------------------------------------- loss
+def align(pred, target, mask):
+    """Per-image least-squares scale, shift: argmin sum mask (s·pred + t − target)²."""
+    m = mask.float()
+    n = m.sum((1, 2, 3)).clamp(min=1)
+    sp = (m * pred).sum((1, 2, 3)); st = (m * target).sum((1, 2, 3))
+    spp = (m * pred * pred).sum((1, 2, 3)); spt = (m * pred * target).sum((1, 2, 3))
+    det = n * spp - sp * sp
+    s = (n * spt - sp * st) / det.clamp(min=1e-12)
+    t = (st - s * sp) / n
+    return s.view(-1, 1, 1, 1), t.view(-1, 1, 1, 1)
+
+
+def ssi_loss(pred, target, w_grad=0.5, scales=3):
+    mask = torch.isfinite(target)
+    tgt = torch.nan_to_num(target, nan=0.0)
+    # normalise the target per image so images near and far weigh alike
+    med = torch.stack([tgt[b][mask[b]].median() if mask[b].any() else tgt.new_tensor(1.0)
+                       for b in range(len(tgt))]).clamp(min=1e-4).view(-1, 1, 1, 1)
+    tgt = tgt / med
+    s, t = align(pred, tgt, mask)
+    res = (s * pred + t - tgt) * mask
+    l_data = res.abs().sum() / mask.sum().clamp(min=1)
+    l_grad = pred.new_zeros(())
+    r, m = res, mask.float()
+    for _ in range(scales):
+        gx = (r[..., 1:] - r[..., :-1]).abs() * m[..., 1:] * m[..., :-1]
+        gy = (r[..., 1:, :] - r[..., :-1, :]).abs() * m[..., 1:, :] * m[..., :-1, :]
+        l_grad = l_grad + (gx.sum() + gy.sum()) / m.sum().clamp(min=1)
+        r = F.avg_pool2d(r, 2); m = (F.avg_pool2d(m, 2) > 0.99).float()
+    return l_data + w_grad * l_grad, {"data": float(l_data.detach()), "grad": float(l_grad.detach())}
+
+
+# ----------------------------------------------------------------------------------- eval
+def absrel_aligned(pred_disp: np.ndarray, depth_m: np.ndarray) -> float | None:
+    """AbsRel of depth after the least-squares scale/shift fit of the predicted inverse depth to
+    the true inverse depth, on pixels with truth in [EVAL_MIN_M, EVAL_MAX_M]."""
+    z = depth_m.astype(np.float64)
+    ok = np.isfinite(z) & (z >= EVAL_MIN_M) & (z <= EVAL_MAX_M) & np.isfinite(pred_disp)
+    if ok.sum() < 100:
+        return None
+    p, g = pred_disp[ok].astype(np.float64), 1.0 / z[ok]
+    A = np.column_stack([p, np.ones_like(p)])
+    (s, t), *_ = np.linalg.lstsq(A, g, rcond=None)
+    inv = s * p + t
+    zp = 1.0 / np.clip(inv, 1.0 / (10 * EVAL_MAX_M), None)
+    return float(np.mean(np.abs(zp - z[ok]) / z[ok]))
+
+
+def evaluate_runner(predict, fs) -> dict:
+    """``predict(image_bgr) -> (H, W) relative inverse depth`` at the frame's size (a pipeline
+    DepthModel's .predict(...).values) on every frame: mean and median per-frame AbsRel."""
+    vals = []
+    for img, d in zip(fs.images, fs.depth):
+        v = absrel_aligned(np.asarray(predict(img), np.float64), d.astype(np.float32))
+        if v is not None:
+            vals.append(v)
+    return {"absrel_aligned_mean": float(np.mean(vals)) if vals else None,
+            "absrel_aligned_median": float(np.median(vals)) if vals else None,
+            "frames": len(vals), "range_m": [EVAL_MIN_M, EVAL_MAX_M]}
+
+
+def manifest_dict(onnx_file: str) -> dict:
+    return {"name": NAME, "version": VERSION, "kind": "depth", "file": onnx_file,
+            "description": "towerwatch bundled relative-inverse-depth network, trained on the "
+                           "synthetic twin only (models/depth.md). PRELIMINARY.",
+            "input": {"name": "images", "width": INPUT_W, "height": INPUT_H, "colour": "rgb",
+                      "scale": 1 / 255, "letterbox": True, "pad_value": 114},
+            "output": {"name": "depth", "kind": "relative_inverse"}}
+
+
+class TorchRunner:
+    def __init__(self, net):
+        from pipeline.depth_model import depth_to_image
+        from pipeline.manifest import load_manifest
+        from pipeline.onnx_session import preprocess
+        self.m = load_manifest(manifest_dict("x.onnx"), "<train>")
+        self.net = net.eval()
+        self.pre, self.post = preprocess, depth_to_image
+
+    def __call__(self, image_bgr):
+        x, tr = self.pre(image_bgr, self.m.input)
+        with torch.no_grad():
+            y = self.net(torch.from_numpy(x)).numpy()
+        return self.post(y, tr)
+
+
+# ----------------------------------------------------------------------------------- train
+def lr_at(step, cfg):
+    w = cfg["warmup"]
+    if step < w:
+        return cfg["lr"] * (step + 1) / w
+    p = min(1.0, (step - w) / max(1, cfg["total_steps"] - w))
+    return cfg["lr"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def train(a) -> dict:
+    setup(a.threads, a.seed)
+    ckpt = Path(a.checkpoint)
+    net = TwDepth()
+    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=0.01)
+    step, history = 0, []
+    cfg = {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H], "data": str(a.data),
+           "train_split": "train", "batch": a.batch, "lr": a.lr, "seed": a.seed,
+           "threads": a.threads, "total_steps": a.steps, "warmup": 30}
+    if a.resume and ckpt.exists():
+        st = load_checkpoint(ckpt)
+        net.load_state_dict(st["model"])
+        if st.get("optim"):
+            opt.load_state_dict(st["optim"])
+        step, history = st["step"], st.get("history", [])
+        cfg.update({k: v for k, v in st["config"].items() if k not in ("total_steps", "threads")})
+        cfg["total_steps"] = max(a.steps, step)
+        restore_rng(st)
+        print(f"resumed {ckpt} at step {step}")
+    fs = load_frames(Path(cfg["data"]) / "train", limit=a.limit)
+    imgs, disp = prepare(fs)
+    del fs
+    cfg["train_frames"] = len(imgs)
+    rng = np.random.default_rng([cfg["seed"], step, 7])
+    print(f"{NAME}: {count_params(net)} params, {len(imgs)} train frames, steps {step}->"
+          f"{cfg['total_steps']}", flush=True)
+    net.train()
+    t0 = time.perf_counter()
+    base = cfg.get("train_seconds", 0.0)
+    s0 = step
+    while step < cfg["total_steps"]:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        idx = rng.integers(0, len(imgs), cfg["batch"])
+        xb, tb = imgs[idx].copy(), disp[idx].copy()
+        flip = rng.random(len(idx)) < 0.5
+        xb[flip] = xb[flip, :, ::-1]
+        tb[flip] = tb[flip, :, ::-1]
+        x = to_tensor(xb)
+        gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1))).float()
+        x = (x * gain).clamp(0, 1)
+        loss, parts = ssi_loss(net(x), torch.from_numpy(np.ascontiguousarray(tb))[:, None])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        step += 1
+        history.append([step, float(loss.detach())])
+        if step % a.log_every == 0:
+            el = time.perf_counter() - t0
+            print(f"step {step} loss {float(loss):.4f} {json.dumps(parts)} "
+                  f"{el / (step - s0):.2f} s/step", flush=True)
+        out_of_time = a.max_minutes and time.perf_counter() - t0 > 60 * a.max_minutes
+        if step % a.save_every == 0 or step == cfg["total_steps"] or out_of_time:
+            cfg["train_seconds"] = base + time.perf_counter() - t0
+            save_checkpoint(ckpt, net, opt, step, cfg, history)
+        if out_of_time:
+            print(f"stopping at step {step}: --max-minutes reached (resume with --resume)")
+            break
+    cfg["train_seconds"] = base + time.perf_counter() - t0
+    save_checkpoint(ckpt, net, opt, step, cfg, history)
+    return {"net": net, "cfg": cfg, "history": history}
+
+
+def load_net(path):
+    st = load_checkpoint(path)
+    net = TwDepth()
+    net.load_state_dict(st["model"])
+    return net.eval(), st
+
+
+def export(net, out_dir=MODELS_DIR, name="depth") -> Path:
+    path = Path(out_dir) / f"{name}.onnx"
+    export_onnx(net.eval(), torch.zeros(1, 3, INPUT_H, INPUT_W), path, ["images"], ["depth"])
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="train / evaluate / export the twin depth network")
+    ap.add_argument("--data", default=str(DATA_DIR))
+    ap.add_argument("--checkpoint", default=str(CKPT_DIR / "depth.pt"))
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--save-every", type=int, default=50)
+    ap.add_argument("--max-minutes", type=float, default=None)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--eval-only", action="store_true")
+    ap.add_argument("--eval-split", default="heldout")
+    ap.add_argument("--export", action="store_true", help="write models/depth.onnx")
+    a = ap.parse_args(argv)
+    if not a.eval_only:
+        train(a)
+    setup(a.threads, a.seed)
+    net, st = load_net(a.checkpoint)
+    hs = load_frames(Path(a.data) / a.eval_split)
+    res = evaluate_runner(TorchRunner(net), hs)
+    res.update({"split": a.eval_split, "step": st["step"], "params": count_params(net)})
+    print(json.dumps(res, indent=1))
+    if a.export:
+        print("exported", export(net))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
