@@ -29,24 +29,27 @@ OVERRIDES_NAME = "overrides.json"
 AUDIT_NAME = "config_audit.jsonl"
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """A TOML file as a dict; a missing or malformed file is a ConfigError naming it."""
+def read_config_text(path: str | Path, what: str = "file") -> str:
+    """A config file's text; missing or undecodable is a ConfigError naming the file."""
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        return p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(["file not found"], str(p)) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError([f"not valid TOML: {exc}"], str(p)) from None
+        raise ConfigError([f"{what} not found"], str(p)) from None
+    except (UnicodeDecodeError, IsADirectoryError, PermissionError) as exc:
+        raise ConfigError([f"cannot read {what}: {exc}"], str(p)) from None
+
+
+def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
+    """A TOML file as a dict; a missing or malformed file is a ConfigError naming it."""
+    try:
+        return tomllib.loads(read_config_text(path, what))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"not valid TOML: {exc}"], str(path)) from None
 
 
 def load_site_file(path: str | Path) -> Site:
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(["site file not found"], str(p)) from None
-    return load_site_text(text, str(p))
+    return load_site_text(read_config_text(path, "site file"), str(path))
 
 
 def load_clearance_file(path: str | Path | None = None) -> ClearanceTable:
@@ -55,12 +58,7 @@ def load_clearance_file(path: str | Path | None = None) -> ClearanceTable:
         import config as config_pkg
 
         path = Path(config_pkg.__file__).resolve().parent / "clearances.toml"
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(["clearance table not found"], str(p)) from None
-    return load_clearance_text(text, str(p))
+    return load_clearance_text(read_config_text(path, "clearance table"), str(path))
 
 
 @dataclass(frozen=True)

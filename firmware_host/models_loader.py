@@ -4,11 +4,11 @@ pipeline/ never opens files; this is where a path becomes a runner, and where a 
 corrupt file becomes an error that names it (the daemon's MODEL_FAILED)."""
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from comms.config_store import read_toml
 from pipeline.depth_model import DepthModel
 from pipeline.detector import Detector
 from pipeline.gcdr import ClassPrior
@@ -16,7 +16,6 @@ from pipeline.manifest import DepthManifest, DetectorManifest, PpcdoManifest, pa
 from pipeline.onnx_session import ModelError
 from pipeline.perception import HazardClass, hazard_classes_from_dict
 from pipeline.ppcdo import Ppcdo
-from pipeline.schema import ConfigError
 
 import config as config_pkg
 
@@ -61,14 +60,7 @@ def load_ppcdo(path: str | Path, threads: int = 2) -> Ppcdo:
 
 def load_hazard_classes(path: str | Path = CLASSES_FILE, detector: Detector | None = None) -> dict[str, HazardClass]:
     """The class table, with the detector manifest's hazard kinds and height priors on top."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(["file not found"], str(p)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError([f"not valid TOML: {exc}"], str(p)) from None
-    classes = hazard_classes_from_dict(data, str(p))
+    classes = hazard_classes_from_dict(read_toml(path), str(path))
     if detector is not None:
         for spec in detector.manifest.classes:
             base = classes.get(spec.name)

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 
 from .manifest import DepthManifest
-from .onnx_session import (TENSOR_DTYPES, ImageTransform, ModelError, TensorInfo,
-                           check_image_input, check_output_type, find_tensor, inputs_of,
+from .onnx_session import (ImageTransform, ModelError, TensorInfo,
+                           check_model_input, check_output_type, find_tensor, inputs_of,
                            make_session, outputs_of, preprocess, run_session)
 
 __all__ = ["DepthModel", "DepthOutput", "depth_to_image"]
@@ -60,14 +60,7 @@ def check_depth_model(manifest: DepthManifest, inputs: list[TensorInfo],
                       outputs: list[TensorInfo], source: str) -> type:
     """Refuse (ModelError) a model whose input or depth output disagrees with the manifest;
     returns the numpy dtype the image input takes."""
-    problems: list[str] = []
-    dtype: type = np.float32
-    found = find_tensor(inputs, manifest.input.name, "input.name", "input")
-    if isinstance(found, str):
-        problems.append(found)
-    else:
-        problems += check_image_input(found, manifest.input)
-        dtype = TENSOR_DTYPES.get(found.type, np.float32)
+    problems, dtype = check_model_input(inputs, manifest.input)
     out = find_tensor(outputs, manifest.output_name, "output.name", "output")
     if isinstance(out, str):
         problems.append(out)

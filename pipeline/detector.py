@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 
 from .manifest import NMS_COLUMNS_6, NMS_COLUMNS_7, DetectorManifest
-from .onnx_session import (TENSOR_DTYPES, ImageTransform, ModelError, TensorInfo,
-                           check_image_input, check_output_type, find_tensor, inputs_of,
+from .onnx_session import (ImageTransform, ModelError, TensorInfo,
+                           check_model_input, check_output_type, find_tensor, inputs_of,
                            make_session, outputs_of, preprocess, run_session)
 
 __all__ = ["Detection", "Detector", "decode", "preprocess"]
@@ -76,14 +76,7 @@ def check_detector_model(manifest: DetectorManifest, inputs: list[TensorInfo],
                          outputs: list[TensorInfo], source: str) -> type:
     """Refuse (ModelError) a model whose inputs/outputs disagree with the manifest; returns the
     numpy dtype the image input takes."""
-    problems: list[str] = []
-    dtype: type = np.float32
-    found = find_tensor(inputs, manifest.input.name, "input.name", "input")
-    if isinstance(found, str):
-        problems.append(found)
-    else:
-        problems += check_image_input(found, manifest.input)
-        dtype = TENSOR_DTYPES.get(found.type, np.float32)
+    problems, dtype = check_model_input(inputs, manifest.input)
     out = manifest.output
     n_main: int | str | None = None
     main = find_tensor(outputs, out.name, "output.name", "output")

@@ -145,6 +145,15 @@ def check_image_input(info: TensorInfo, spec: Any) -> list[str]:
     return problems
 
 
+def check_model_input(inputs: list[TensorInfo], spec: Any) -> tuple[list[str], type]:
+    """Problems with the model's image input against manifest ``input``, and the numpy dtype
+    the input takes (float32 when it cannot be told)."""
+    found = find_tensor(inputs, spec.name, "input.name", "input")
+    if isinstance(found, str):
+        return [found], np.float32
+    return check_image_input(found, spec), TENSOR_DTYPES.get(found.type, np.float32)
+
+
 def check_output_type(info: TensorInfo, key: str) -> list[str]:
     if info.type not in ("tensor(float)", "tensor(float16)", "tensor(double)"):
         return [f"{key}: model output {info.describe()} has type {info.type}; expected float"]

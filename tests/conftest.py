@@ -19,3 +19,16 @@ def kitti_root() -> Path:
 @pytest.fixture
 def site_110_text() -> str:
     return (SITES_DIR / "span_110kv.toml").read_text()
+
+
+def wait_for(pred, timeout: float, step: float = 0.01):
+    """Poll ``pred`` until it returns something truthy or ``timeout`` s pass; its last value."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(step)
+    return pred()

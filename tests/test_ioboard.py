@@ -21,14 +21,7 @@ from firmware_host.ioboard import (ACK, HEARTBEAT, IO_BOARD_LOST, RELAY, SET_OUT
 from firmware_host.sources import Backoff
 
 
-def wait_for(pred, timeout: float, step: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step)
-    return pred()
+from conftest import wait_for  # noqa: E402
 
 
 # -- codec ----------------------------------------------------------------------------------

@@ -22,14 +22,7 @@ from fake_dai import FakeDai  # tests/ is on sys.path (rootdir conftest, no __in
 FAST = dict(initial=0.05, maximum=0.2, jitter=0.0)
 
 
-def wait_for(pred, timeout: float, step: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step)
-    return pred()
+from conftest import wait_for  # noqa: E402
 
 
 def drain(source, n: int, timeout: float = 5.0) -> list[Frame]:
