@@ -77,6 +77,13 @@ def toml_dumps(data: dict[str, Any]) -> str:
 
 
 def random_site(rng: np.random.Generator) -> dict[str, Any]:
+    """Half the time a bundled site with its camera pose jittered, half a generated span."""
+    if rng.random() < 0.5:
+        return jittered_site(rng)
+    return generated_site(rng)
+
+
+def jittered_site(rng: np.random.Generator) -> dict[str, Any]:
     files = sorted(SITES_DIR.glob("*.toml"))
     data = tomllib.loads(files[int(rng.integers(len(files)))].read_text())
     pose = data["camera"]["pose"]
@@ -86,6 +93,74 @@ def random_site(rng: np.random.Generator) -> dict[str, Any]:
     pos[2] = float(pos[2] + rng.uniform(-2, 4))
     pose["position"] = pos
     return data
+
+
+def generated_site(rng: np.random.Generator) -> dict[str, Any]:
+    """A random single-circuit span: voltage, span length and direction, tower size, phase
+    layout (triangle or flat), sag and envelope, ground slope, lens, and a camera either on its
+    own pole behind the first tower or on the tower itself, looking along the span."""
+    kv = float(rng.choice([35.0, 66.0, 110.0, 220.0, 330.0]))
+    L = float(rng.uniform(220, 450))
+    az = float(rng.uniform(0, 360))
+    u = np.array([math.sin(math.radians(az)), math.cos(math.radians(az))])
+    v = np.array([u[1], -u[0]])                               # to the right of the line
+    slope = rng.uniform(-0.01, 0.01, 2)
+    ground_z = lambda xy: float(-(slope[0] * xy[0] + slope[1] * xy[1]))   # noqa: E731
+    H = float(22 + 0.08 * kv + rng.uniform(-3, 5))
+    bw = float(0.22 * H * rng.uniform(0.85, 1.15))
+    tw = float(rng.uniform(1.5, 2.5))
+    t1 = np.zeros(2)
+    t2 = u * L
+    towers = [{"id": "T1", "position": [0.0, 0.0, ground_z(t1)], "height": H, "base_width": bw,
+               "top_width": tw, "heading_deg": az % 360},
+              {"id": "T2", "position": [float(t2[0]), float(t2[1]), ground_z(t2)], "height": H,
+               "base_width": bw, "top_width": tw, "heading_deg": az % 360}]
+    arm = 2.5 + 0.015 * kv + rng.uniform(-0.3, 0.6)
+    ins = 0.3 + 0.012 * kv
+    z_low, z_up = H * 0.62, H * 0.78
+    if rng.random() < 0.5:
+        layout = [("A", -arm, z_low), ("B", arm, z_low), ("C", arm * 0.9, z_up)]
+    else:
+        layout = [("A", -arm, z_low), ("B", arm * 1.05, 0.5 * (z_low + z_up)), ("C", -arm * 0.95, z_up)]
+    C = float(rng.uniform(1100, 2100))
+    sag = L * L / (8 * C)
+    conductors = []
+    for ident, off, z in layout:
+        a = t1 + v * off
+        b = t2 + v * off
+        conductors.append({"id": ident, "kind": "phase",
+                           "from": [float(a[0]), float(a[1]), ground_z(t1) + z - ins],
+                           "to": [float(b[0]), float(b[1]), ground_z(t2) + z - ins],
+                           "sag_m": sag, "sag_envelope_m": [0.8 * sag, 1.25 * sag]})
+    conductors.append({"id": "GW", "kind": "shield", "from": [0.0, 0.0, ground_z(t1) + H],
+                       "to": [float(t2[0]), float(t2[1]), ground_z(t2) + H],
+                       "sag_m": 0.85 * sag, "sag_envelope_m": [0.7 * sag, 1.05 * sag]})
+    w, h = 1280, 720
+    f = float(rng.uniform(800, 1400))
+    if rng.random() < 0.7:
+        back, side = rng.uniform(50, 120), rng.uniform(-45, 45)
+        c_xy = t1 - u * back + v * side
+        c_z = ground_z(c_xy) + rng.uniform(6, 12)
+    else:
+        # on the first tower, bracketed just outside its body, looking along the span
+        zc = rng.uniform(14, 0.55 * H)
+        half = 0.5 * (bw + (tw - bw) * zc / H)
+        c_xy = t1 + v * rng.choice([-1.0, 1.0]) * (half + 0.8) + u * 0.5
+        c_z = ground_z(t1) + zc
+    target = t1 + u * L * rng.uniform(0.15, 0.45)
+    yaw = math.degrees(math.atan2(*(target - c_xy))) + rng.uniform(-6, 6)
+    pitch = float(rng.uniform(-6, -1))
+    return {
+        "site_id": "generated", "unit_id": "cam01", "name": f"generated {kv:.0f} kV span",
+        "voltage_kv": kv,
+        "camera": {"width": w, "height": h, "fx": f, "fy": f, "cx": (w - 1) / 2, "cy": (h - 1) / 2,
+                   "distortion": [float(rng.uniform(-0.1, 0.0)), float(rng.uniform(0.0, 0.03)), 0.0, 0.0, 0.0],
+                   "pose": {"position": [float(c_xy[0]), float(c_xy[1]), float(c_z)],
+                            "yaw_deg": float(yaw % 360), "pitch_deg": pitch, "roll_deg": float(rng.uniform(-1, 1))}},
+        "ground": {"type": "plane", "z": 0.0, "normal": [float(slope[0]), float(slope[1]), 1.0]},
+        "towers": towers,
+        "conductors": conductors,
+    }
 
 
 def _in_view_ground(site, rng, n_try: int = 60):

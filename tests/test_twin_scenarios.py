@@ -180,3 +180,16 @@ def test_conditions_change_the_picture_as_they_should():
     angles = [camera_offsets(sway, [], t, seed=1) for t in np.linspace(0, 10, 50)]
     yaw = np.array([a[0] for a in angles])
     assert 0.0 < np.abs(yaw).max() <= 0.1 + 1e-9 and yaw.std() > 0.01
+
+
+def test_generated_sites_load_and_see_their_span():
+    from sim.dataset import generated_site, toml_dumps
+
+    for i in range(8):
+        data = generated_site(np.random.default_rng([9, i]))
+        site = load_site_text(toml_dumps(data))           # round trip through TOML
+        assert len(site.towers) == 2 and len(site.conductors) == 4
+        cam = site.camera
+        far = np.array(site.towers[1].position) + [0, 0, site.towers[1].height / 2]
+        uv, z = cam.project(far[None])
+        assert z[0] > 0 and cam.in_image(uv)[0], f"site {i}: the far tower is out of view"
