@@ -163,17 +163,27 @@ def generated_site(rng: np.random.Generator) -> dict[str, Any]:
     }
 
 
-def _in_view_ground(site, rng, n_try: int = 60):
+def _in_view_ground(site, rng, taken: list[np.ndarray] = (), n_try: int = 60):
+    """A ground point in view 10-120 m from the camera, clear of the towers' bodies and of the
+    actors placed so far (vehicles do not stand inside towers or each other)."""
     cam = site.camera
     w, h = cam.size
+    towers = [(np.asarray(t.position[:2]), float(np.max(np.abs(t.body[0].footprint - t.position[:2]))))
+              for t in site.towers]
     for _ in range(n_try):
         uv = np.array([[rng.uniform(0.08, 0.92) * w, rng.uniform(0.45, 0.97) * h]])
         o, d = cam.rays(uv)
         p = site.ground.intersect(o, d)[0]
-        if np.all(np.isfinite(p)):
-            r = float(np.linalg.norm(p - o))
-            if 10.0 <= r <= 120.0:
-                return p
+        if not np.all(np.isfinite(p)):
+            continue
+        r = float(np.linalg.norm(p - o))
+        if not 10.0 <= r <= 120.0:
+            continue
+        if any(np.linalg.norm(p[:2] - c) < half * 1.5 + 7.0 for c, half in towers):
+            continue
+        if any(np.linalg.norm(p[:2] - q[:2]) < 9.0 for q in taken):
+            continue
+        return p
     return None
 
 
@@ -185,11 +195,13 @@ def random_scenario(index: int, seed: int, frames: int, size: tuple[int, int]) -
     classes = list(CLASS_WEIGHTS)
     p = np.array([CLASS_WEIGHTS[c] for c in classes], float)
     actors = []
+    taken: list[np.ndarray] = []
     for k in range(int(rng.integers(1, 5))):
         cls = str(rng.choice(classes, p=p / p.sum()))
-        g = _in_view_ground(site, rng)
+        g = _in_view_ground(site, rng, taken)
         if g is None:
             continue
+        taken.append(g)
         heading = float(rng.uniform(0, 360))
         speed = float(rng.uniform(0, 2.0)) if cls not in ("tower_crane",) else 0.0
         dx, dy = speed * math.sin(math.radians(heading)), speed * math.cos(math.radians(heading))
