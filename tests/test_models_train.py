@@ -1,0 +1,113 @@
+"""The trainers (models/train): a few steps of each model on a handful of twin frames lower its
+loss, and a freshly built network exports to ONNX that the pipeline's own runners load and run.
+Needs PyTorch (a development dependency): skipped, with the reason, where it is absent."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="training needs PyTorch (pip install torch==2.13.0); "
+                                            "the unit and CI run without it")
+pytest.importorskip("onnx", reason="the ONNX export check needs the onnx package")
+
+from models.train import data as D  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    out = tmp_path_factory.mktemp("twin_data")
+    D.build(out, "train", scenes=2, frames=2, stride=10, log=lambda *a: None)
+    fs = D.load_frames(out / "train")
+    assert len(fs) == 4 and fs.images.shape[1:] == (288, 512, 3)
+    assert np.isposinf(fs.depth.astype(np.float32)).any()          # sky is +inf
+    return fs
+
+
+def test_dataset_splits_never_share_seeds() -> None:
+    assert len({D.TRAIN_SEED, D.HELDOUT_SEED, D.NAMED_SEED}) == 3
+
+
+@pytest.mark.slow
+def test_detector_loss_falls_over_a_few_steps(frames) -> None:
+    from models.train import detector as M
+    torch.manual_seed(0)
+    net = M.TwDet()
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-3)
+    anchors, strides = M.anchor_points(M.INPUT_H, M.INPUT_W)
+    rng = np.random.default_rng(0)
+    x, tg = M.batch(frames, np.arange(2), rng, augment=False)
+    assert sum(len(t["cls"]) for t in tg) > 0
+    losses = []
+    for _ in range(8):
+        loss, _ = M.detection_loss(net.forward_raw(x), anchors, strides, tg)
+        opt.zero_grad(); loss.backward(); opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+@pytest.mark.slow
+def test_depth_loss_falls_over_a_few_steps(frames) -> None:
+    from models.train import depth as M
+    torch.manual_seed(0)
+    net = M.TwDepth()
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-3)
+    imgs, disp = M.prepare(frames)
+    x, t = M.to_tensor(imgs[:2]), torch.from_numpy(disp[:2])[:, None]
+    losses = []
+    for _ in range(10):
+        loss, _ = M.ssi_loss(net(x), t)
+        opt.zero_grad(); loss.backward(); opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.9 * losses[0], losses
+
+
+def test_ssi_alignment_recovers_scale_and_shift() -> None:
+    from models.train import depth as M
+    rng = np.random.default_rng(0)
+    t = torch.from_numpy(rng.uniform(0, 1, (2, 1, 8, 8)).astype(np.float32))
+    pred = 3.0 * t + 0.5
+    loss, _ = M.ssi_loss(pred, t, w_grad=0.0)
+    assert float(loss) < 1e-4
+    z = rng.uniform(5, 100, (16, 16)).astype(np.float32)
+    assert M.absrel_aligned(2.0 / z + 0.1, z) < 1e-6
+
+
+def test_map_of_perfect_and_empty_detections() -> None:
+    from models.train.detector import evaluate_detections
+    t = [{"box": np.array([[10, 10, 50, 40]], np.float32), "cls": np.array([0]),
+          "height": np.array([10.0], np.float32), "range": np.array([60.0], np.float32)}]
+    perfect = [[((10, 10, 50, 40), 0.9, 0, 10.5, 0.0)]]
+    r = evaluate_detections(perfect, t)
+    assert r["AP50"]["mobile_crane"] == pytest.approx(1.0)
+    assert r["height"]["median_abs_m"] == pytest.approx(0.5)
+    assert evaluate_detections([[]], t)["AP50"]["mobile_crane"] == 0.0
+
+
+def test_exports_load_in_the_pipeline_runners(tmp_path: Path, frames) -> None:
+    from firmware_host.models_loader import load_depth, load_detector
+    from models.train import depth as P
+    from models.train import detector as M
+    torch.manual_seed(0)
+    net = M.TwDet().eval()
+    M.export(net, tmp_path, "det")
+    (tmp_path / "det.json").write_text(json.dumps(M.manifest_dict("det.onnx", 0.01)))
+    det = load_detector(tmp_path / "det.json", 1)
+    img = frames.images[0]
+    out = det.detect(img)
+    assert all(d.height_m is not None and d.height_log_sigma is not None for d in out)
+    # the ONNX export computes what the torch net does
+    from pipeline.onnx_session import preprocess
+    x, _ = preprocess(img, det.manifest.input)
+    o, h = det.session.run(["output0", "height"], {"images": x})
+    with torch.no_grad():
+        ro, rh = M.ExportWrapper(net, M.INPUT_H, M.INPUT_W).eval()(torch.from_numpy(x))
+    assert o.shape == (1, 4 + len(D.CLASSES), 3024) and h.shape == (1, 2, 3024)
+    assert np.allclose(o, ro.numpy(), atol=1e-3) and np.allclose(h, rh.numpy(), atol=1e-3)
+    P.export(P.TwDepth().eval(), tmp_path, "dep")
+    (tmp_path / "dep.json").write_text(json.dumps(P.manifest_dict("dep.onnx")))
+    dep = load_depth(tmp_path / "dep.json", 1)
+    v = dep.predict(img).values
+    assert v.shape == img.shape[:2] and np.isfinite(v).all() and (v >= 0).all()
