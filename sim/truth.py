@@ -69,7 +69,8 @@ class Clearance:
         self.exact = [SiteDistances(conductors=[(c.id, curves[c.id].sample(0.25))]) for c in site.conductors]
         self.exact += [SiteDistances(towers=[t]) for t in site.towers]
         self.keepouts = list(site.keepouts)
-        self._keepout_sets = [SiteDistances(keepouts=[k]) for k in self.keepouts]
+        self.exact += [SiteDistances(keepouts=[k]) for k in self.keepouts]
+        self.ids += [k.name for k in self.keepouts]
         self._coarse = []
         for c in site.conductors:
             poly = curves[c.id].sample(8.0)
@@ -96,27 +97,9 @@ class Clearance:
         for t in self.towers:
             d, _ = t.distance(pts)
             out.append((d, 0.0))
-        return out
-
-    def keepout_elements(self, geom: Geometry) -> list:
-        """ElementDistance to each keep-out volume (0 inside), from vertices and face/line
-        samples (spacing grows with the gap, the error staying under a few millimetres)."""
-        if not self.keepouts:
-            return []
-        m, ln = geom.mesh, geom.lines
-        V = np.concatenate([m.vertices] + ([ln.a, ln.b] if ln.n else []))
-        lo, hi = (V.min(axis=0), V.max(axis=0)) if len(V) else (np.zeros(3), np.zeros(3))
-        out = []
-        for k, sd in zip(self.keepouts, self._keepout_sets):
-            fp = k.prism.footprint
-            plo = np.r_[fp.min(axis=0), k.prism.z_min]
-            phi = np.r_[fp.max(axis=0), k.prism.z_max]
-            gap = float(np.linalg.norm(np.maximum(0, np.maximum(plo - hi, lo - phi))))
-            sp = sample_spacing(gap)
-            pts = [V, sample_faces(m.vertices[m.faces], sp) if m.n_faces else np.zeros((0, 3))]
-            if ln.n:
-                pts.append(sample_segments(ln.a, ln.b, sp))
-            out.append(sd.query(np.concatenate(pts)).elements[0])
+        for k in self.keepouts:
+            d, _ = k.distance(pts)
+            out.append((d, 0.0))
         return out
 
     def samples(self, geom: Geometry) -> list[np.ndarray]:
@@ -154,11 +137,10 @@ class Clearance:
         # best can hold the exact minimum; query those against the fine polyline
         for k, (_, _, slack) in enumerate(self._coarse):
             p = per[k]
-            if len(p) > 64:
+            if len(p) > 3000:
                 dc = self._coarse_distance(p, k)
                 per[k] = p[dc <= dc.min() + 2.0 * slack + 1e-9]
         elements = [sd.query(p).elements[0] for sd, p in zip(self.exact, per)]
-        elements += self.keepout_elements(geom)
         dist = {e.element_id: round(float(e.distance), 4) for e in elements}
         n = min(elements, key=lambda e: e.distance) if elements else None
         nearest = None
