@@ -9,6 +9,7 @@ or write a randomised training set.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -78,8 +79,12 @@ def run(args: argparse.Namespace) -> int:
 
     err = sys.stderr
     if args.list:
-        for name, desc in S.list_scenarios():
-            print(f"{name:24s} {desc}")
+        try:
+            for name, desc in S.list_scenarios():
+                print(f"{name:24s} {desc}")
+            sys.stdout.flush()
+        except BrokenPipeError:                 # `towerwatch sim --list | head`
+            sys.stdout = open(os.devnull, "w")
         return 0
     if args.dataset is not None:
         from .dataset import write_dataset
