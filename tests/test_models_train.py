@@ -111,3 +111,28 @@ def test_exports_load_in_the_pipeline_runners(tmp_path: Path, frames) -> None:
     dep = load_depth(tmp_path / "dep.json", 1)
     v = dep.predict(img).values
     assert v.shape == img.shape[:2] and np.isfinite(v).all() and (v >= 0).all()
+
+
+@pytest.mark.slow
+def test_ppcdo_loss_falls_and_export_loads(tmp_path: Path) -> None:
+    from firmware_host.models_loader import load_ppcdo
+    from models.train import ppcdo as M
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    exact = rng.normal(size=(4, M.N_POINTS, 3)) * (1.0, 2.0, 0.5)
+    pseudo = exact + rng.normal(size=exact.shape) * (0.0, 0.0, 0.6)    # smeared along the ray
+    x, y, _ = M.normalise(pseudo, exact)
+    x, y = torch.from_numpy(x.astype(np.float32)), torch.from_numpy(y.astype(np.float32))
+    net = M.TwPpcdo()
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(12):
+        loss, _ = M.ppcdo_loss(net, x, y)
+        opt.zero_grad(); loss.backward(); opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.95 * losses[0], losses
+    M.export(net, tmp_path, "pp")
+    (tmp_path / "pp.json").write_text(json.dumps(M.manifest_dict("pp.onnx")))
+    runner = load_ppcdo(tmp_path / "pp.json", 1)
+    out = runner.refine(pseudo[0])
+    assert out.shape == pseudo[0].shape and np.isfinite(out).all()

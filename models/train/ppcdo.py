@@ -1,0 +1,381 @@
+"""PPCDO (DESIGN §2.3): a Transformer refiner of an object's pseudo points.
+
+Pairs come from the twin: for each visible object in a rendered frame, the *pseudo* cloud lifts
+the object's mask pixels with the depth our bundled depth model predicts (relative inverse
+depth brought to metres by a least-squares scale/shift fit of 1/z on the frame's background
+pixels against the true depth -- a stand-in for the unit's scene anchoring), and the *exact*
+cloud lifts an independent sample of the same mask's pixels with the renderer's depth.
+Both are normalised by the pseudo cloud's centroid and RMS radius (the runner's contract,
+pipeline/ppcdo.py), N = 512 points each.
+
+Network ("twppcdo-s"): per-point embedding, two set-abstraction layers (kNN grouping, k = 16,
+around all 512 points as centres -- the paper's "2 SA layers of 512 points" -- with a shared
+PointNet on relative coordinates + features and max pooling), Transformer blocks (multi-head
+self-attention + MLP, pre-norm), and a decoder MLP on [point, global] features giving per-point
+offsets (tanh-bounded to 0.5 normalised units, the runner's clip).
+Loss: Chamfer distance (squared, both ways) between refined pseudo and exact clouds (paper
+Eq. 6) + the mean / std alignment of encoder features of pseudo vs exact clouds (Eq. 5; the
+exact side detached).
+
+    python -m models.train.ppcdo --build-pairs --split train --frames 300
+    python -m models.train.ppcdo --build-pairs --split heldout --frames 80
+    python -m models.train.ppcdo --steps 500 [--resume]
+    python -m models.train.ppcdo --eval-only --export
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import (CKPT_DIR, MODELS_DIR, REPO, count_params, export_onnx, load_checkpoint,
+                     restore_rng, save_checkpoint, setup, torch_or_exit)
+from .data import CLASSES, DATA_DIR, HELDOUT_SEED, TRAIN_SEED, generator_version
+
+torch = torch_or_exit()
+import torch.nn as nn                     # noqa: E402
+import torch.nn.functional as F          # noqa: E402
+
+N_POINTS = 512
+K_NEIGHBOURS = 16
+MIN_PIXELS = 40
+NAME = "twppcdo-s"
+VERSION = "0.1.0"
+RANGE_BANDS = ((0, 40), (40, 80), (80, 1e9))
+
+
+# ----------------------------------------------------------------------------------- pairs
+def _lift(us, vs, z, k):
+    return np.column_stack([(us + 0.5 - k.cx) * z / k.fx, (vs + 0.5 - k.cy) * z / k.fy, z])
+
+
+def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS):
+    """(pseudo, exact, class, range) per object with enough mask pixels in one frame."""
+    rel = depth_model.predict(image).values.astype(np.float64)
+    z = depth.astype(np.float64)
+    bg = (ids == 0) & np.isfinite(z) & (z > 0) & (z < 2000) & np.isfinite(rel)
+    if bg.sum() < 500:
+        return []
+    A = np.column_stack([rel[bg], np.ones(int(bg.sum()))])
+    (s, t), *_ = np.linalg.lstsq(A, 1.0 / z[bg], rcond=None)
+    z_pseudo = 1.0 / np.clip(s * rel + t, 1e-4, None)
+    out = []
+    for p in placed:
+        if p.cls not in CLASSES:
+            continue
+        vs, us = np.nonzero((ids == p.ident) & np.isfinite(z))
+        if len(us) < MIN_PIXELS:
+            continue
+        i = rng.choice(len(us), n, replace=len(us) < n)
+        j = rng.choice(len(us), n, replace=len(us) < n)
+        pseudo = _lift(us[i], vs[i], z_pseudo[vs[i], us[i]], intr)
+        exact = _lift(us[j], vs[j], z[vs[j], us[j]], intr)
+        if not (np.isfinite(pseudo).all() and np.isfinite(exact).all()):
+            continue
+        out.append((pseudo.astype(np.float32), exact.astype(np.float32), CLASSES.index(p.cls),
+                    float(np.median(z[vs, us]))))
+    return out
+
+
+def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=(512, 288),
+                per_scene: int = 2, stride: int = 15, log=print) -> dict:
+    """Render twin frames of ``split`` (train: seed TRAIN_SEED, scenes from 5000 up so they are
+    not the detector/depth training scenes; heldout: HELDOUT_SEED) and save the pairs."""
+    from firmware_host.models_loader import load_depth
+    from sim.dataset import random_scenario, toml_dumps
+    from sim.scenario import from_dict
+    from sim.twin import Twin
+    seed = TRAIN_SEED if split == "train" else HELDOUT_SEED
+    first = 5000 if split == "train" else 0
+    dm = load_depth(depth_manifest, 1)
+    rng = np.random.default_rng([seed, 77])
+    pairs, t0, done, scene = [], time.perf_counter(), 0, first
+    while done < frames:
+        data, site_data = random_scenario(scene, seed, per_scene * stride, size)
+        sc = from_dict(data, source=data["name"], site_text=toml_dumps(site_data))
+        tw = Twin(sc, seed=seed * 100003 + scene, size=size)
+        for k in range(per_scene):
+            f = tw.render(k * stride, with_truth=False)
+            pairs += frame_pairs(f.image, f.depth, f.ids, tw.actors_at(f.t), tw.intrinsics, dm,
+                                 rng)
+            done += 1
+        scene += 1
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"ppcdo_pairs_{split}.npz"
+    tmp = path.with_name(path.name + ".tmp.npz")
+    meta = {"split": split, "seed": seed, "scenes": [first, scene], "frames": done,
+            "size": list(size), "depth_model": str(depth_manifest), "generator":
+            generator_version(), "points": N_POINTS}
+    np.savez_compressed(tmp, pseudo=np.stack([p[0] for p in pairs]),
+                        exact=np.stack([p[1] for p in pairs]),
+                        cls=np.array([p[2] for p in pairs], np.int16),
+                        range=np.array([p[3] for p in pairs], np.float32),
+                        meta=np.asarray(json.dumps(meta)))
+    os.replace(tmp, path)
+    res = {**meta, "pairs": len(pairs), "seconds": round(time.perf_counter() - t0, 1)}
+    log(json.dumps(res))
+    return res
+
+
+def normalise(pseudo, exact):
+    """Both clouds in the pseudo cloud's frame (its centroid, its RMS radius): the runner's
+    normalisation, so offsets learnt here apply there."""
+    c = pseudo.mean(1, keepdims=True)
+    rel = pseudo - c
+    s = np.sqrt((rel ** 2).sum(-1).mean(1, keepdims=True))[..., None]
+    s = np.where(s > 0, s, 1.0)
+    return rel / s, (exact - c) / s, s[:, 0, 0]
+
+
+# ----------------------------------------------------------------------------------- network
+def knn(x, k):
+    """Indices (B, N, k) of each point's k nearest neighbours (itself included)."""
+    d = torch.cdist(x, x)
+    return d.topk(k, dim=-1, largest=False).indices
+
+
+def gather(feat, idx):
+    """feat (B, N, C), idx (B, N, k) -> (B, N, k, C)."""
+    B, N, k = idx.shape
+    flat = idx.reshape(B, N * k, 1).expand(-1, -1, feat.shape[-1])
+    return torch.gather(feat, 1, flat).reshape(B, N, k, feat.shape[-1])
+
+
+class SetAbstraction(nn.Module):
+    def __init__(self, c_in, c_out):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(c_in + 3, c_out), nn.GELU(), nn.Linear(c_out, c_out))
+
+    def forward(self, xyz, feat, idx):
+        rel = gather(xyz, idx) - xyz[:, :, None]
+        g = torch.cat([rel, gather(feat, idx)], -1)
+        return self.mlp(g).max(2).values
+
+
+class Block(nn.Module):
+    def __init__(self, d, heads):
+        super().__init__()
+        self.h = heads
+        self.n1, self.n2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.ff = nn.Sequential(nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
+
+    def forward(self, x):
+        B, N, D = x.shape
+        q, k, v = self.qkv(self.n1(x)).reshape(B, N, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
+        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(D // self.h), -1)
+        x = x + self.proj((att @ v).transpose(1, 2).reshape(B, N, D))
+        return x + self.ff(self.n2(x))
+
+
+class TwPpcdo(nn.Module):
+    def __init__(self, d=64, heads=4, blocks=2, k=K_NEIGHBOURS):
+        super().__init__()
+        self.k = k
+        self.embed = nn.Sequential(nn.Linear(3, d), nn.GELU())
+        self.sa1, self.sa2 = SetAbstraction(d, d), SetAbstraction(d, d)
+        self.blocks = nn.ModuleList([Block(d, heads) for _ in range(blocks)])
+        self.norm = nn.LayerNorm(d)
+        self.dec = nn.Sequential(nn.Linear(3 * d, d), nn.GELU(), nn.Linear(d, 3))
+        nn.init.zeros_(self.dec[-1].weight)
+        nn.init.zeros_(self.dec[-1].bias)
+
+    def encode(self, x):
+        idx = knn(x, self.k)
+        f1 = self.sa1(x, self.embed(x), idx)
+        f2 = self.sa2(x, f1, idx)
+        h = f2
+        for b in self.blocks:
+            h = b(h)
+        return [f1, f2, self.norm(h)]
+
+    def forward(self, x):
+        feats = self.encode(x)
+        h = feats[-1]
+        g = h.max(1, keepdim=True).values.expand_as(h)
+        return 0.5 * torch.tanh(self.dec(torch.cat([feats[0], h, g], -1)))
+
+
+def chamfer(a, b):
+    """Mean squared nearest-neighbour distance both ways, per cloud (B,)."""
+    d = torch.cdist(a, b) ** 2
+    return d.min(2).values.mean(1) + d.min(1).values.mean(1)
+
+
+def ppcdo_loss(net, pseudo, exact, w_feat=0.1):
+    offsets = net(pseudo)
+    l_cd = chamfer(pseudo + offsets, exact).mean()
+    fp = net.encode(pseudo)
+    with torch.no_grad():
+        fe = net.encode(exact)
+    l_f = sum(((a.mean(1) - b.mean(1)) ** 2).mean() + ((a.std(1) - b.std(1)) ** 2).mean()
+              for a, b in zip(fp, fe)) / len(fp)
+    return l_cd + w_feat * l_f, {"chamfer": float(l_cd.detach()), "feat": float(l_f.detach())}
+
+
+# ----------------------------------------------------------------------------------- eval
+def load_pairs(path):
+    z = np.load(path)
+    return {k: z[k] for k in ("pseudo", "exact", "cls", "range")}, json.loads(str(z["meta"]))
+
+
+def evaluate(refine, pairs) -> dict:
+    """Chamfer (m², squared NN both ways) pseudo vs exact before and after ``refine``
+    (points (N, 3) m -> (N, 3) m; e.g. a pipeline Ppcdo's .refine), overall, by class, by range."""
+    before, after = [], []
+    for p, e in zip(pairs["pseudo"], pairs["exact"]):
+        r = refine(p.astype(np.float64))
+        for store, q in ((before, p), (after, r)):
+            d = ((q[:, None] - e[None]) ** 2).sum(-1)
+            store.append(float(d.min(1).mean() + d.min(0).mean()))
+    before, after = np.array(before), np.array(after)
+
+    def summary(sel):
+        if not sel.any():
+            return None
+        b, a = float(before[sel].mean()), float(after[sel].mean())
+        return {"n": int(sel.sum()), "chamfer_before_m2": b, "chamfer_after_m2": a,
+                "change_pct": 100.0 * (a - b) / b if b > 0 else None}
+
+    res = {"overall": summary(np.ones(len(before), bool)), "by_class": {}, "by_range_m": {}}
+    for c, name in enumerate(CLASSES):
+        s = summary(pairs["cls"] == c)
+        if s:
+            res["by_class"][name] = s
+    for lo, hi in RANGE_BANDS:
+        s = summary((pairs["range"] >= lo) & (pairs["range"] < hi))
+        if s:
+            res["by_range_m"][f"{lo}-{hi if hi < 1e9 else 'inf'}"] = s
+    return res
+
+
+def manifest_dict(onnx_file: str) -> dict:
+    return {"name": NAME, "version": VERSION, "kind": "ppcdo", "file": onnx_file,
+            "description": "towerwatch PPCDO point refiner trained on twin pairs "
+                           "(models/ppcdo.md). PRELIMINARY.",
+            "points": N_POINTS, "input": {"name": "points"}, "output": {"name": "offsets"}}
+
+
+class TorchRefine:
+    def __init__(self, net):
+        self.net = net.eval()
+
+    def __call__(self, p):
+        from pipeline.ppcdo import normalise as norm
+        x, nm = norm(p)
+        with torch.no_grad():
+            o = self.net(torch.from_numpy(x[None].astype(np.float32)))[0].numpy()
+        return (x + np.clip(o, -0.5, 0.5)) * nm.scale + nm.centre
+
+
+# ----------------------------------------------------------------------------------- train
+def train(a):
+    setup(a.threads, a.seed)
+    ckpt = Path(a.checkpoint)
+    net = TwPpcdo()
+    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=0.01)
+    step, history = 0, []
+    cfg = {"model": NAME, "version": VERSION, "points": N_POINTS, "data": str(a.data),
+           "batch": a.batch, "lr": a.lr, "seed": a.seed, "threads": a.threads,
+           "total_steps": a.steps}
+    if a.resume and ckpt.exists():
+        st = load_checkpoint(ckpt)
+        net.load_state_dict(st["model"])
+        opt.load_state_dict(st["optim"])
+        step, history = st["step"], st.get("history", [])
+        cfg.update({k: v for k, v in st["config"].items() if k not in ("total_steps", "threads")})
+        cfg["total_steps"] = max(a.steps, step)
+        restore_rng(st)
+    pairs, meta = load_pairs(Path(cfg["data"]) / "ppcdo_pairs_train.npz")
+    xs, ys, _ = normalise(pairs["pseudo"].astype(np.float64), pairs["exact"].astype(np.float64))
+    xs, ys = xs.astype(np.float32), ys.astype(np.float32)
+    cfg["train_pairs"], cfg["pairs_meta"] = len(xs), meta
+    rng = np.random.default_rng([cfg["seed"], step, 9])
+    print(f"{NAME}: {count_params(net)} params, {len(xs)} pairs, steps {step}->"
+          f"{cfg['total_steps']}", flush=True)
+    t0, s0, base = time.perf_counter(), step, cfg.get("train_seconds", 0.0)
+    net.train()
+    while step < cfg["total_steps"]:
+        p = min(1.0, step / max(1, cfg["total_steps"]))
+        for g in opt.param_groups:
+            g["lr"] = cfg["lr"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
+        idx = rng.integers(0, len(xs), cfg["batch"])
+        loss, parts = ppcdo_loss(net, torch.from_numpy(xs[idx]), torch.from_numpy(ys[idx]))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        step += 1
+        history.append([step, float(loss.detach())])
+        if step % a.log_every == 0:
+            print(f"step {step} loss {float(loss.detach()):.4f} {json.dumps(parts)} "
+                  f"{(time.perf_counter() - t0) / (step - s0):.2f} s/step", flush=True)
+        out_of_time = a.max_minutes and time.perf_counter() - t0 > 60 * a.max_minutes
+        if step % a.save_every == 0 or step == cfg["total_steps"] or out_of_time:
+            cfg["train_seconds"] = base + time.perf_counter() - t0
+            save_checkpoint(ckpt, net, opt, step, cfg, history)
+        if out_of_time:
+            print(f"stopping at step {step}: --max-minutes reached (resume with --resume)")
+            break
+    cfg["train_seconds"] = base + time.perf_counter() - t0
+    save_checkpoint(ckpt, net, opt, step, cfg, history)
+
+
+def load_net(path):
+    st = load_checkpoint(path)
+    net = TwPpcdo()
+    net.load_state_dict(st["model"])
+    return net.eval(), st
+
+
+def export(net, out_dir=MODELS_DIR, name="ppcdo") -> Path:
+    path = Path(out_dir) / f"{name}.onnx"
+    export_onnx(net.eval(), torch.zeros(1, N_POINTS, 3), path, ["points"], ["offsets"])
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="PPCDO: build pairs / train / evaluate / export")
+    ap.add_argument("--data", default=str(DATA_DIR))
+    ap.add_argument("--checkpoint", default=str(CKPT_DIR / "ppcdo.pt"))
+    ap.add_argument("--build-pairs", action="store_true")
+    ap.add_argument("--split", choices=("train", "heldout"), default="train")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--depth-manifest", default=str(MODELS_DIR / "depth.json"))
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--save-every", type=int, default=50)
+    ap.add_argument("--max-minutes", type=float, default=None)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--eval-only", action="store_true")
+    ap.add_argument("--export", action="store_true", help="write models/ppcdo.onnx")
+    a = ap.parse_args(argv)
+    if a.build_pairs:
+        build_pairs(Path(a.data), a.split, a.frames, Path(a.depth_manifest))
+        return 0
+    if not a.eval_only:
+        train(a)
+    setup(a.threads, a.seed)
+    net, st = load_net(a.checkpoint)
+    pairs, _ = load_pairs(Path(a.data) / "ppcdo_pairs_heldout.npz")
+    res = evaluate(TorchRefine(net), pairs)
+    res["step"] = st["step"]
+    res["params"] = count_params(net)
+    print(json.dumps(res, indent=1))
+    if a.export:
+        print("exported", export(net))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
