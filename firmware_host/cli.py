@@ -15,6 +15,8 @@ SUBCOMMAND_MODULES = (
     "firmware_host.replay",
     "firmware_host.eval_cmd",
     "firmware_host.daemon",
+    "firmware_host.fleet",
+    "firmware_host.status_cmd",
     "sim.cli",
 )
 

@@ -16,15 +16,24 @@ DEFAULT_CONFIG = Path(config_pkg.__file__).resolve().parent / "default.toml"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("config", help="check or show the unit configuration")
-    p.add_argument("action", choices=("check", "show"))
+    p = sub.add_parser("config", help="check or show the unit configuration; get or set it on "
+                                      "running units over Zenoh")
+    p.add_argument("action", choices=("check", "show", "get", "set"))
+    p.add_argument("changes_kv", nargs="*", metavar="KEY=VALUE", help="for set: the changes")
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config TOML (default: bundled)")
     p.add_argument("--state-dir", help="override unit.state_dir (where overrides.json lives)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    from firmware_host.fleet import add_remote_config_options
+
+    add_remote_config_options(p, json_flag=False)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.action in ("get", "set"):
+        from firmware_host.fleet import run_remote
+
+        return run_remote(args)
     try:
         store = ConfigStore(args.config, state_dir=args.state_dir)
         site = store.site()
