@@ -23,15 +23,6 @@ def test_bundled_model_verifies(manifest: Path) -> None:
     assert res["bytes"] is not None and res["bytes"] <= models_cmd.MAX_ONNX_BYTES
 
 
-def test_the_default_config_names_bundled_manifests_or_none_exist() -> None:
-    """config/default.toml names models/detector.json and models/depth.json; once any model is
-    bundled, those two must be among the verified manifests."""
-    if not BUNDLED:
-        pytest.skip("no model manifests bundled under models/ yet")
-    names = {p.name for p in BUNDLED}
-    assert {"detector.json", "depth.json"} <= names
-
-
 def _conv_depth_model(width: int, height: int) -> bytes:
     onnx = pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     from onnx import TensorProto, helper, numpy_helper

@@ -1,0 +1,172 @@
+"""Everything from scratch, or any stage of it: twin data, training, export, INT8 quantisation,
+held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
+
+    python -m models.train.all                         # `make models`: all stages (long)
+    python -m models.train.all --stages bundle         # export + quantise + score what is trained
+    python -m models.train.all --stages detector --minutes 60 --resume
+
+Stages: data, detector, depth, ppcdo_pairs, ppcdo, bundle. Training stages resume from
+models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
+model cards (models/*.md) quote them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import CKPT_DIR, MODELS_DIR, REPO, count_params, write_json
+from .data import DATA_DIR, build, load_frames
+
+DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
+CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
+STAGES = ("data", "detector", "depth", "ppcdo_pairs", "ppcdo", "bundle")
+
+
+def calib_recordings(count: int = 48) -> Path:
+    """Calibration frames: `towerwatch sim --dataset` recordings of the training seed (never the
+    held-out seeds), at the unit camera's 640x360."""
+    if not (CALIB_DIR.exists() and len(list(CALIB_DIR.glob("dataset_*/meta.json"))) >= count):
+        from sim.dataset import write_dataset
+        write_dataset(CALIB_DIR, count, seed=1, frames=1, size=(640, 360), with_depth=False,
+                      with_masks=False)
+    return CALIB_DIR
+
+
+def bench(fn, runs: int = 40) -> float:
+    fn()
+    t = time.perf_counter()
+    for _ in range(runs):
+        fn()
+    return round(1000 * (time.perf_counter() - t) / runs, 2)
+
+
+def _frame(w=640, h=360):
+    from firmware_host.models_cmd import _probe_image
+    return _probe_image(w, h)
+
+
+def bundle_detector(results: dict) -> None:
+    from firmware_host.models_cmd import quantize
+    from firmware_host.models_loader import load_detector
+    from . import detector as D
+    net, st = D.load_net(CKPT_DIR / "detector.pt")
+    fp32 = D.export(net, MODELS_DIR, f"{DET_STEM}.fp32")
+    write_json(MODELS_DIR / f"{DET_STEM}.fp32.json", D.manifest_dict(fp32.name))
+    q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{DET_STEM}.int8.onnx",
+                 MODELS_DIR / f"{DET_STEM}.fp32.json", frames=48,
+                 out_manifest=MODELS_DIR / f"{DET_STEM}.int8.json")
+    r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
+         "train_frames": st["config"].get("train_frames"), "params": count_params(net),
+         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q}
+    img = _frame()
+    for tag in ("fp32", "int8"):
+        man = MODELS_DIR / f"{DET_STEM}.{tag}.json"
+        r[tag] = {"bytes": (MODELS_DIR / f"{DET_STEM}.{tag}.onnx").stat().st_size}
+        for split in ("heldout", "named"):
+            fs = load_frames(DATA_DIR / split, with_depth=False)
+            det = load_detector(man, 2, score_threshold=0.05)
+            res = D.evaluate_runner(det.detect, fs)
+            res["frames"] = len(fs)
+            r[tag][split] = res
+        for threads in (1, 2):
+            det = load_detector(man, threads)
+            r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: det.detect(img))
+    results["detector"] = r
+
+
+def bundle_depth(results: dict) -> None:
+    from firmware_host.models_cmd import quantize
+    from firmware_host.models_loader import load_depth
+    from . import depth as P
+    net, st = P.load_net(CKPT_DIR / "depth.pt")
+    fp32 = P.export(net, MODELS_DIR, f"{DEPTH_STEM}.fp32")
+    write_json(MODELS_DIR / f"{DEPTH_STEM}.fp32.json", P.manifest_dict(fp32.name))
+    q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{DEPTH_STEM}.int8.onnx",
+                 MODELS_DIR / f"{DEPTH_STEM}.fp32.json", frames=48,
+                 out_manifest=MODELS_DIR / f"{DEPTH_STEM}.int8.json")
+    r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
+         "train_frames": st["config"].get("train_frames"), "params": count_params(net),
+         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q}
+    img = _frame()
+    for tag in ("fp32", "int8"):
+        man = MODELS_DIR / f"{DEPTH_STEM}.{tag}.json"
+        r[tag] = {"bytes": (MODELS_DIR / f"{DEPTH_STEM}.{tag}.onnx").stat().st_size}
+        for split in ("heldout", "named"):
+            fs = load_frames(DATA_DIR / split)
+            dm = load_depth(man, 2)
+            r[tag][split] = P.evaluate_runner(lambda im: dm.predict(im).values, fs)
+        for threads in (1, 2):
+            dm = load_depth(man, threads)
+            r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: dm.predict(img))
+    results["depth"] = r
+
+
+def bundle_ppcdo(results: dict) -> None:
+    from firmware_host.models_loader import load_ppcdo
+    from . import ppcdo as C
+    ck = CKPT_DIR / "ppcdo.pt"
+    pairs_path = DATA_DIR / "ppcdo_pairs_heldout.npz"
+    if not ck.exists() or not pairs_path.exists():
+        results["ppcdo"] = {"skipped": "no checkpoint or no held-out pairs yet"}
+        return
+    net, st = C.load_net(ck)
+    path = C.export(net, MODELS_DIR, PPCDO_STEM)
+    write_json(MODELS_DIR / f"{PPCDO_STEM}.json", C.manifest_dict(path.name))
+    runner = load_ppcdo(MODELS_DIR / f"{PPCDO_STEM}.json", 2)
+    pairs, meta = C.load_pairs(pairs_path)
+    pts = pairs["pseudo"][0].astype(np.float64)
+    results["ppcdo"] = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
+                        "train_pairs": st["config"].get("train_pairs"),
+                        "params": count_params(net), "bytes": path.stat().st_size,
+                        "heldout_pairs_meta": meta, "fp32": C.evaluate(runner.refine, pairs),
+                        "ms_2thr": bench(lambda: runner.refine(pts))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--stages", default=",".join(STAGES))
+    ap.add_argument("--minutes", type=float, default=240.0, help="training time per model")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--train-scenes", type=int, default=2000)
+    a = ap.parse_args(argv)
+    stages = [s.strip() for s in a.stages.split(",") if s.strip()]
+    common = ["--threads", str(a.threads), "--max-minutes", str(a.minutes)] + (
+        ["--resume"] if a.resume else [])
+    if "data" in stages:
+        build(DATA_DIR, "heldout", scenes=60, frames=4)
+        build(DATA_DIR, "named", frames=6)
+        build(DATA_DIR, "train", scenes=a.train_scenes, frames=4)
+    if "detector" in stages:
+        from . import detector
+        detector.main(["--steps", "20000"] + common)
+    if "depth" in stages:
+        from . import depth
+        depth.main(["--steps", "20000"] + common)
+    if "ppcdo_pairs" in stages:
+        from . import ppcdo
+        dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"
+        ppcdo.main(["--build-pairs", "--split", "train", "--frames", "600",
+                    "--depth-manifest", str(dm)])
+        ppcdo.main(["--build-pairs", "--split", "heldout", "--frames", "120",
+                    "--depth-manifest", str(dm)])
+    if "ppcdo" in stages:
+        from . import ppcdo
+        ppcdo.main(["--steps", "5000"] + common)
+    if "bundle" in stages:
+        path = MODELS_DIR / "eval.json"
+        results = json.loads(path.read_text()) if path.exists() else {}
+        results["measured_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        for fn in (bundle_detector, bundle_depth, bundle_ppcdo):
+            fn(results)
+            write_json(path, results)
+        print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
