@@ -164,7 +164,7 @@ def _rule(node: Node) -> ClearanceRule | None:
 
 def _classes(node: Node) -> tuple[str, ...] | None:
     expected = "a list of hazard class names"
-    present, value = node._get("classes", [], expected)
+    present, value = node.raw("classes", [], expected)
     if not present:
         return ()
     if not isinstance(value, list) or not all(isinstance(v, str) and v.strip() for v in value):

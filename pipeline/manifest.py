@@ -237,7 +237,7 @@ def load_manifest(data: Any, source: str) -> Manifest:
 def _raw(node: Node, key: str, default: Any) -> Any:
     """The value of an optional key of a shape the Node readers lack (a list of texts, a table
     or false), marked as read so ``finish`` does not call it unknown."""
-    return node._get(key, default, "")[1]
+    return node.raw(key, default)[1]
 
 
 def _input(node: Node) -> InputSpec | None:

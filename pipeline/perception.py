@@ -47,8 +47,7 @@ def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str
     for name in list(table.data):
         n = table.table(name)
         hazard = n.string("hazard", choices=("machine", "person", "vehicle", "foreign_object", "animal", "ignore"))
-        has_prior = n.data.get("height_prior", True)
-        n._used.add("height_prior")
+        has_prior = n.raw("height_prior", True)[1]
         if not isinstance(has_prior, bool):
             n.fail("height_prior", "false (no height prior) or absent", has_prior)
             has_prior = False

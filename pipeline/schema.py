@@ -89,6 +89,11 @@ class Node:
             return False, None
         return False, default
 
+    def raw(self, key: str, default: Any = REQUIRED, expected: str = "a value") -> tuple[bool, Any]:
+        """(present, value) without type checking, for readers of shapes the typed readers do
+        not cover; the key counts as known. A missing required key is recorded."""
+        return self._get(key, default, expected)
+
     def fail(self, key: str, expected: str, got: Any) -> None:
         self.problems.add(self.key_path(key), f"expected {expected}, got {_describe(got)}")
 

@@ -214,8 +214,7 @@ def _ground(node: Node) -> PlaneGround | HeightmapGround | None:
     elif kind == "heightmap":
         origin = node.vector("origin", 2)
         spacing = node.vector("spacing", 2)
-        heights = node.data.get("heights")
-        node._used.add("heights")
+        heights = node.raw("heights", None)[1]
         if spacing is not None and min(spacing) <= 0:
             node.fail("spacing", "two positive grid spacings in metres", spacing)
             spacing = None

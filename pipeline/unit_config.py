@@ -408,7 +408,7 @@ def _links(node: Node | None) -> LinksSection:
 
 def _endpoints(node: Node, key: str) -> tuple[str, ...] | None:
     expected = "a list of Zenoh endpoints like \"tcp/127.0.0.1:7447\""
-    present, value = node._get(key, [], expected)
+    present, value = node.raw(key, [], expected)
     if not present:
         return ()
     if not isinstance(value, list) or not all(isinstance(v, str) and "/" in v for v in value):
