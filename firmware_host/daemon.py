@@ -203,7 +203,7 @@ class Daemon:
             return
         self.faults.discard("MODEL_FAILED")
         r = step.result
-        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED"):
+        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED", "HAZARD_UNMEASURED"):
             (self.faults.add if f in r.faults else self.faults.discard)(f)
         for name, ms in r.stage_ms.items():
             self.health.stage(name, ms / 1000.0)

@@ -13,14 +13,11 @@ from pipeline.alarm_policy import AlarmPolicy
 from pipeline.clearance import ClearanceTable, Thresholds, thresholds_for
 from pipeline.events import AlarmEvent, EventSequence, Level
 from pipeline.frame import Frame
-from pipeline.perception import FrameResult, Perception, PerceptionSettings, truth_detections
+from pipeline.perception import ALARM_HAZARDS, FrameResult, Perception, PerceptionSettings, truth_detections
 from pipeline.site import Site
 from pipeline.unit_config import AlarmSection, ModelsSection
 
 from .models_loader import Models, load_depth, load_detector, load_hazard_classes, load_ppcdo
-
-# Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
-ALARM_HAZARDS = frozenset({"machine", "vehicle", "person", "foreign_object"})
 
 
 def load_models(section: ModelsSection, resolve, *, detector: str | None = None,

@@ -25,6 +25,9 @@ from .schema import REQUIRED, Node, Problems
 from .site import Site
 from .tracking import Tracker, TrackInput, TrackState
 
+# Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
+ALARM_HAZARDS = frozenset({"machine", "vehicle", "person", "foreign_object"})
+UNMEASURED_MIN_PX = 8  # a skipped hazard box at least this wide and high is a fault, not noise
 FALLBACK_GRID = 8  # points per box side when there is no depth map to lift from
 ORACLE_DEPTH_RESIDUAL = 0.002  # truth depth: only the 1 cm quantisation of the recording
 ORACLE_DSF = DistanceSensitivity(edges=(), factors=(1.0,))
@@ -274,6 +277,9 @@ class Perception:
             residual = math.nan
         oracle = depth is not None
         objects = [self._object(det, metric, residual, oracle) for det in boxes]
+        if any(o.skipped and o.detection.hazard in ALARM_HAZARDS and _box_size(o.detection.box) >= UNMEASURED_MIN_PX
+               for o in objects):
+            faults.append("HAZARD_UNMEASURED")  # seen but not ranged: never a silent "safe"
         stage["objects"] = (self.clock() - t) * 1e3
         t = self.clock()
 
@@ -352,6 +358,11 @@ class Perception:
         us, vs = np.meshgrid(np.linspace(x1, x2, FALLBACK_GRID), np.linspace(y1, y2, FALLBACK_GRID))
         uv = np.column_stack([us.ravel(), vs.ravel()])
         return self.camera.unproject(uv, np.full(len(uv), z))
+
+
+def _box_size(box) -> float:
+    x1, y1, x2, y2 = box
+    return min(x2 - x1, y2 - y1)
 
 
 def truth_detections(truth: dict[str, Any] | None, classes: dict[str, HazardClass]) -> list[DetectionInput]:

@@ -113,3 +113,13 @@ def test_without_depth_gcdr_ranges_from_geometry(one_frame):
     result = perception.process(frame, boxes=boxes)
     obj = result.objects[0]
     assert obj.ok and "network" not in obj.gcdr.used and obj.gcdr.used
+
+
+def test_a_hazard_that_cannot_be_ranged_is_a_fault_not_a_silent_safe(one_frame):
+    perception, frame = one_frame
+    nan = np.full_like(frame.depth, np.nan)
+    border = [DetectionInput((0, 0, 60, frame.image.shape[0]), "mobile_crane", "machine")]
+    result = perception.process(frame, boxes=border, depth=nan)
+    assert not result.objects[0].ok and "HAZARD_UNMEASURED" in result.faults
+    bird = [DetectionInput((0, 0, 60, frame.image.shape[0]), "bird", "animal")]
+    assert "HAZARD_UNMEASURED" not in perception.process(frame, boxes=bird, depth=nan).faults
