@@ -178,10 +178,40 @@ def cpu_has_vnni() -> bool:
     return "avx512_vnni" in flags or "avx_vnni" in flags or "asimddp" in flags
 
 
+COMPUTE_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+
+
+def tail_nodes(model) -> list[str]:
+    """Names of the nodes between the last compute ops (Conv, MatMul, Gemm) and the graph's
+    outputs: the decode tail (sigmoid, box arithmetic, concat, resize). A detector's output0 mixes
+    box pixels (0..640) and scores (0..1) in one tensor; one 8-bit scale for both rounds every
+    score to 0 -- so the tail stays float. Unnamed nodes get names (the quantiser needs them)."""
+    producer = {}
+    for i, node in enumerate(model.graph.node):
+        if not node.name:
+            node.name = f"{node.op_type}_tw{i}"
+        for o in node.output:
+            producer[o] = node
+    frontier = [o.name for o in model.graph.output]
+    tail, seen = [], set()
+    while frontier:
+        t = frontier.pop()
+        node = producer.get(t)
+        if node is None or node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.op_type in COMPUTE_OPS:
+            continue
+        tail.append(node.name)
+        frontier.extend(node.input)
+    return tail
+
+
 def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str | Path | None = None,
              manifest: str | Path | None = None, frames: int = 64, per_channel: bool = True,
              reduce_range: bool | None = None, method: str = "minmax",
-             out_manifest: str | Path | None = None) -> dict[str, Any]:
+             out_manifest: str | Path | None = None,
+             keep_tail_float: bool = True) -> dict[str, Any]:
     """Static INT8 QDQ of a detector or depth model; returns what was written. ``calib`` is a
     recording folder or a list of ready input tensors."""
     try:
@@ -219,27 +249,36 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model), str(pre))
+        exclude: list[str] = []
+        if keep_tail_float:
+            import onnx
+            pm = onnx.load(str(pre))
+            exclude = tail_nodes(pm)
+            onnx.save(pm, str(pre))
         quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                         per_channel=per_channel, reduce_range=reduce_range,
-                        calibrate_method=methods[method])
+                        calibrate_method=methods[method], nodes_to_exclude=exclude)
     data = json.loads(mpath.read_text(encoding="utf-8"))
     om = Path(out_manifest) if out_manifest else out.with_suffix(".json")
     data["file"] = os.path.relpath(out.resolve(), om.resolve().parent).replace(os.sep, "/")
     desc = data.get("description", "")
     data["description"] = (desc + " " if desc else "") + (
         f"INT8 static QDQ ({method}, {len(tensors)} calibration frames, per_channel="
-        f"{per_channel}, reduce_range={reduce_range}) of {model.name}.")
+        f"{per_channel}, reduce_range={reduce_range}, {len(exclude)} output-tail nodes kept "
+        f"float) of {model.name}.")
     om.write_text(json.dumps(data, indent=1) + "\n")
     parse_manifest(om.read_text(), str(om))     # still valid
     return {"model": str(out), "manifest": str(om), "calibration_frames": len(tensors),
             "bytes": out.stat().st_size, "fp32_bytes": model.stat().st_size,
-            "seconds": round(time.perf_counter() - t0, 1), "reduce_range": reduce_range}
+            "seconds": round(time.perf_counter() - t0, 1), "reduce_range": reduce_range,
+            "float_tail_nodes": len(exclude), "method": method, "per_channel": per_channel}
 
 
 def run_quantize(args: argparse.Namespace) -> int:
     res = quantize(args.model, args.calib, args.out, args.manifest, args.frames,
-                   not args.per_tensor, args.reduce_range, args.method, args.out_manifest)
+                   not args.per_tensor, args.reduce_range, args.method, args.out_manifest,
+                   not args.quantize_tail)
     print(json.dumps(res, indent=1))
     return 0
 
@@ -261,6 +300,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--out-manifest", help="output manifest (default OUT.json)")
     q.add_argument("--frames", type=int, default=64, help="calibration frames (evenly spaced)")
     q.add_argument("--method", choices=("minmax", "entropy", "percentile"), default="minmax")
+    q.add_argument("--quantize-tail", action="store_true",
+                   help="also quantise the decode tail after the last Conv/MatMul (default: "
+                        "kept float; mixed box/score outputs lose the scores in 8 bits)")
     q.add_argument("--per-tensor", action="store_true", help="per-tensor weights (faster)")
     rr = q.add_mutually_exclusive_group()
     rr.add_argument("--reduce-range", dest="reduce_range", action="store_true", default=None,
