@@ -36,6 +36,14 @@ def calib_recordings(count: int = 48) -> Path:
     return CALIB_DIR
 
 
+def data_generator() -> str:
+    """The twin generator commit recorded in the training scenes (first file)."""
+    files = sorted((DATA_DIR / "train").glob("scene_*[0-9].npz"))
+    if not files:
+        return "unknown"
+    return json.loads(str(np.load(files[0])["meta"])).get("generator", "unknown")
+
+
 def bench(fn, runs: int = 40) -> float:
     fn()
     t = time.perf_counter()
@@ -61,7 +69,8 @@ def bundle_detector(results: dict) -> None:
                  out_manifest=MODELS_DIR / f"{DET_STEM}.int8.json")
     r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
-         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q}
+         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
+         "generator": data_generator()}
     img = _frame()
     for tag in ("fp32", "int8"):
         man = MODELS_DIR / f"{DET_STEM}.{tag}.json"
@@ -90,7 +99,8 @@ def bundle_depth(results: dict) -> None:
                  out_manifest=MODELS_DIR / f"{DEPTH_STEM}.int8.json")
     r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
-         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q}
+         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
+         "generator": data_generator()}
     img = _frame()
     for tag in ("fp32", "int8"):
         man = MODELS_DIR / f"{DEPTH_STEM}.{tag}.json"
