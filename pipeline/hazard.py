@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .distance import DistanceReport, SiteDistances
+from .distance import DistanceReport, ElementDistance, SiteDistances
 
 ALARM_KINDS = ("conductor", "tower")
 
@@ -79,7 +79,7 @@ def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> n
 def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndarray,
             depth_m: float, depth_sigma_m: float, k_sigma: float = 2.0,
             min_sigma_m: float = 0.05, footprint_m: float = 0.0,
-            nominal: SiteDistances | None = None) -> HazardMeasurement:
+            nominal: SiteDistances | None = None, back_extent_m: float = 0.0) -> HazardMeasurement:
     """Clearance of ``points`` (the object's refined cloud plus its box corners, site frame) to
     every element. ``depth_m``/``depth_sigma_m``: the object's fused planar depth and its σ.
 
@@ -91,11 +91,20 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
 
     ``distance_m`` is to the sag envelope's worst case (what alarms use); with ``nominal`` given,
     ``nominal_m`` is the distance to each wire's nominal curve, the measurement to score against
-    a wire whose actual sag is known (the twin's truth)."""
+    a wire whose actual sag is known (the twin's truth).
+
+    ``back_extent_m``: how far the object may reach behind the surface the camera sees. The
+    visible points around each element's nearest approach are also measured pushed back by this
+    along their rays (a point's pushed copy is at most this much nearer than the point itself, so
+    only points near the nearest approach can matter)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     centre = np.asarray(camera_centre, dtype=float)
     base = distances.query(pts)
+    if back_extent_m > 0 and len(pts):
+        pushed = push_back(_candidates(pts, base, reach_m=2.0 * back_extent_m + 1.0), centre, back_extent_m)
+        pts = np.vstack([pts, pushed])
+        base = _merge(base, distances.query(pushed), offset=len(pts) - len(pushed))
     if len(pts) == 0 or not np.isfinite(depth_m) or depth_m <= 0:
         return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
     sig = float(depth_sigma_m) if np.isfinite(depth_sigma_m) and depth_sigma_m >= 0 else np.inf
@@ -111,6 +120,26 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
                            footprint_m))
         out.append(_clearance(e, s, k_sigma, nominal_d.get(e.element_id, float("nan"))))
     return HazardMeasurement(tuple(out))
+
+
+def push_back(points: np.ndarray, centre: np.ndarray, extent: float) -> np.ndarray:
+    """Points moved ``extent`` metres further along their viewing rays from ``centre``."""
+    rel = points - centre
+    r = np.linalg.norm(rel, axis=1, keepdims=True)
+    return centre + rel * (1.0 + extent / np.maximum(r, 1e-6))
+
+
+def _merge(a: DistanceReport, b: DistanceReport, offset: int) -> DistanceReport:
+    """Per element the nearer of two reports; ``b``'s point indices shift by ``offset``."""
+    out = DistanceReport()
+    for ea, eb in zip(a.elements, b.elements):
+        if eb.distance < ea.distance:
+            eb = ElementDistance(eb.element_id, eb.kind, eb.distance, eb.point_index + offset,
+                                 eb.point_object, eb.point_element, eb.horizontal, eb.vertical)
+            out.elements.append(eb)
+        else:
+            out.elements.append(ea)
+    return out
 
 
 def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: int = 256) -> np.ndarray:

@@ -332,24 +332,15 @@ class Perception:
         res.box3d = fit_box(points, ground_z=ground_z)
         res.top = highest_point(points)
         query = points if len(points) >= 16 or res.box3d is None else np.vstack([points, res.box3d.corners()])
-        query = np.vstack([query, self._pushed_back(query, self._back_extent(det))])
         footprint = g.z / self.camera.intrinsics.fx
         res.clearance = measure(self.site.distances, query, self.camera.pose.centre, g.z, g.sigma,
                                 self.settings.k_sigma, footprint_m=footprint,
-                                nominal=self.site.nominal_distances)
+                                nominal=self.site.nominal_distances, back_extent_m=self._back_extent(det))
         return res
 
     def _back_extent(self, det: DetectionInput) -> float:
         known = self.classes.get(det.class_name)
         return known.back_extent_m if known else 0.5
-
-    def _pushed_back(self, points: np.ndarray, extent: float) -> np.ndarray:
-        """The visible points moved ``extent`` metres further along their viewing rays: where
-        the object's unseen back surface may be."""
-        c = self.camera.pose.centre
-        rel = points - c
-        r = np.linalg.norm(rel, axis=1, keepdims=True)
-        return c + rel * (1.0 + extent / np.maximum(r, 1e-6))
 
     def _box_plane(self, box, z: float) -> np.ndarray:
         """Points of a fronto-parallel plane over the box at planar depth z: the object's extent

@@ -94,3 +94,18 @@ def test_keepouts_are_reported_but_do_not_drive_the_nearest(site):
     m = measure(site.distances, near_zone, cam.pose.centre, depth, 0.0)
     assert m.nearest_keepout.distance_m == pytest.approx(2.0, abs=1e-6)
     assert m.nearest.kind in ("conductor", "tower")
+
+
+def test_back_extent_measures_the_hidden_back_of_a_thin_member(site):
+    """A member seen face-on with a structure behind it: its unseen back is nearer."""
+    cam = site.camera
+    t2 = site.towers[1]
+    centre = np.array([t2.position[0], t2.position[1], t2.position[2] + 8.0])
+    ray = (centre - cam.pose.centre) / np.linalg.norm(centre - cam.pose.centre)
+    face = site.distances.query(centre[None] - 20 * ray).by_id("T2").distance
+    front = centre - (20 - face + 3.0) * ray  # 3 m in front of the tower's near face
+    depth = float(cam.world_to_camera(front[None])[0, 2])
+    plain = measure(site.distances, front[None], cam.pose.centre, depth, 0.0)
+    deep = measure(site.distances, front[None], cam.pose.centre, depth, 0.0, back_extent_m=0.8)
+    assert plain.by_id("T2").distance_m == pytest.approx(3.0, abs=0.3)
+    assert deep.by_id("T2").distance_m == pytest.approx(plain.by_id("T2").distance_m - 0.8, abs=0.1)
