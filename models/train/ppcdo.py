@@ -95,10 +95,18 @@ def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=(
     dm = load_depth(depth_manifest, 1)
     rng = np.random.default_rng([seed, 77])
     pairs, t0, done, scene = [], time.perf_counter(), 0, first
+    failed = []
     while done < frames:
-        data, site_data = random_scenario(scene, seed, per_scene * stride, size)
-        sc = from_dict(data, source=data["name"], site_text=toml_dumps(site_data))
-        tw = Twin(sc, seed=seed * 100003 + scene, size=size)
+        try:
+            data, site_data = random_scenario(scene, seed, per_scene * stride, size)
+            sc = from_dict(data, source=data["name"], site_text=toml_dumps(site_data))
+            tw = Twin(sc, seed=seed * 100003 + scene, size=size)
+        except Exception as exc:      # a generator bug in one scene must not end the build
+            failed.append([scene, f"{type(exc).__name__}: {exc}"])
+            scene += 1
+            if len(failed) > 50:
+                raise
+            continue
         for k in range(per_scene):
             f = tw.render(k * stride, with_truth=False)
             pairs += frame_pairs(f.image, f.depth, f.ids, tw.actors_at(f.t), tw.intrinsics, dm,
@@ -110,7 +118,7 @@ def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=(
     tmp = path.with_name(path.name + ".tmp.npz")
     meta = {"split": split, "seed": seed, "scenes": [first, scene], "frames": done,
             "size": list(size), "depth_model": str(depth_manifest), "generator":
-            generator_version(), "points": N_POINTS}
+            generator_version(), "points": N_POINTS, "failed_scenes": failed}
     np.savez_compressed(tmp, pseudo=np.stack([p[0] for p in pairs]),
                         exact=np.stack([p[1] for p in pairs]),
                         cls=np.array([p[2] for p in pairs], np.int16),
