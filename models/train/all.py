@@ -53,13 +53,13 @@ def bench(fn, runs: int = 40) -> float:
 
 
 def _frame(w=640, h=360):
-    from firmware_host.models_cmd import _probe_image
+    from models.verify import probe_image as _probe_image
     return _probe_image(w, h)
 
 
 def bundle_detector(results: dict) -> None:
-    from firmware_host.models_cmd import quantize
-    from firmware_host.models_loader import load_detector
+    from models.quantize import quantize
+    from models.verify import load_runner
     from . import detector as D
     net, st = D.load_net(CKPT_DIR / "detector.pt")
     fp32 = D.export(net, MODELS_DIR, f"{DET_STEM}.fp32")
@@ -77,19 +77,19 @@ def bundle_detector(results: dict) -> None:
         r[tag] = {"bytes": (MODELS_DIR / f"{DET_STEM}.{tag}.onnx").stat().st_size}
         for split in ("heldout", "named"):
             fs = load_frames(DATA_DIR / split, with_depth=False)
-            det = load_detector(man, 2, score_threshold=0.05)
+            det = load_runner(man, 2, score_threshold=0.05)[1]
             res = D.evaluate_runner(det.detect, fs)
             res["frames"] = len(fs)
             r[tag][split] = res
         for threads in (1, 2):
-            det = load_detector(man, threads)
+            det = load_runner(man, threads)[1]
             r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: det.detect(img))
     results["detector"] = r
 
 
 def bundle_depth(results: dict) -> None:
-    from firmware_host.models_cmd import quantize
-    from firmware_host.models_loader import load_depth
+    from models.quantize import quantize
+    from models.verify import load_runner
     from . import depth as P
     net, st = P.load_net(CKPT_DIR / "depth.pt")
     fp32 = P.export(net, MODELS_DIR, f"{DEPTH_STEM}.fp32")
@@ -107,16 +107,16 @@ def bundle_depth(results: dict) -> None:
         r[tag] = {"bytes": (MODELS_DIR / f"{DEPTH_STEM}.{tag}.onnx").stat().st_size}
         for split in ("heldout", "named"):
             fs = load_frames(DATA_DIR / split)
-            dm = load_depth(man, 2)
+            dm = load_runner(man, 2)[1]
             r[tag][split] = P.evaluate_runner(lambda im: dm.predict(im).values, fs)
         for threads in (1, 2):
-            dm = load_depth(man, threads)
+            dm = load_runner(man, threads)[1]
             r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: dm.predict(img))
     results["depth"] = r
 
 
 def bundle_ppcdo(results: dict) -> None:
-    from firmware_host.models_loader import load_ppcdo
+    from models.verify import load_runner
     from . import ppcdo as C
     ck = CKPT_DIR / "ppcdo.pt"
     pairs_path = DATA_DIR / "ppcdo_pairs_heldout.npz"
@@ -126,7 +126,7 @@ def bundle_ppcdo(results: dict) -> None:
     net, st = C.load_net(ck)
     path = C.export(net, MODELS_DIR, PPCDO_STEM)
     write_json(MODELS_DIR / f"{PPCDO_STEM}.json", C.manifest_dict(path.name))
-    runner = load_ppcdo(MODELS_DIR / f"{PPCDO_STEM}.json", 2)
+    runner = load_runner(MODELS_DIR / f"{PPCDO_STEM}.json", 2)[1]
     pairs, meta = C.load_pairs(pairs_path)
     pts = pairs["pseudo"][0].astype(np.float64)
     results["ppcdo"] = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),

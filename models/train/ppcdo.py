@@ -86,13 +86,13 @@ def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=(
                 per_scene: int = 2, stride: int = 15, log=print) -> dict:
     """Render twin frames of ``split`` (train: seed TRAIN_SEED, scenes from 5000 up so they are
     not the detector/depth training scenes; heldout: HELDOUT_SEED) and save the pairs."""
-    from firmware_host.models_loader import load_depth
+    from models.verify import load_runner
     from sim.dataset import random_scenario, toml_dumps
     from sim.scenario import from_dict
     from sim.twin import Twin
     seed = TRAIN_SEED if split == "train" else HELDOUT_SEED
     first = 5000 if split == "train" else 0
-    dm = load_depth(depth_manifest, 1)
+    dm = load_runner(depth_manifest, 1)[1]
     rng = np.random.default_rng([seed, 77])
     pairs, t0, done, scene = [], time.perf_counter(), 0, first
     failed = []
