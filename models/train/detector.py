@@ -465,6 +465,7 @@ def train(a) -> dict:
     net.train()
     t0 = time.perf_counter()
     base = cfg.get("train_seconds", 0.0)
+    s0 = step
     while step < cfg["total_steps"]:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
@@ -487,7 +488,7 @@ def train(a) -> dict:
         if step % a.log_every == 0:
             el = time.perf_counter() - t0
             print(f"step {step} loss {float(loss):.3f} {json.dumps(parts)} "
-                  f"{el / max(1, step - history[0][0] + 1):.2f} s/step", flush=True)
+                  f"{el / max(1, step - s0):.2f} s/step", flush=True)
         out_of_time = a.max_minutes and time.perf_counter() - t0 > 60 * a.max_minutes
         if step % a.save_every == 0 or step == cfg["total_steps"] or out_of_time:
             cfg["train_seconds"] = base + time.perf_counter() - t0
