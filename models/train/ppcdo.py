@@ -228,9 +228,25 @@ def ppcdo_loss(net, pseudo, exact, w_feat=0.1):
 
 
 # ----------------------------------------------------------------------------------- eval
-def load_pairs(path):
+def gcdr_rescale(pseudo, exact, rng=None, sigma=0.0):
+    """What GCDR does before PPCDO in the pipeline (DESIGN §2.2): slide the pseudo points along
+    their camera rays (scale about the camera centre, the origin here) so their median depth
+    equals the object's fused depth -- here the exact cloud's median, times (1 + N(0, sigma))
+    to mimic the fused depth's error. PPCDO then has shape and edge smear to fix, not range."""
+    k = np.median(exact[..., 2], -1) / np.median(pseudo[..., 2], -1)
+    if rng is not None and sigma > 0:
+        k = k * (1 + rng.normal(0, sigma, k.shape))
+    return pseudo * k[..., None, None]
+
+
+def load_pairs(path, rescale: bool = True):
+    """Pairs; with ``rescale`` the pseudo clouds are GCDR-rescaled to the exact median depth."""
     z = np.load(path)
-    return {k: z[k] for k in ("pseudo", "exact", "cls", "range")}, json.loads(str(z["meta"]))
+    pairs = {k: z[k] for k in ("pseudo", "exact", "cls", "range")}
+    if rescale:
+        pairs["pseudo"] = gcdr_rescale(pairs["pseudo"].astype(np.float64),
+                                       pairs["exact"].astype(np.float64)).astype(np.float32)
+    return pairs, json.loads(str(z["meta"]))
 
 
 def evaluate(refine, pairs) -> dict:
