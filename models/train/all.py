@@ -36,12 +36,11 @@ def calib_recordings(count: int = 48) -> Path:
     return CALIB_DIR
 
 
-def data_generator() -> str:
-    """The twin generator commit recorded in the training scenes (first file)."""
-    files = sorted((DATA_DIR / "train").glob("scene_*[0-9].npz"))
-    if not files:
-        return "unknown"
-    return json.loads(str(np.load(files[0])["meta"])).get("generator", "unknown")
+def data_generator(split: str = "train") -> str:
+    """The twin generator commit(s) recorded in a split's scene files."""
+    files = sorted(p for p in (DATA_DIR / split).glob("*.npz") if not p.name.endswith(".tmp.npz"))
+    gens = sorted({json.loads(str(np.load(p)["meta"])).get("generator", "unknown") for p in files})
+    return ", ".join(gens) if gens else "unknown"
 
 
 def bench(fn, runs: int = 40) -> float:
@@ -70,7 +69,8 @@ def bundle_detector(results: dict) -> None:
     r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
          "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
-         "generator": data_generator()}
+         "generator": data_generator(),
+         "generators": {sp: data_generator(sp) for sp in ("train", "heldout", "named")}}
     img = _frame()
     for tag in ("fp32", "int8"):
         man = MODELS_DIR / f"{DET_STEM}.{tag}.json"
@@ -100,7 +100,8 @@ def bundle_depth(results: dict) -> None:
     r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
          "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
-         "generator": data_generator()}
+         "generator": data_generator(),
+         "generators": {sp: data_generator(sp) for sp in ("train", "heldout", "named")}}
     img = _frame()
     for tag in ("fp32", "int8"):
         man = MODELS_DIR / f"{DEPTH_STEM}.{tag}.json"

@@ -60,7 +60,7 @@ def detector_card(r: dict) -> str:
          f"`heldout`: random scenes of seed {HELDOUT_SEED} (never trained on); `named`: the "
          f"bundled scenarios {', '.join(NAMED_HELDOUT)} rendered with seed {NAMED_SEED}, 6 "
          "frames each. GTs with a short side < 4 px are ignored. mAP = mean over classes "
-         "with GTs.\n",
+         f"with GTs. Generator commits: {json.dumps(r.get('generators', {}))}.\n",
          "| | FP32 heldout | INT8 heldout | FP32 named | INT8 named |", "|---|---|---|---|---|"]
     fp, q8 = r["fp32"], r["int8"]
     L.append(f"| frames | {fp['heldout']['frames']} | {q8['heldout']['frames']} | "
@@ -159,12 +159,17 @@ def ppcdo_card(r: dict) -> str:
          f"**{r.get('train_pairs')} training pairs**, **{r['step']} steps**, "
          f"**{f((r.get('train_seconds') or 0) / 60, 1)} min**.\n",
          "## Held-out Chamfer (m², through the pipeline's Ppcdo runner; paper: −32.23 %)\n",
-         "| subset | pairs | before | after | change |", "|---|---|---|---|---|"]
+         "Mean over pairs (dominated by a few far / sky-smeared clouds) and the median pair. "
+         "Chamfer in m² (squared distances), pseudo clouds GCDR-rescaled to the exact median "
+         "depth first (what the pipeline feeds PPCDO).\n",
+         "| subset | pairs | mean before | mean after | change of mean | median before | "
+         "median after | median pair change |", "|---|---|---|---|---|---|---|---|"]
     rows = [("overall", e["overall"])] + [(k, v) for k, v in e["by_class"].items()] + \
         [(f"range {k} m", v) for k, v in e["by_range_m"].items()]
     for name, v in rows:
         L.append(f"| {name} | {v['n']} | {f(v['chamfer_before_m2'])} | {f(v['chamfer_after_m2'])} "
-                 f"| {f(v['change_pct'], 1)} % |")
+                 f"| {f(v['change_pct'], 1)} % | {f(v.get('median_before_m2'))} | "
+                 f"{f(v.get('median_after_m2'))} | {f(v.get('median_pair_change_pct'), 1)} % |")
     L += ["", f"Speed: {r['ms_2thr']} ms per object (2 threads).\n",
           "## What falls short\n* Minutes of training on a few hundred pairs; the pseudo clouds "
           "come from a preliminary depth model. Chamfer is dominated by far objects (errors grow "

@@ -264,8 +264,12 @@ def evaluate(refine, pairs) -> dict:
         if not sel.any():
             return None
         b, a = float(before[sel].mean()), float(after[sel].mean())
+        rel = (after[sel] - before[sel]) / np.maximum(before[sel], 1e-12)
         return {"n": int(sel.sum()), "chamfer_before_m2": b, "chamfer_after_m2": a,
-                "change_pct": 100.0 * (a - b) / b if b > 0 else None}
+                "change_pct": 100.0 * (a - b) / b if b > 0 else None,
+                "median_before_m2": float(np.median(before[sel])),
+                "median_after_m2": float(np.median(after[sel])),
+                "median_pair_change_pct": float(100.0 * np.median(rel))}
 
     res = {"overall": summary(np.ones(len(before), bool)), "by_class": {}, "by_range_m": {}}
     for c, name in enumerate(CLASSES):
