@@ -27,7 +27,7 @@ bench: $(STAMP)
 	$(VENV)/bin/towerwatch bench
 
 models: $(STAMP)
-	$(PY) -m pip install --quiet '.[train]'
+	$(PY) -m pip install --quiet -e '.[train]'
 	$(PY) -m models.train.all
 
 clean:
