@@ -10,8 +10,8 @@ from pathlib import Path
 from .common import MODELS_DIR
 from .data import CLASSES, HELDOUT_SEED, NAMED_HELDOUT, NAMED_SEED, TRAIN_SEED
 
-PRELIM = ("> **PRELIMINARY.** Trained for minutes on one CPU core of a shared 2-core machine, "
-          "on a few hundred twin frames. It loads, runs and scores something; it is far from the "
+PRELIM = ("> **PRELIMINARY.** Trained for under an hour on one CPU core of a shared 2-core "
+          "machine, on under a thousand twin frames (or pairs). It loads, runs and scores something; it is far from the "
           "issue's bars. Do not point the unit's default config at it for real alarms.\n")
 
 
@@ -93,8 +93,12 @@ def detector_card(r: dict) -> str:
                                        "method", "per_channel") if k in r["quantize"]}) +
           " — calibration on 48 `towerwatch sim --dataset` recordings of the training seed.\n",
           "## What falls short\n"
-          "* mAP is far below the issue's aim (≥ 0.8 for machines at 20–150 m): minutes of "
-          "training on hundreds of frames. Needs ≥ 10 k frames and hours (see docs/models.md).\n"
+          "* mAP is far below the issue's aim (≥ 0.8 for machines at 20–150 m): under an hour "
+          "of training on 800 frames (the loss was still falling; held-out mAP was 0.295 at step "
+          "1500 and 0.290 at 2992 in the torch evaluation: more *data* is the next lever, then "
+          "steps). Needs ≥ 10 k frames and hours (see docs/models.md).\n"
+          "* Balloons, kites, birds and pump trucks are barely detected (few, small or thin "
+          "examples); person AP is low.\n"
           "* The height head's errors are large for cranes (boom height varies with pose; the "
           "manifest gives those classes `height_prior = false` anyway).\n"
           "* Twin only: no real images, so the domain gap to a real camera is unknown.\n"]
@@ -133,9 +137,16 @@ def depth_card(r: dict) -> str:
          "machine — indicative)\n", "| | 1 thread | 2 threads | size |", "|---|---|---|---|",
          f"| FP32 | {fp['ms_1thr_640x360']} | {fp['ms_2thr_640x360']} | {fp['bytes'] / 2**20:.2f} MiB |",
          f"| INT8 | {q8['ms_1thr_640x360']} | {q8['ms_2thr_640x360']} | {q8['bytes'] / 2**20:.2f} MiB |",
-         "", "## What falls short\n* The aim is AbsRel ≤ 0.08; this is a short run. "
+         "", "## What falls short\n* The aim is AbsRel ≤ 0.08: the median frame is near it "
+         "(FP32), the mean is not — a minority of frames (sky-heavy, night, haze) are far off. "
+         "The checkpoint at step 951 scored mean 0.244 / median 0.087 on the same frames: "
+         "longer training moved the median, not the bad frames.\n"
+         "* INT8 loses more than the detector does (median AbsRel +0.05): try entropy or "
+         "percentile calibration, or keep the decoder's last convs float; until then the FP32 "
+         "depth model (1 MiB, ~10 ms) is the better choice.\n"
          "* 256×144 input: thin booms and distant people are a few pixels wide; edges smear "
-         "(the PPCDO's job to fix, partly). A 384×216 or 512×288 variant is worth measuring.\n"]
+         "(the PPCDO's job to fix, partly). A 384×216 or 512×288 variant is worth measuring.\n"
+         "* Not yet measured after the pipeline's own scene anchoring.\n"]
     return "\n".join(L) + "\n"
 
 
@@ -171,9 +182,16 @@ def ppcdo_card(r: dict) -> str:
                  f"| {f(v['change_pct'], 1)} % | {f(v.get('median_before_m2'))} | "
                  f"{f(v.get('median_after_m2'))} | {f(v.get('median_pair_change_pct'), 1)} % |")
     L += ["", f"Speed: {r['ms_2thr']} ms per object (2 threads).\n",
-          "## What falls short\n* Minutes of training on a few hundred pairs; the pseudo clouds "
-          "come from a preliminary depth model. Chamfer is dominated by far objects (errors grow "
-          "with range).\n"]
+          "## What falls short\n* 10 minutes of training on 695 pairs; the pseudo clouds "
+          "come from the preliminary depth model, so 'before' is poor and easy to improve.\n"
+          "* The mean is dominated by a few clouds whose mask pixels get sky-like depth (thin "
+          "tower-crane jibs and masts against the sky: depth tens of km after anchoring); a "
+          "pipeline would drop those points before PPCDO.\n"
+          "* The pairs were rendered with a newer twin generator than the image models' data "
+          "(commit in `heldout_pairs_meta` of models/eval.json; sim/dataset.py now also "
+          "generates spans) and one scene per split failed in the generator and was skipped.\n"
+          "* Compare with the paper's −32.23 % only loosely: their real LiDAR vs ours exact "
+          "twin depth of the same pixels, their KITTI objects vs our machines.\n"]
     return "\n".join(L) + "\n"
 
 
