@@ -71,8 +71,11 @@ def test_ssi_alignment_recovers_scale_and_shift() -> None:
     pred = 3.0 * t + 0.5
     loss, _ = M.ssi_loss(pred, t, w_grad=0.0)
     assert float(loss) < 1e-4
+    inverted, _ = M.ssi_loss(-3.0 * t + 5.0, t, w_grad=0.0)     # far = large: must cost
+    assert float(inverted) > 1.0
     z = rng.uniform(5, 100, (16, 16)).astype(np.float32)
     assert M.absrel_aligned(2.0 / z + 0.1, z) < 1e-6
+    assert M.absrel_aligned(-2.0 / z + 1.0, z) == 1.0                # inverted scores worst
 
 
 def test_map_of_perfect_and_empty_detections() -> None:

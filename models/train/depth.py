@@ -5,10 +5,12 @@ site exactly as it would a production MiDaS / Depth Anything model (DESIGN §2.1
 Architecture ("twdepth-s"): encoder of strided conv-BN-SiLU stages with residual depthwise
 blocks to stride 16, a decoder of upsample + skip concat + conv back to stride 2, a 1x1 head and
 a bilinear upsample to the input size; softplus keeps the output >= 0.
-Loss: the scale-and-shift-invariant loss of MiDaS (Ranftl et al. 2020): per image the
-least-squares scale s and shift t aligning the prediction to the target disparity 1/z (sky = 0)
-are solved in closed form and the mean absolute residual is taken, plus a multi-scale gradient
-matching term on the aligned residual.
+Loss: the scale-and-shift-invariant loss of MiDaS (Ranftl et al. 2020): prediction and target
+disparity 1/z (sky = 0) are each normalised per image by median and mean absolute deviation and
+the mean absolute difference is taken, plus a multi-scale gradient matching term on the
+residual. (v0 used a free least-squares scale and shift instead, whose scale may go negative:
+it learnt an inverted map, which the pipeline's anchoring rightly refused. v1 = v0's weights
+with the output conv negated, fine-tuned with this loss: ``--init-from CKPT --negate-head``.)
 Evaluation: AbsRel of depth after per-frame scale/shift alignment in inverse depth, over pixels
 with finite truth between 1 m and 400 m.
 
@@ -105,15 +107,28 @@ def align(pred, target, mask):
     return s.view(-1, 1, 1, 1), t.view(-1, 1, 1, 1)
 
 
+def _normalise(x, mask):
+    """MiDaS normalisation per image: (x − median) / mean |x − median| over the mask. Both
+    prediction and target are normalised the same way, so the loss is invariant to a
+    *positive* scale and any shift -- an inverted prediction (far = large) costs, unlike a
+    free least-squares fit, whose scale can go negative (v0 of this model learnt exactly
+    that: the anchoring stage refused it)."""
+    out = torch.zeros_like(x)
+    for b in range(len(x)):
+        m = mask[b]
+        if not m.any():
+            continue
+        v = x[b][m]
+        med = v.median()
+        mad = (v - med).abs().mean().clamp(min=1e-6)
+        out[b] = (x[b] - med) / mad
+    return out * mask
+
+
 def ssi_loss(pred, target, w_grad=0.5, scales=3):
     mask = torch.isfinite(target)
     tgt = torch.nan_to_num(target, nan=0.0)
-    # normalise the target per image so images near and far weigh alike
-    med = torch.stack([tgt[b][mask[b]].median() if mask[b].any() else tgt.new_tensor(1.0)
-                       for b in range(len(tgt))]).clamp(min=1e-4).view(-1, 1, 1, 1)
-    tgt = tgt / med
-    s, t = align(pred, tgt, mask)
-    res = (s * pred + t - tgt) * mask
+    res = (_normalise(pred, mask) - _normalise(tgt, mask)) * mask
     l_data = res.abs().sum() / mask.sum().clamp(min=1)
     l_grad = pred.new_zeros(())
     r, m = res, mask.float()
@@ -128,7 +143,8 @@ def ssi_loss(pred, target, w_grad=0.5, scales=3):
 # ----------------------------------------------------------------------------------- eval
 def absrel_aligned(pred_disp: np.ndarray, depth_m: np.ndarray) -> float | None:
     """AbsRel of depth after the least-squares scale/shift fit of the predicted inverse depth to
-    the true inverse depth, on pixels with truth in [EVAL_MIN_M, EVAL_MAX_M]."""
+    the true inverse depth, on pixels with truth in [EVAL_MIN_M, EVAL_MAX_M]. A fit with a
+    non-positive scale (an inverted map) scores 1.0."""
     z = depth_m.astype(np.float64)
     ok = np.isfinite(z) & (z >= EVAL_MIN_M) & (z <= EVAL_MAX_M) & np.isfinite(pred_disp)
     if ok.sum() < 100:
@@ -136,6 +152,8 @@ def absrel_aligned(pred_disp: np.ndarray, depth_m: np.ndarray) -> float | None:
     p, g = pred_disp[ok].astype(np.float64), 1.0 / z[ok]
     A = np.column_stack([p, np.ones_like(p)])
     (s, t), *_ = np.linalg.lstsq(A, g, rcond=None)
+    if s <= 0:                       # inverted (far = large): not the contract; worst score
+        return 1.0
     inv = s * p + t
     zp = 1.0 / np.clip(inv, 1.0 / (10 * EVAL_MAX_M), None)
     return float(np.mean(np.abs(zp - z[ok]) / z[ok]))
@@ -197,6 +215,15 @@ def train(a) -> dict:
     cfg = {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H], "data": str(a.data),
            "train_split": "train", "batch": a.batch, "lr": a.lr, "seed": a.seed,
            "threads": a.threads, "total_steps": a.steps, "warmup": 30}
+    if a.init_from:
+        st0 = load_checkpoint(a.init_from)
+        net.load_state_dict(st0["model"])
+        cfg["init_from"] = {"checkpoint": str(a.init_from), "step": st0["step"],
+                            "negate_head": bool(a.negate_head)}
+        if a.negate_head:        # an inverted model: flip the head so the output rises with 1/z
+            with torch.no_grad():
+                net.head.weight.neg_()
+                net.head.bias.neg_()
     if a.resume and ckpt.exists():
         st = load_checkpoint(ckpt)
         net.load_state_dict(st["model"])
@@ -279,6 +306,9 @@ def main(argv=None) -> int:
     ap.add_argument("--save-every", type=int, default=50)
     ap.add_argument("--max-minutes", type=float, default=None)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init-from", help="start a new run from this checkpoint's weights")
+    ap.add_argument("--negate-head", action="store_true",
+                    help="with --init-from: negate the output conv (fix an inverted model)")
     ap.add_argument("--eval-only", action="store_true")
     ap.add_argument("--eval-split", default="heldout")
     ap.add_argument("--export", action="store_true", help="write models/depth.onnx")
