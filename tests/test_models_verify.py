@@ -23,6 +23,29 @@ def test_bundled_model_verifies(manifest: Path) -> None:
     assert res["bytes"] is not None and res["bytes"] <= models_cmd.MAX_ONNX_BYTES
 
 
+DEPTH = [p for p in BUNDLED if json.loads(p.read_text())["kind"] == "depth"
+         and json.loads(p.read_text())["output"]["kind"] == "relative_inverse"]
+
+
+@pytest.mark.skipif(not DEPTH, reason="no relative-depth model bundled under models/ yet")
+@pytest.mark.parametrize("manifest", DEPTH, ids=[p.name for p in DEPTH])
+def test_bundled_relative_depth_rises_with_inverse_depth(manifest: Path) -> None:
+    """The MiDaS contract the anchoring stage relies on: larger = nearer, sky lowest. (A free
+    scale-and-shift loss let an early model learn the inverted map; anchoring refused it.)"""
+    from models.verify import load_runner
+    from sim.scenario import load
+    from sim.twin import Twin
+    f = Twin(load("crane_breach"), seed=3, size=(512, 288)).render(200, with_truth=False)
+    _, runner = load_runner(manifest, 1)
+    pred = runner.predict(f.image).values
+    z = f.depth.astype(np.float64)
+    ok = np.isfinite(z) & (z > 1) & (z < 400) & np.isfinite(pred)
+    assert np.corrcoef(pred[ok], 1.0 / z[ok])[0, 1] > 0.5
+    sky = np.isposinf(z)
+    if sky.any():
+        assert np.median(pred[sky]) < np.median(pred[ok])
+
+
 def _conv_depth_model(width: int, height: int) -> bytes:
     onnx = pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     from onnx import TensorProto, helper, numpy_helper

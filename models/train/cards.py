@@ -116,13 +116,23 @@ def depth_card(r: dict) -> str:
          f"1×1 head, bilinear to the input size, softplus. **{r['params']:,} parameters.** Input "
          "256×144 RGB/255 letterboxed; output `depth` [1,1,144,256] relative inverse depth (MiDaS "
          "contract, manifest `kind = relative_inverse`).\n",
-         "Loss: MiDaS scale-and-shift-invariant L1 on disparity 1/z (sky = 0; per-image median "
-         "normalised; closed-form least-squares scale and shift) + 0.5 × multi-scale gradient "
-         f"matching. AdamW, lr {c.get('lr')}, batch {c.get('batch')}, h-flip, gain jitter.\n",
+         "Loss: MiDaS scale-and-shift-invariant L1 on disparity 1/z (sky = 0; prediction and "
+         "target each normalised per image by median and mean absolute deviation) + 0.5 × "
+         f"multi-scale gradient matching. AdamW, lr {c.get('lr')}, batch {c.get('batch')}, "
+         "h-flip, gain jitter.\n",
+         "History: v0 (2 500 steps, 28.8 min) used a free least-squares scale/shift in the loss; "
+         "its scale went negative and it learnt an *inverted* map (far = large), which scored "
+         "well on an alignment that allowed a negative scale but which the pipeline's anchoring "
+         "refused (\"no line with positive slope\"). This model is v0 with its output conv "
+         "negated, fine-tuned with the MiDaS loss above"
+         + (f" ({c['init_from']})" if c.get("init_from") else "") + ". The evaluation now "
+         "scores an inverted frame as AbsRel 1.0, and tests/test_models_verify.py checks the "
+         "sign on a twin frame.\n",
          "## Training data\nThe same twin frames as the detector (seed "
          f"{TRAIN_SEED}, generator `{r.get('generator', '?')}`): **{c.get('train_frames')} "
-         f"frames**, **{r.get('step')} steps**, **{f((r.get('train_seconds') or 0) / 60, 1)} min** "
-         f"on one thread of {cpu()}.\n",
+         f"frames**; the fine-tune: **{r.get('step')} steps**, "
+         f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on one thread of {cpu()} "
+         "(plus v0's 28.8 min).\n",
          "## Held-out scores (through the pipeline's DepthModel runner)\n"
          "AbsRel of depth after a per-frame least-squares scale/shift fit of the predicted "
          "inverse depth to the true inverse depth, over pixels with true depth 1–400 m, at the "
@@ -132,18 +142,21 @@ def depth_card(r: dict) -> str:
          f"| **AbsRel (mean of frames)** | **{f(fp['heldout']['absrel_aligned_mean'])}** | **{f(q8['heldout']['absrel_aligned_mean'])}** | **{f(fp['named']['absrel_aligned_mean'])}** | **{f(q8['named']['absrel_aligned_mean'])}** |",
          f"| AbsRel (median of frames) | {f(fp['heldout']['absrel_aligned_median'])} | {f(q8['heldout']['absrel_aligned_median'])} | {f(fp['named']['absrel_aligned_median'])} | {f(q8['named']['absrel_aligned_median'])} |",
          "", "Not yet measured: AbsRel after the perception pipeline's scene anchoring "
-         "(pipeline/anchoring.py) — the next step.\n",
+         "(pipeline/anchoring.py) — the next step. Checked only that anchoring accepts it: "
+         "`towerwatch replay` of the first 120 frames of crane_breach (seed 0, 640×360) with "
+         "both INT8 models anchored 120 of 120 frames (v0: 0 of 120).\n",
          "## Speed (ms per frame, 640×360 in, resize and map back to the frame included; shared "
          "machine — indicative)\n", "| | 1 thread | 2 threads | size |", "|---|---|---|---|",
          f"| FP32 | {fp['ms_1thr_640x360']} | {fp['ms_2thr_640x360']} | {fp['bytes'] / 2**20:.2f} MiB |",
          f"| INT8 | {q8['ms_1thr_640x360']} | {q8['ms_2thr_640x360']} | {q8['bytes'] / 2**20:.2f} MiB |",
          "", "## What falls short\n* The aim is AbsRel ≤ 0.08: the median frame is near it "
          "(FP32), the mean is not — a minority of frames (sky-heavy, night, haze) are far off. "
-         "The checkpoint at step 951 scored mean 0.244 / median 0.087 on the same frames: "
-         "longer training moved the median, not the bad frames.\n"
-         "* INT8 loses more than the detector does (median AbsRel +0.05): try entropy or "
-         "percentile calibration, or keep the decoder's last convs float; until then the FP32 "
-         "depth model (1 MiB, ~10 ms) is the better choice.\n"
+         "(v0, inverted, measured with a sign-free alignment: mean 0.271 / median 0.084.)\n"
+         "* INT8 loses more than the detector does (median AbsRel "
+         f"{q8['heldout']['absrel_aligned_median'] - fp['heldout']['absrel_aligned_median']:+.3f} "
+         f"held-out, {q8['named']['absrel_aligned_median'] - fp['named']['absrel_aligned_median']:+.3f} "
+         "named): try entropy or percentile calibration, or keep the decoder's last convs float; "
+         "until then the FP32 depth model (1 MiB, ~10 ms) is the safer choice.\n"
          "* 256×144 input: thin booms and distant people are a few pixels wide; edges smear "
          "(the PPCDO's job to fix, partly). A 384×216 or 512×288 variant is worth measuring.\n"
          "* Not yet measured after the pipeline's own scene anchoring.\n"]
