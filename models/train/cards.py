@@ -176,8 +176,9 @@ def ppcdo_card(r: dict) -> str:
          "recordings). Contract: `points` [1,512,3] normalised → `offsets` [1,512,3].\n",
          "Loss: Chamfer (squared NN both ways) of refined pseudo vs exact + 0.1 × mean/std "
          "alignment of the encoder features of pseudo vs exact clouds (exact side detached).\n",
-         "## Training pairs\nPseudo cloud: the object's mask pixels lifted with twdepth-s FP32 "
-         "relative depth brought to metres by a least-squares fit of 1/z on the frame's "
+         "## Training pairs\nPseudo cloud: the object's mask pixels lifted with twdepth-s **v0** "
+         "FP32 relative depth (the inverted one; the per-frame least-squares fit below absorbs "
+         "the sign, so the clouds are valid, but they should be rebuilt with v1) brought to metres by a least-squares fit of 1/z on the frame's "
          "background pixels against true depth (a stand-in for scene anchoring). Exact cloud: an "
          "independent sample of the same mask's pixels lifted with the renderer's depth. "
          f"**{r.get('train_pairs')} training pairs**, **{r['step']} steps**, "
