@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = (
     "firmware_host.daemon",
     "firmware_host.fleet",
     "firmware_host.status_cmd",
+    "firmware_host.models_cmd",
     "sim.cli",
 )
 

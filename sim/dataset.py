@@ -143,7 +143,7 @@ def generated_site(rng: np.random.Generator) -> dict[str, Any]:
         c_z = ground_z(c_xy) + rng.uniform(6, 12)
     else:
         # on the first tower, bracketed just outside its body, looking along the span
-        zc = rng.uniform(14, 0.55 * H)
+        zc = rng.uniform(min(14.0, 0.4 * H), 0.55 * H)  # low towers (35 kV) are under 25 m
         half = 0.5 * (bw + (tw - bw) * zc / H)
         c_xy = t1 + v * rng.choice([-1.0, 1.0]) * (half + 0.8) + u * 0.5
         c_z = ground_z(t1) + zc

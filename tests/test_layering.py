@@ -12,6 +12,7 @@ FORBIDDEN = {
     "pipeline": {"comms", "firmware_host", "sim", "models"},
     "comms": {"firmware_host", "sim", "models"},
     "sim": {"comms", "firmware_host"},
+    "models": {"comms", "firmware_host"},
 }
 
 
