@@ -106,3 +106,45 @@ def ms_per_run(fn, warmup: int = 3, runs: int = 20) -> float:
     for _ in range(runs):
         fn()
     return 1000.0 * (time.perf_counter() - t) / runs
+
+
+class TrainingRun:
+    """The bookkeeping every trainer shares: one optimiser step with gradient clipping, the
+    loss history, progress lines, checkpoints every ``save_every`` steps, at the end and when
+    the ``--max-minutes`` budget runs out (so a later session resumes where this one stopped)."""
+
+    def __init__(self, args, cfg: dict, ckpt: str | Path, net, opt, step: int, history: list):
+        self.a, self.cfg, self.ckpt, self.net, self.opt = args, cfg, ckpt, net, opt
+        self.step, self.history = step, history
+        self.t0, self.s0 = time.perf_counter(), step
+        self.base = cfg.get("train_seconds", 0.0)
+
+    @property
+    def running(self) -> bool:
+        return self.step < self.cfg["total_steps"]
+
+    def update(self, loss, parts: dict, clip: float) -> bool:
+        """Apply ``loss``; False once the time budget is spent (the caller stops)."""
+        import torch
+
+        self.opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), clip)
+        self.opt.step()
+        self.step += 1
+        value = float(loss.detach())
+        self.history.append([self.step, value])
+        if self.step % self.a.log_every == 0:
+            per = (time.perf_counter() - self.t0) / max(1, self.step - self.s0)
+            print(f"step {self.step} loss {value:.4f} {json.dumps(parts)} {per:.2f} s/step", flush=True)
+        out_of_time = bool(self.a.max_minutes) and time.perf_counter() - self.t0 > 60 * self.a.max_minutes
+        if self.step % self.a.save_every == 0 or self.step == self.cfg["total_steps"] or out_of_time:
+            self.save()
+        if out_of_time:
+            print(f"stopping at step {self.step}: --max-minutes {self.a.max_minutes} reached "
+                  "(resume with --resume)")
+        return not out_of_time
+
+    def save(self) -> None:
+        self.cfg["train_seconds"] = self.base + time.perf_counter() - self.t0
+        save_checkpoint(self.ckpt, self.net, self.opt, self.step, self.cfg, self.history)

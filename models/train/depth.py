@@ -29,7 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .common import (CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
+from .common import (TrainingRun, CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
                      restore_rng, save_checkpoint, setup, torch_or_exit)
 from .data import DATA_DIR, load_frames
 
@@ -242,10 +242,9 @@ def train(a) -> dict:
     print(f"{NAME}: {count_params(net)} params, {len(imgs)} train frames, steps {step}->"
           f"{cfg['total_steps']}", flush=True)
     net.train()
-    t0 = time.perf_counter()
-    base = cfg.get("train_seconds", 0.0)
-    s0 = step
-    while step < cfg["total_steps"]:
+    run = TrainingRun(a, cfg, ckpt, net, opt, step, history)
+    while run.running:
+        step = run.step
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         idx = rng.integers(0, len(imgs), cfg["batch"])
@@ -257,26 +256,10 @@ def train(a) -> dict:
         gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1))).float()
         x = (x * gain).clamp(0, 1)
         loss, parts = ssi_loss(net(x), torch.from_numpy(np.ascontiguousarray(tb))[:, None])
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
-        step += 1
-        history.append([step, float(loss.detach())])
-        if step % a.log_every == 0:
-            el = time.perf_counter() - t0
-            print(f"step {step} loss {float(loss):.4f} {json.dumps(parts)} "
-                  f"{el / (step - s0):.2f} s/step", flush=True)
-        out_of_time = a.max_minutes and time.perf_counter() - t0 > 60 * a.max_minutes
-        if step % a.save_every == 0 or step == cfg["total_steps"] or out_of_time:
-            cfg["train_seconds"] = base + time.perf_counter() - t0
-            save_checkpoint(ckpt, net, opt, step, cfg, history)
-        if out_of_time:
-            print(f"stopping at step {step}: --max-minutes reached (resume with --resume)")
+        if not run.update(loss, parts, clip=5.0):
             break
-    cfg["train_seconds"] = base + time.perf_counter() - t0
-    save_checkpoint(ckpt, net, opt, step, cfg, history)
-    return {"net": net, "cfg": cfg, "history": history}
+    run.save()
+    return {"net": net, "cfg": cfg, "history": run.history}
 
 
 def load_net(path):

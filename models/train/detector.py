@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
+from .common import (TrainingRun, CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
                      restore_rng, save_checkpoint, setup, torch_or_exit, write_json)
 from .data import CLASSES, DATA_DIR, load_frames
 
@@ -463,10 +463,9 @@ def train(a) -> dict:
     print(f"{NAME}: {count_params(net)} params, {len(fs)} train frames, steps {step}->"
           f"{cfg['total_steps']}")
     net.train()
-    t0 = time.perf_counter()
-    base = cfg.get("train_seconds", 0.0)
-    s0 = step
-    while step < cfg["total_steps"]:
+    run = TrainingRun(a, cfg, ckpt, net, opt, step, history)
+    while run.running:
+        step = run.step
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         if a.reload_every and step % a.reload_every == 0 and step > 0:
@@ -479,27 +478,10 @@ def train(a) -> dict:
         idx = rng.integers(0, len(fs), cfg["batch"])
         x, tg = batch(fs, idx, rng)
         loss, parts = detection_loss(net.forward_raw(x), anchors, strides, tg)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
-        opt.step()
-        step += 1
-        history.append([step, float(loss.detach())])
-        if step % a.log_every == 0:
-            el = time.perf_counter() - t0
-            print(f"step {step} loss {float(loss):.3f} {json.dumps(parts)} "
-                  f"{el / max(1, step - s0):.2f} s/step", flush=True)
-        out_of_time = a.max_minutes and time.perf_counter() - t0 > 60 * a.max_minutes
-        if step % a.save_every == 0 or step == cfg["total_steps"] or out_of_time:
-            cfg["train_seconds"] = base + time.perf_counter() - t0
-            save_checkpoint(ckpt, net, opt, step, cfg, history)
-        if out_of_time:
-            print(f"stopping at step {step}: --max-minutes {a.max_minutes} reached (resume "
-                  "with --resume)")
+        if not run.update(loss, parts, clip=10.0):
             break
-    cfg["train_seconds"] = base + time.perf_counter() - t0
-    save_checkpoint(ckpt, net, opt, step, cfg, history)
-    return {"net": net, "cfg": cfg, "history": history}
+    run.save()
+    return {"net": net, "cfg": cfg, "history": run.history}
 
 
 def load_net(path):

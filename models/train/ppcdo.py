@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (CKPT_DIR, MODELS_DIR, REPO, count_params, export_onnx, load_checkpoint,
+from .common import (TrainingRun, CKPT_DIR, MODELS_DIR, REPO, count_params, export_onnx, load_checkpoint,
                      restore_rng, save_checkpoint, setup, torch_or_exit)
 from .data import CLASSES, DATA_DIR, HELDOUT_SEED, TRAIN_SEED, generator_version
 
@@ -327,32 +327,18 @@ def train(a):
     rng = np.random.default_rng([cfg["seed"], step, 9])
     print(f"{NAME}: {count_params(net)} params, {len(xs)} pairs, steps {step}->"
           f"{cfg['total_steps']}", flush=True)
-    t0, s0, base = time.perf_counter(), step, cfg.get("train_seconds", 0.0)
+    run = TrainingRun(a, cfg, ckpt, net, opt, step, history)
     net.train()
-    while step < cfg["total_steps"]:
+    while run.running:
+        step = run.step
         p = min(1.0, step / max(1, cfg["total_steps"]))
         for g in opt.param_groups:
             g["lr"] = cfg["lr"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
         idx = rng.integers(0, len(xs), cfg["batch"])
         loss, parts = ppcdo_loss(net, torch.from_numpy(xs[idx]), torch.from_numpy(ys[idx]))
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
-        step += 1
-        history.append([step, float(loss.detach())])
-        if step % a.log_every == 0:
-            print(f"step {step} loss {float(loss.detach()):.4f} {json.dumps(parts)} "
-                  f"{(time.perf_counter() - t0) / (step - s0):.2f} s/step", flush=True)
-        out_of_time = a.max_minutes and time.perf_counter() - t0 > 60 * a.max_minutes
-        if step % a.save_every == 0 or step == cfg["total_steps"] or out_of_time:
-            cfg["train_seconds"] = base + time.perf_counter() - t0
-            save_checkpoint(ckpt, net, opt, step, cfg, history)
-        if out_of_time:
-            print(f"stopping at step {step}: --max-minutes reached (resume with --resume)")
+        if not run.update(loss, parts, clip=5.0):
             break
-    cfg["train_seconds"] = base + time.perf_counter() - t0
-    save_checkpoint(ckpt, net, opt, step, cfg, history)
+    run.save()
 
 
 def load_net(path):
