@@ -15,6 +15,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -56,16 +57,19 @@ def _frame(w=640, h=360):
     return _probe_image(w, h)
 
 
-def bundle_detector(results: dict) -> None:
+def _bundle_image_model(module, checkpoint: str, stem: str, *, with_depth: bool, score: Callable,
+                        run: Callable, score_kw: dict | None = None) -> dict:
+    """Export FP32, quantise INT8 on the training seed's frames, and score both through the
+    pipeline's own runner: held-out and named-scenario splits, ms at 1 and 2 threads.
+    ``score(runner, frames)`` evaluates one split; ``run(runner, image)`` is one inference."""
     from models.quantize import quantize
     from models.verify import load_runner
-    from . import detector as D
-    net, st = D.load_net(CKPT_DIR / "detector.pt")
-    fp32 = D.export(net, MODELS_DIR, f"{DET_STEM}.fp32")
-    write_json(MODELS_DIR / f"{DET_STEM}.fp32.json", D.manifest_dict(fp32.name))
-    q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{DET_STEM}.int8.onnx",
-                 MODELS_DIR / f"{DET_STEM}.fp32.json", frames=48,
-                 out_manifest=MODELS_DIR / f"{DET_STEM}.int8.json")
+    net, st = module.load_net(CKPT_DIR / checkpoint)
+    fp32 = module.export(net, MODELS_DIR, f"{stem}.fp32")
+    write_json(MODELS_DIR / f"{stem}.fp32.json", module.manifest_dict(fp32.name))
+    q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{stem}.int8.onnx",
+                 MODELS_DIR / f"{stem}.fp32.json", frames=48,
+                 out_manifest=MODELS_DIR / f"{stem}.int8.json")
     r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
          "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
@@ -73,47 +77,36 @@ def bundle_detector(results: dict) -> None:
          "generators": {sp: data_generator(sp) for sp in ("train", "heldout", "named")}}
     img = _frame()
     for tag in ("fp32", "int8"):
-        man = MODELS_DIR / f"{DET_STEM}.{tag}.json"
-        r[tag] = {"bytes": (MODELS_DIR / f"{DET_STEM}.{tag}.onnx").stat().st_size}
+        man = MODELS_DIR / f"{stem}.{tag}.json"
+        r[tag] = {"bytes": (MODELS_DIR / f"{stem}.{tag}.onnx").stat().st_size}
         for split in ("heldout", "named"):
-            fs = load_frames(DATA_DIR / split, with_depth=False)
-            det = load_runner(man, 2, score_threshold=0.05)[1]
-            res = D.evaluate_runner(det.detect, fs)
-            res["frames"] = len(fs)
-            r[tag][split] = res
+            fs = load_frames(DATA_DIR / split, with_depth=with_depth)
+            r[tag][split] = score(load_runner(man, 2, **(score_kw or {}))[1], fs)
         for threads in (1, 2):
-            det = load_runner(man, threads)[1]
-            r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: det.detect(img))
-    results["detector"] = r
+            runner = load_runner(man, threads)[1]
+            r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: run(runner, img))
+    return r
+
+
+def bundle_detector(results: dict) -> None:
+    from . import detector as D
+
+    def score(det, fs):
+        res = D.evaluate_runner(det.detect, fs)
+        res["frames"] = len(fs)
+        return res
+
+    results["detector"] = _bundle_image_model(D, "detector.pt", DET_STEM, with_depth=False, score=score,
+                                              run=lambda det, img: det.detect(img),
+                                              score_kw={"score_threshold": 0.05})
 
 
 def bundle_depth(results: dict) -> None:
-    from models.quantize import quantize
-    from models.verify import load_runner
     from . import depth as P
-    net, st = P.load_net(CKPT_DIR / "depth.pt")
-    fp32 = P.export(net, MODELS_DIR, f"{DEPTH_STEM}.fp32")
-    write_json(MODELS_DIR / f"{DEPTH_STEM}.fp32.json", P.manifest_dict(fp32.name))
-    q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{DEPTH_STEM}.int8.onnx",
-                 MODELS_DIR / f"{DEPTH_STEM}.fp32.json", frames=48,
-                 out_manifest=MODELS_DIR / f"{DEPTH_STEM}.int8.json")
-    r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
-         "train_frames": st["config"].get("train_frames"), "params": count_params(net),
-         "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
-         "generator": data_generator(),
-         "generators": {sp: data_generator(sp) for sp in ("train", "heldout", "named")}}
-    img = _frame()
-    for tag in ("fp32", "int8"):
-        man = MODELS_DIR / f"{DEPTH_STEM}.{tag}.json"
-        r[tag] = {"bytes": (MODELS_DIR / f"{DEPTH_STEM}.{tag}.onnx").stat().st_size}
-        for split in ("heldout", "named"):
-            fs = load_frames(DATA_DIR / split)
-            dm = load_runner(man, 2)[1]
-            r[tag][split] = P.evaluate_runner(lambda im: dm.predict(im).values, fs)
-        for threads in (1, 2):
-            dm = load_runner(man, threads)[1]
-            r[tag][f"ms_{threads}thr_640x360"] = bench(lambda: dm.predict(img))
-    results["depth"] = r
+    results["depth"] = _bundle_image_model(
+        P, "depth.pt", DEPTH_STEM, with_depth=True,
+        score=lambda dm, fs: P.evaluate_runner(lambda im: dm.predict(im).values, fs),
+        run=lambda dm, img: dm.predict(img))
 
 
 def bundle_ppcdo(results: dict) -> None:
