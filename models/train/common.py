@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import time
@@ -148,3 +149,34 @@ class TrainingRun:
     def save(self) -> None:
         self.cfg["train_seconds"] = self.base + time.perf_counter() - self.t0
         save_checkpoint(self.ckpt, self.net, self.opt, self.step, self.cfg, self.history)
+
+
+def resume(ckpt: Path, net, opt, cfg: dict, steps: int) -> tuple[int, list]:
+    """Continue the run saved in ``ckpt``: weights, optimiser, step, loss history, the saved
+    config (less the step target and thread count, which this invocation sets) and RNG states."""
+    st = load_checkpoint(ckpt)
+    net.load_state_dict(st["model"])
+    if st.get("optim"):
+        opt.load_state_dict(st["optim"])
+    step = st["step"]
+    cfg.update({k: v for k, v in st["config"].items() if k not in ("total_steps", "threads")})
+    cfg["total_steps"] = max(steps, step)
+    restore_rng(st)
+    print(f"resumed {ckpt} at step {step}")
+    return step, st.get("history", [])
+
+
+def load_weights(path: str | Path, net) -> tuple[Any, dict]:
+    """``net`` with the checkpoint's weights, in eval mode, and the checkpoint."""
+    st = load_checkpoint(path)
+    net.load_state_dict(st["model"])
+    return net.eval(), st
+
+
+def warmup_cosine_lr(step: int, cfg: dict) -> float:
+    """Linear warm-up over ``cfg["warmup"]`` steps, then cosine down to 5 % of ``cfg["lr"]``."""
+    w = cfg["warmup"]
+    if step < w:
+        return cfg["lr"] * (step + 1) / w
+    p = min(1.0, (step - w) / max(1, cfg["total_steps"] - w))
+    return cfg["lr"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))

@@ -29,8 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .common import (TrainingRun, CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
-                     restore_rng, save_checkpoint, setup, torch_or_exit)
+from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, count_params, export_onnx, load_checkpoint,
+                     load_weights, resume, setup, torch_or_exit, warmup_cosine_lr)
 from .data import DATA_DIR, load_frames
 
 torch = torch_or_exit()
@@ -198,14 +198,6 @@ class TorchRunner:
 
 
 # ----------------------------------------------------------------------------------- train
-def lr_at(step, cfg):
-    w = cfg["warmup"]
-    if step < w:
-        return cfg["lr"] * (step + 1) / w
-    p = min(1.0, (step - w) / max(1, cfg["total_steps"] - w))
-    return cfg["lr"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
-
-
 def train(a) -> dict:
     setup(a.threads, a.seed)
     ckpt = Path(a.checkpoint)
@@ -225,15 +217,7 @@ def train(a) -> dict:
                 net.head.weight.neg_()
                 net.head.bias.neg_()
     if a.resume and ckpt.exists():
-        st = load_checkpoint(ckpt)
-        net.load_state_dict(st["model"])
-        if st.get("optim"):
-            opt.load_state_dict(st["optim"])
-        step, history = st["step"], st.get("history", [])
-        cfg.update({k: v for k, v in st["config"].items() if k not in ("total_steps", "threads")})
-        cfg["total_steps"] = max(a.steps, step)
-        restore_rng(st)
-        print(f"resumed {ckpt} at step {step}")
+        step, history = resume(ckpt, net, opt, cfg, a.steps)
     fs = load_frames(Path(cfg["data"]) / "train", limit=a.limit)
     imgs, disp = prepare(fs)
     del fs
@@ -246,7 +230,7 @@ def train(a) -> dict:
     while run.running:
         step = run.step
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
+            g["lr"] = warmup_cosine_lr(step, cfg)
         idx = rng.integers(0, len(imgs), cfg["batch"])
         xb, tb = imgs[idx].copy(), disp[idx].copy()
         flip = rng.random(len(idx)) < 0.5
@@ -263,10 +247,7 @@ def train(a) -> dict:
 
 
 def load_net(path):
-    st = load_checkpoint(path)
-    net = TwDepth()
-    net.load_state_dict(st["model"])
-    return net.eval(), st
+    return load_weights(path, TwDepth())
 
 
 def export(net, out_dir=MODELS_DIR, name="depth") -> Path:

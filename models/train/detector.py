@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (TrainingRun, CKPT_DIR, MODELS_DIR, count_params, export_onnx, load_checkpoint,
-                     restore_rng, save_checkpoint, setup, torch_or_exit, write_json)
+from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, count_params, export_onnx, load_weights,
+                     resume, setup, torch_or_exit, warmup_cosine_lr)
 from .data import CLASSES, DATA_DIR, load_frames
 
 torch = torch_or_exit()
@@ -429,14 +429,6 @@ def default_config(a) -> dict:
             "threads": a.threads, "total_steps": a.steps, "warmup": 50}
 
 
-def lr_at(step, cfg):
-    w = cfg["warmup"]
-    if step < w:
-        return cfg["lr"] * (step + 1) / w
-    p = min(1.0, (step - w) / max(1, cfg["total_steps"] - w))
-    return cfg["lr"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
-
-
 def train(a) -> dict:
     setup(a.threads, a.seed)
     ckpt = Path(a.checkpoint)
@@ -445,16 +437,7 @@ def train(a) -> dict:
     step, history = 0, []
     cfg = default_config(a)
     if a.resume and ckpt.exists():
-        st = load_checkpoint(ckpt)
-        net.load_state_dict(st["model"])
-        if st.get("optim"):
-            opt.load_state_dict(st["optim"])
-        step, history = st["step"], st.get("history", [])
-        cfg.update({k: v for k, v in st["config"].items() if k not in ("total_steps", "threads")})
-        cfg["total_steps"] = max(a.steps, step)
-        cfg["train_seconds"] = st["config"].get("train_seconds", 0.0)
-        restore_rng(st)
-        print(f"resumed {ckpt} at step {step}")
+        step, history = resume(ckpt, net, opt, cfg, a.steps)
     fs = load_frames(Path(cfg["data"]) / "train", limit=a.limit, with_depth=False)
     cfg["train_frames"] = len(fs)
     n_files0 = len(list((Path(cfg["data"]) / "train").glob("scene_*[0-9].npz")))
@@ -467,7 +450,7 @@ def train(a) -> dict:
     while run.running:
         step = run.step
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
+            g["lr"] = warmup_cosine_lr(step, cfg)
         if a.reload_every and step % a.reload_every == 0 and step > 0:
             n_files = len(list((Path(cfg["data"]) / "train").glob("scene_*[0-9].npz")))
             if n_files > n_files0:          # the data builder is still adding scenes
@@ -485,10 +468,7 @@ def train(a) -> dict:
 
 
 def load_net(path):
-    st = load_checkpoint(path)
-    net = TwDet()
-    net.load_state_dict(st["model"])
-    return net.eval(), st
+    return load_weights(path, TwDet())
 
 
 def export(net, out_dir=MODELS_DIR, name="detector") -> Path:

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (TrainingRun, CKPT_DIR, MODELS_DIR, REPO, count_params, export_onnx, load_checkpoint,
-                     restore_rng, save_checkpoint, setup, torch_or_exit)
+from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, count_params, export_onnx, load_weights,
+                     resume, setup, torch_or_exit)
 from .data import CLASSES, DATA_DIR, HELDOUT_SEED, TRAIN_SEED, generator_version
 
 torch = torch_or_exit()
@@ -313,13 +313,7 @@ def train(a):
            "batch": a.batch, "lr": a.lr, "seed": a.seed, "threads": a.threads,
            "total_steps": a.steps}
     if a.resume and ckpt.exists():
-        st = load_checkpoint(ckpt)
-        net.load_state_dict(st["model"])
-        opt.load_state_dict(st["optim"])
-        step, history = st["step"], st.get("history", [])
-        cfg.update({k: v for k, v in st["config"].items() if k not in ("total_steps", "threads")})
-        cfg["total_steps"] = max(a.steps, step)
-        restore_rng(st)
+        step, history = resume(ckpt, net, opt, cfg, a.steps)
     pairs, meta = load_pairs(Path(cfg["data"]) / "ppcdo_pairs_train.npz")
     xs, ys, _ = normalise(pairs["pseudo"].astype(np.float64), pairs["exact"].astype(np.float64))
     xs, ys = xs.astype(np.float32), ys.astype(np.float32)
@@ -342,10 +336,7 @@ def train(a):
 
 
 def load_net(path):
-    st = load_checkpoint(path)
-    net = TwPpcdo()
-    net.load_state_dict(st["model"])
-    return net.eval(), st
+    return load_weights(path, TwPpcdo())
 
 
 def export(net, out_dir=MODELS_DIR, name="ppcdo") -> Path:
