@@ -55,7 +55,7 @@ def test_depth_loss_falls_over_a_few_steps(frames) -> None:
     net = M.TwDepth()
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3)
     imgs, disp = M.prepare(frames)
-    x, t = M.to_tensor(imgs[:2]), torch.from_numpy(disp[:2])[:, None]
+    x, t = M.to_tensor(imgs[:2]), torch.from_numpy(disp[:2].astype(np.float32))[:, None]
     losses = []
     for _ in range(10):
         loss, _ = M.ssi_loss(net(x), t)
@@ -139,3 +139,28 @@ def test_ppcdo_loss_falls_and_export_loads(tmp_path: Path) -> None:
     runner = load_ppcdo(tmp_path / "pp.json", 1)
     out = runner.refine(pseudo[0])
     assert out.shape == pseudo[0].shape and np.isfinite(out).all()
+
+
+def test_zoom_crop_boxes_follow_the_pixels() -> None:
+    from models.train.detector import zoom_crop
+    img = np.zeros((288, 512, 3), np.uint8)
+    img[100:140, 200:260] = 255                      # the object: x 200..260, y 100..140
+    img[10:14, 500:512] = 255                        # a sliver at the right border
+    t = {"box": np.array([[200, 100, 260, 140], [500, 10, 512, 14]], np.float32),
+         "cls": np.array([1, 2]), "height": np.array([4.0, 1.0], np.float32),
+         "range": np.array([80.0, 90.0], np.float32), "trunc": np.array([False, True])}
+    rng = np.random.default_rng(0)
+    kept = 0
+    for _ in range(30):
+        out, tt = zoom_crop(img, {k: v.copy() for k, v in t.items()}, rng)
+        assert out.shape == img.shape
+        assert all(len(v) == len(tt["box"]) for v in tt.values())
+        for b, c in zip(tt["box"], tt["cls"]):
+            if c != 1:
+                continue
+            kept += 1
+            ys, xs = np.nonzero(out[..., 0] > 127)
+            sel = (xs >= b[0] - 3) & (xs < b[2] + 3) & (ys >= b[1] - 3) & (ys < b[3] + 3)
+            x1, y1, x2, y2 = xs[sel].min(), ys[sel].min(), xs[sel].max() + 1, ys[sel].max() + 1
+            assert np.allclose([x1, y1, x2, y2], b, atol=2.5), (b, (x1, y1, x2, y2))
+    assert kept >= 10                                  # the object survives most crops

@@ -109,6 +109,28 @@ def ms_per_run(fn, warmup: int = 3, runs: int = 20) -> float:
     return 1000.0 * (time.perf_counter() - t) / runs
 
 
+class GrowingFolder:
+    """A training folder the data builder may still be adding scenes to: ``changed()`` is true
+    (at most every ``every`` steps) when it holds more scene files than at the last load, so a
+    trainer started alongside the builder picks the new scenes up instead of waiting for it."""
+
+    def __init__(self, folder: str | Path, every: int):
+        self.folder, self.every = Path(folder), every
+        self.count = self._count()
+
+    def _count(self) -> int:
+        return len(list(self.folder.glob("scene_*[0-9].npz")))
+
+    def changed(self, step: int) -> bool:
+        if not self.every or step == 0 or step % self.every:
+            return False
+        n = self._count()
+        if n <= self.count:
+            return False
+        self.count = n
+        return True
+
+
 class TrainingRun:
     """The bookkeeping every trainer shares: one optimiser step with gradient clipping, the
     loss history, progress lines, checkpoints every ``save_every`` steps, at the end and when

@@ -193,31 +193,58 @@ class FrameSet:
         return len(self.images)
 
 
-def load_frames(folder: str | Path, limit: int | None = None, with_depth: bool = True) -> FrameSet:
-    files = sorted(Path(folder).glob("*.npz"))
-    files = [f for f in files if not f.name.endswith(".tmp.npz")]
-    images, depths, targets, metas = [], [], [], []
-    for f in files:
-        z = np.load(f)
-        meta = json.loads(str(z["meta"]))
-        fr = z["obj_frame"]
-        for k in range(len(z["images"])):
+def scene_files(folder: str | Path) -> list[Path]:
+    return [f for f in sorted(Path(folder).glob("*.npz")) if not f.name.endswith(".tmp.npz")]
+
+
+def iter_frames(folder: str | Path, limit: int | None = None, with_depth: bool = True):
+    """(image, depth or None, targets, meta) per frame of the scene files under ``folder``.
+    Each array is decompressed once per file and frames are copied out of it, so no frame keeps
+    its whole scene's array alive (indexing ``z["images"][k]`` would decompress the file again
+    and hold all its frames per frame kept)."""
+    n = 0
+    for f in scene_files(folder):
+        with np.load(f) as z:
+            meta = json.loads(str(z["meta"]))
+            images = z["images"]
+            depth = z["depth"] if with_depth else None
+            fr, cls, box = z["obj_frame"], z["obj_cls"], z["obj_box"]
+            hgt, rng, trunc = z["obj_height"], z["obj_range"], z["obj_trunc"]
+        for k in range(len(images)):
             sel = fr == k
-            images.append(z["images"][k])
-            if with_depth:
-                depths.append(z["depth"][k])
-            targets.append({"cls": z["obj_cls"][sel].astype(np.int64), "box": z["obj_box"][sel],
-                            "height": z["obj_height"][sel], "range": z["obj_range"][sel],
-                            "trunc": z["obj_trunc"][sel]})
-            metas.append(meta)
-            if limit and len(images) >= limit:
-                break
-        if limit and len(images) >= limit:
-            break
-    if not images:
+            yield (images[k].copy(), None if depth is None else depth[k].copy(),
+                   {"cls": cls[sel].astype(np.int64), "box": box[sel], "height": hgt[sel],
+                    "range": rng[sel], "trunc": trunc[sel]}, meta)
+            n += 1
+            if limit and n >= limit:
+                return
+
+
+def load_frames(folder: str | Path, limit: int | None = None, with_depth: bool = True) -> FrameSet:
+    """All frames under ``folder`` (at most ``limit``), filled into arrays allocated once from
+    the scene files' frame counts, so loading 10 k frames needs their size in memory, not
+    twice it."""
+    files = scene_files(folder)
+    if not files:
         raise FileNotFoundError(f"{folder}: no scene files (build them with models.train.data)")
-    return FrameSet(np.stack(images), np.stack(depths) if with_depth else np.zeros(0), targets,
-                    metas)
+    total = 0
+    for f in files:
+        with np.load(f) as z:
+            total += int(json.loads(str(z["meta"]))["frames"])
+    total = min(total, limit) if limit else total
+    images = depths = None
+    targets, metas = [], []
+    for k, (img, d, t, meta) in enumerate(iter_frames(folder, limit, with_depth)):
+        if images is None:
+            images = np.empty((total,) + img.shape, img.dtype)
+            depths = np.empty((total,) + d.shape, d.dtype) if with_depth else np.zeros(0)
+        images[k] = img
+        if with_depth:
+            depths[k] = d
+        targets.append(t)
+        metas.append(meta)
+    n = len(targets)
+    return FrameSet(images[:n], depths[:n] if with_depth else depths, targets, metas)
 
 
 def main(argv=None) -> int:

@@ -29,9 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, count_params, export_onnx, load_checkpoint,
-                     load_weights, resume, setup, torch_or_exit, warmup_cosine_lr)
-from .data import DATA_DIR, load_frames
+from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
+                     load_checkpoint, load_weights, resume, setup, torch_or_exit, warmup_cosine_lr)
+from .data import DATA_DIR, iter_frames, load_frames
 
 torch = torch_or_exit()
 import torch.nn as nn                     # noqa: E402
@@ -39,9 +39,10 @@ import torch.nn.functional as F          # noqa: E402
 
 from .detector import DWBlock, conv      # noqa: E402
 
-INPUT_W, INPUT_H = 256, 144
+INPUT_W, INPUT_H = 384, 216    # v0.1 ran at 256x144, which smeared booms a pixel or two wide
 NAME = "twdepth-s"
-VERSION = "0.1.0"
+VERSION = "0.2.0"
+AUGMENT = "flip, gain, per-channel tint, noise"
 EVAL_MIN_M, EVAL_MAX_M = 1.0, 400.0
 
 
@@ -73,19 +74,25 @@ class TwDepth(nn.Module):
 
 
 # ----------------------------------------------------------------------------------- data
-def prepare(fs):
-    """Images resized to the network input (uint8 BGR) and target disparity 1/z (sky 0,
-    unknown NaN), at the network's input size."""
-    imgs, disp = [], []
-    for img, d in zip(fs.images, fs.depth):
-        imgs.append(cv2.resize(img, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA))
-        z = d.astype(np.float32)
-        inv = np.where(np.isposinf(z), 0.0, np.where(np.isfinite(z) & (z > 0), 1.0 / np.maximum(z, 1e-3), np.nan))
-        known = np.isfinite(inv).astype(np.float32)
-        inv0 = np.nan_to_num(inv, nan=0.0).astype(np.float32)
-        num = cv2.resize(inv0, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
-        den = cv2.resize(known, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
-        disp.append(np.where(den > 0.99, num / np.maximum(den, 1e-6), np.nan).astype(np.float32))
+def prepare_frame(img, d):
+    """One frame resized to the network input (uint8 BGR) and its target disparity 1/z
+    (float16: sky 0, unknown NaN) at the network's input size."""
+    z = d.astype(np.float32)
+    inv = np.where(np.isposinf(z), 0.0, np.where(np.isfinite(z) & (z > 0), 1.0 / np.maximum(z, 1e-3), np.nan))
+    known = np.isfinite(inv).astype(np.float32)
+    inv0 = np.nan_to_num(inv, nan=0.0).astype(np.float32)
+    num = cv2.resize(inv0, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(known, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
+    return (cv2.resize(img, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA),
+            np.where(den > 0.99, num / np.maximum(den, 1e-6), np.nan).astype(np.float16))
+
+
+def prepare(frames):
+    """Stacked network inputs and target disparities of (image, depth) pairs: a FrameSet or
+    ``data.iter_frames`` (which streams, so the full-size frames are never all in memory)."""
+    pairs = zip(frames.images, frames.depth) if hasattr(frames, "images") else \
+        ((f[0], f[1]) for f in frames)
+    imgs, disp = zip(*(prepare_frame(img, d) for img, d in pairs))
     return np.stack(imgs), np.stack(disp)
 
 
@@ -206,7 +213,7 @@ def train(a) -> dict:
     step, history = 0, []
     cfg = {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H], "data": str(a.data),
            "train_split": "train", "batch": a.batch, "lr": a.lr, "seed": a.seed,
-           "threads": a.threads, "total_steps": a.steps, "warmup": 30}
+           "threads": a.threads, "total_steps": a.steps, "warmup": 30, "augment": AUGMENT}
     if a.init_from:
         st0 = load_checkpoint(a.init_from)
         net.load_state_dict(st0["model"])
@@ -218,9 +225,8 @@ def train(a) -> dict:
                 net.head.bias.neg_()
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
-    fs = load_frames(Path(cfg["data"]) / "train", limit=a.limit)
-    imgs, disp = prepare(fs)
-    del fs
+    folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every)
+    imgs, disp = prepare(iter_frames(folder.folder, limit=a.limit))
     cfg["train_frames"] = len(imgs)
     rng = np.random.default_rng([cfg["seed"], step, 7])
     print(f"{NAME}: {count_params(net)} params, {len(imgs)} train frames, steps {step}->"
@@ -231,15 +237,22 @@ def train(a) -> dict:
         step = run.step
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg)
+        if folder.changed(step):
+            imgs, disp = prepare(iter_frames(folder.folder, limit=a.limit))
+            cfg["train_frames"] = len(imgs)
+            print(f"reloaded: {len(imgs)} train frames", flush=True)
         idx = rng.integers(0, len(imgs), cfg["batch"])
         xb, tb = imgs[idx].copy(), disp[idx].copy()
         flip = rng.random(len(idx)) < 0.5
         xb[flip] = xb[flip, :, ::-1]
         tb[flip] = tb[flip, :, ::-1]
         x = to_tensor(xb)
-        gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1))).float()
-        x = (x * gain).clamp(0, 1)
-        loss, parts = ssi_loss(net(x), torch.from_numpy(np.ascontiguousarray(tb))[:, None])
+        n = len(idx)
+        gain = torch.from_numpy(rng.uniform(0.7, 1.3, (n, 1, 1, 1))).float()
+        tint = torch.from_numpy(rng.uniform(0.9, 1.1, (n, 3, 1, 1))).float()
+        noise = torch.from_numpy(rng.uniform(0.0, 0.03, (n, 1, 1, 1))).float()
+        x = (x * gain * tint + noise * torch.randn_like(x)).clamp(0, 1)
+        loss, parts = ssi_loss(net(x), torch.from_numpy(tb.astype(np.float32))[:, None])
         if not run.update(loss, parts, clip=5.0):
             break
     run.save()
@@ -269,6 +282,8 @@ def main(argv=None) -> int:
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--save-every", type=int, default=50)
     ap.add_argument("--max-minutes", type=float, default=None)
+    ap.add_argument("--reload-every", type=int, default=200,
+                    help="re-read the train folder every N steps if scenes were added")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--init-from", help="start a new run from this checkpoint's weights")
     ap.add_argument("--negate-head", action="store_true",

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, count_params, export_onnx, load_weights,
-                     resume, setup, torch_or_exit, warmup_cosine_lr)
+from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
+                     load_weights, resume, setup, torch_or_exit, warmup_cosine_lr)
 from .data import CLASSES, DATA_DIR, load_frames
 
 torch = torch_or_exit()
@@ -262,6 +262,33 @@ def to_tensor(images_bgr: np.ndarray):
     return x.permute(0, 3, 1, 2).float() / 255.0
 
 
+AUGMENT = "flip, zoom-crop 1-2x (p 0.5), gain/bias, per-channel tint, noise, blur"
+MIN_KEEP = 0.2           # a zoom crop keeps a box only if this share of its area stays in view
+
+
+def zoom_crop(img, t, rng, max_zoom=2.0):
+    """Zoom into a random window (1..max_zoom x), resized back to the input size: distant
+    machines are a few pixels tall, so this is the cheap way to show the net more of them at
+    many scales. Boxes are clipped to the window; mostly-cut boxes are dropped."""
+    import cv2
+    h, w = img.shape[:2]
+    z = float(rng.uniform(1.0, max_zoom))
+    cw, ch = w / z, h / z
+    x0, y0 = float(rng.uniform(0, w - cw)), float(rng.uniform(0, h - ch))
+    m = np.array([[z, 0, -x0 * z], [0, z, -y0 * z]], np.float32)
+    out = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    bx = t["box"].reshape(-1, 4).astype(np.float64)
+    if len(bx):
+        nb = (bx - [x0, y0, x0, y0]) * z
+        cl = np.clip(nb, 0, [w, h, w, h])
+        area = lambda b: np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+        keep = (area(cl) >= MIN_KEEP * np.maximum(area(nb), 1e-9)) & \
+            (np.minimum(cl[:, 2] - cl[:, 0], cl[:, 3] - cl[:, 1]) >= 2.0)
+        t = {k: (v[keep] if np.ndim(v) and len(v) == len(bx) else v) for k, v in t.items()}
+        t["box"] = cl[keep].astype(np.float32)
+    return out, t
+
+
 def batch(fs, idx, rng, augment=True):
     imgs = fs.images[idx].copy()
     tg = []
@@ -273,12 +300,20 @@ def batch(fs, idx, rng, augment=True):
             bx = t["box"].copy()
             t["box"] = np.stack([w - bx[:, 2], bx[:, 1], w - bx[:, 0], bx[:, 3]], 1) \
                 if len(bx) else bx
+        if augment and rng.random() < 0.5:
+            imgs[k], t = zoom_crop(imgs[k], t, rng)
+        if augment and rng.random() < 0.15:
+            import cv2
+            imgs[k] = cv2.GaussianBlur(imgs[k], (3, 3), 0)
         tg.append(t)
     x = to_tensor(imgs)
     if augment:
-        gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1))).float()
-        bias = torch.from_numpy(rng.uniform(-0.06, 0.06, (len(idx), 1, 1, 1))).float()
-        x = (x * gain + bias).clamp(0, 1)
+        n = len(idx)
+        gain = torch.from_numpy(rng.uniform(0.7, 1.3, (n, 1, 1, 1))).float()
+        tint = torch.from_numpy(rng.uniform(0.9, 1.1, (n, 3, 1, 1))).float()
+        bias = torch.from_numpy(rng.uniform(-0.08, 0.08, (n, 1, 1, 1))).float()
+        noise = torch.from_numpy(rng.uniform(0.0, 0.03, (n, 1, 1, 1))).float()
+        x = (x * gain * tint + bias + noise * torch.randn_like(x)).clamp(0, 1)
     return x, tg
 
 
@@ -426,7 +461,7 @@ def default_config(a) -> dict:
     return {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H],
             "data": str(a.data), "train_split": "train", "heldout_split": "heldout",
             "batch": a.batch, "lr": a.lr, "weight_decay": 0.05, "seed": a.seed,
-            "threads": a.threads, "total_steps": a.steps, "warmup": 50}
+            "threads": a.threads, "total_steps": a.steps, "warmup": 50, "augment": AUGMENT}
 
 
 def train(a) -> dict:
@@ -438,9 +473,9 @@ def train(a) -> dict:
     cfg = default_config(a)
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
-    fs = load_frames(Path(cfg["data"]) / "train", limit=a.limit, with_depth=False)
+    folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every)
+    fs = load_frames(folder.folder, limit=a.limit, with_depth=False)
     cfg["train_frames"] = len(fs)
-    n_files0 = len(list((Path(cfg["data"]) / "train").glob("scene_*[0-9].npz")))
     anchors, strides = anchor_points(INPUT_H, INPUT_W)
     rng = np.random.default_rng([cfg["seed"], step])
     print(f"{NAME}: {count_params(net)} params, {len(fs)} train frames, steps {step}->"
@@ -451,13 +486,10 @@ def train(a) -> dict:
         step = run.step
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg)
-        if a.reload_every and step % a.reload_every == 0 and step > 0:
-            n_files = len(list((Path(cfg["data"]) / "train").glob("scene_*[0-9].npz")))
-            if n_files > n_files0:          # the data builder is still adding scenes
-                fs = load_frames(Path(cfg["data"]) / "train", limit=a.limit, with_depth=False)
-                n_files0 = n_files
-                cfg["train_frames"] = len(fs)
-                print(f"reloaded: {len(fs)} train frames", flush=True)
+        if folder.changed(step):
+            fs = load_frames(folder.folder, limit=a.limit, with_depth=False)
+            cfg["train_frames"] = len(fs)
+            print(f"reloaded: {len(fs)} train frames", flush=True)
         idx = rng.integers(0, len(fs), cfg["batch"])
         x, tg = batch(fs, idx, rng)
         loss, parts = detection_loss(net.forward_raw(x), anchors, strides, tg)
