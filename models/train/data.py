@@ -197,13 +197,14 @@ def scene_files(folder: str | Path) -> list[Path]:
     return [f for f in sorted(Path(folder).glob("*.npz")) if not f.name.endswith(".tmp.npz")]
 
 
-def iter_frames(folder: str | Path, limit: int | None = None, with_depth: bool = True):
+def iter_frames(folder: str | Path | list[Path], limit: int | None = None,
+                with_depth: bool = True):
     """(image, depth or None, targets, meta) per frame of the scene files under ``folder``.
     Each array is decompressed once per file and frames are copied out of it, so no frame keeps
     its whole scene's array alive (indexing ``z["images"][k]`` would decompress the file again
-    and hold all its frames per frame kept)."""
+    and hold all its frames per frame kept). ``folder`` may be a list of scene files."""
     n = 0
-    for f in scene_files(folder):
+    for f in (folder if isinstance(folder, list) else scene_files(folder)):
         with np.load(f) as z:
             meta = json.loads(str(z["meta"]))
             images = z["images"]
@@ -234,7 +235,7 @@ def load_frames(folder: str | Path, limit: int | None = None, with_depth: bool =
     total = min(total, limit) if limit else total
     images = depths = None
     targets, metas = [], []
-    for k, (img, d, t, meta) in enumerate(iter_frames(folder, limit, with_depth)):
+    for k, (img, d, t, meta) in enumerate(iter_frames(files, limit, with_depth)):
         if images is None:
             images = np.empty((total,) + img.shape, img.dtype)
             depths = np.empty((total,) + d.shape, d.dtype) if with_depth else np.zeros(0)

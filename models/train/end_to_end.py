@@ -36,9 +36,65 @@ def towerwatch(*args: str, log=print) -> str:
 
 def recording(name: str, out: Path = OUT_DIR, seed: int = E2E_SEED) -> Path:
     rec = out / "rec" / name
-    if not (rec / "meta.json").exists():
-        towerwatch("sim", name, "--out", str(rec), "--seed", str(seed))
+    if not (rec / "meta.json").exists() or not (rec / "masks").is_dir():
+        towerwatch("sim", name, "--out", str(rec), "--seed", str(seed), "--with-depth",
+                   "--with-masks")
     return rec
+
+
+def anchored_depth(rec_path: Path, depth_manifest: str | Path, every: int = 10) -> dict:
+    """The depth model's output after the pipeline's own scene anchoring (the metric depth the
+    unit measures with) against the twin's depth, every ``every``-th frame, over pixels with
+    true depth 1-400 m: per-frame AbsRel (mean over pixels, and the median pixel), beside the
+    per-frame best scale/shift fit; and on each visible object's own mask pixels the median
+    signed relative error (negative = read nearer than it is, the pessimistic side)."""
+    import numpy as np
+
+    from models.verify import load_runner
+    from pipeline.anchoring import anchor as fit_anchor
+    from pipeline.anchoring import background_depth
+    from pipeline.site import load_site_text
+    from sim.recording import Recording
+
+    from .depth import EVAL_MAX_M, EVAL_MIN_M, absrel_aligned
+    rec = Recording(rec_path)
+    site = load_site_text(rec.site_text or "", str(rec_path / "site.toml"))
+    bg = background_depth(site, size=rec.size)
+    dm = load_runner(Path(depth_manifest), 1)[1]
+    mean, median, aligned, objects, failed = [], [], [], [], 0
+    for e in rec.frame_index[::every]:
+        f = rec.read_frame(e.seq, with_depth=True, with_masks=True, with_truth=True)
+        if f is None or f.depth is None:
+            continue
+        rel = dm.predict(f.image).values
+        objs = [o for o in (f.truth or {}).get("objects", []) if o.get("box2d")]
+        a = fit_anchor(rel, bg, [o["box2d"] for o in objs])
+        z = np.asarray(f.depth, np.float64)
+        ok = np.isfinite(z) & (z >= EVAL_MIN_M) & (z <= EVAL_MAX_M)
+        v = absrel_aligned(rel, z)
+        if v is not None:
+            aligned.append(v)
+        if not a.ok:
+            failed += 1
+            continue
+        m = np.asarray(a.metric_depth, np.float64)
+        good = ok & np.isfinite(m) & (m > 0)
+        if good.sum() < 100:
+            continue
+        err = (m[good] - z[good]) / z[good]
+        mean.append(float(np.mean(np.abs(err))))
+        median.append(float(np.median(np.abs(err))))
+        for o in objs:
+            px = good & (f.mask == o["id"]) if f.mask is not None else None
+            if px is not None and px.sum() >= 20:
+                objects.append(float(np.median((m[px] - z[px]) / z[px])))
+    med = lambda v: float(np.median(v)) if v else None  # noqa: E731
+    return {"frames": len(aligned), "anchor_failed": failed,
+            "absrel_anchored_mean": med(mean), "absrel_anchored_median_pixel": med(median),
+            "absrel_aligned_mean": med(aligned), "objects": len(objects),
+            "object_signed_rel_error_median": med(objects),
+            "object_abs_rel_error_median": med([abs(v) for v in objects]),
+            "object_read_nearer_share": float(np.mean([v < 0 for v in objects])) if objects else None}
 
 
 def score_scenario(name: str, tag: str, model_args: list[str], out: Path = OUT_DIR) -> dict:
@@ -71,14 +127,17 @@ def summarise(scores: dict[str, dict]) -> dict:
 
 
 def run(tag: str, model_args: list[str], scenarios=BREACH_SCENARIOS + QUIET_SCENARIOS,
-        log=print) -> dict:
-    scores = {}
+        depth_manifest: str | None = None, log=print) -> dict:
+    scores, depth = {}, {}
     for name in scenarios:
         scores[name] = score_scenario(name, tag, model_args)
-        log(f"{tag} {name}: {json.dumps(summarise({name: scores[name]})[name])}")
-    return {"models": model_args, "seed": E2E_SEED,
+        log(f"{tag} {name}: {json.dumps(summarise({name: scores[name]})[name])}", flush=True)
+        if depth_manifest:
+            depth[name] = anchored_depth(recording(name), depth_manifest)
+            log(f"{tag} {name} depth: {json.dumps(depth[name])}", flush=True)
+    return {"models": [a.replace(str(REPO) + "/", "") for a in model_args], "seed": E2E_SEED,
             "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "scenarios": summarise(scores)}
+            "scenarios": summarise(scores), "anchored_depth": depth}
 
 
 def main(argv=None) -> int:
@@ -94,7 +153,7 @@ def main(argv=None) -> int:
     args = ["--depth", a.depth, "--ppcdo", a.ppcdo]
     args += ["--oracle-boxes"] if a.oracle_boxes else ["--detector", a.detector]
     tag = a.tag or ("oracle_boxes" if a.oracle_boxes else "bundled")
-    res = run(tag, args, tuple(s for s in a.scenarios.split(",") if s))
+    res = run(tag, args, tuple(s for s in a.scenarios.split(",") if s), depth_manifest=a.depth)
     print(json.dumps(res, indent=1))
     if a.write:
         path = MODELS_DIR / "eval.json"
