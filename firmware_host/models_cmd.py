@@ -42,7 +42,7 @@ def run_verify(args: argparse.Namespace) -> int:
 def run_quantize(args: argparse.Namespace) -> int:
     res = quantize(args.model, args.calib, args.out, args.manifest, args.frames,
                    not args.per_tensor, args.reduce_range, args.method, args.out_manifest,
-                   not args.quantize_tail)
+                   not args.quantize_tail, args.float_last)
     print(json.dumps(res, indent=1))
     return 0
 
@@ -67,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--quantize-tail", action="store_true",
                    help="also quantise the decode tail after the last Conv/MatMul (default: "
                         "kept float; mixed box/score outputs lose the scores in 8 bits)")
+    q.add_argument("--float-last", type=int, default=0, metavar="N",
+                   help="also keep the last N Conv/MatMul nodes float (dense outputs such as "
+                        "depth maps lose most in their final layers)")
     q.add_argument("--per-tensor", action="store_true", help="per-tensor weights (faster)")
     rr = q.add_mutually_exclusive_group()
     rr.add_argument("--reduce-range", dest="reduce_range", action="store_true", default=None,

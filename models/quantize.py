@@ -98,13 +98,21 @@ def tail_nodes(model) -> list[str]:
     return tail
 
 
+def last_compute_nodes(model, n: int) -> list[str]:
+    """The last ``n`` compute nodes in graph (topological) order: a dense-output model's final
+    decoder layers, which 8 bits cost the most (every output pixel passes through them)."""
+    names = [node.name for node in model.graph.node if node.op_type in COMPUTE_OPS]
+    return names[-n:] if n > 0 else []
+
+
 def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str | Path | None = None,
              manifest: str | Path | None = None, frames: int = 64, per_channel: bool = True,
              reduce_range: bool | None = None, method: str = "minmax",
              out_manifest: str | Path | None = None,
-             keep_tail_float: bool = True) -> dict[str, Any]:
+             keep_tail_float: bool = True, float_last: int = 0) -> dict[str, Any]:
     """Static INT8 QDQ of a detector or depth model; returns what was written. ``calib`` is a
-    recording folder or a list of ready input tensors."""
+    recording folder or a list of ready input tensors. ``float_last`` keeps that many of the
+    last compute nodes float as well."""
     try:
         from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod,
                                               QuantFormat, QuantType, quant_pre_process,
@@ -141,10 +149,10 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model), str(pre))
         exclude: list[str] = []
-        if keep_tail_float:
+        if keep_tail_float or float_last:
             import onnx
             pm = onnx.load(str(pre))
-            exclude = tail_nodes(pm)
+            exclude = (tail_nodes(pm) if keep_tail_float else []) + last_compute_nodes(pm, float_last)
             onnx.save(pm, str(pre))
         quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
@@ -156,11 +164,12 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
     desc = data.get("description", "")
     data["description"] = (desc + " " if desc else "") + (
         f"INT8 static QDQ ({method}, {len(tensors)} calibration frames, per_channel="
-        f"{per_channel}, reduce_range={reduce_range}, {len(exclude)} output-tail nodes kept "
+        f"{per_channel}, reduce_range={reduce_range}, {len(exclude)} output-side nodes kept "
         f"float) of {model.name}.")
     om.write_text(json.dumps(data, indent=1) + "\n")
     parse_manifest(om.read_text(), str(om))     # still valid
     return {"model": str(out), "manifest": str(om), "calibration_frames": len(tensors),
             "bytes": out.stat().st_size, "fp32_bytes": model.stat().st_size,
             "seconds": round(time.perf_counter() - t0, 1), "reduce_range": reduce_range,
-            "float_tail_nodes": len(exclude), "method": method, "per_channel": per_channel}
+            "float_tail_nodes": len(exclude), "float_last_compute": float_last, "method": method,
+            "per_channel": per_channel}

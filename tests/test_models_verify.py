@@ -117,3 +117,26 @@ def test_quantize_static_int8_from_a_recording(tmp_path: Path) -> None:
     assert np.isfinite(b).all()
     assert np.abs(a - b).mean() < 0.1 * (np.abs(a).mean() + 1e-6)
     assert models_cmd.verify_one(Path(res["manifest"]), threads=1)["ok"]
+
+
+def test_quantize_float_last_keeps_the_final_convs_float(tmp_path: Path) -> None:
+    pytest.importorskip("onnx", reason="onnxruntime.quantization needs the onnx package")
+    import onnx
+    w, h = 32, 24
+    (tmp_path / "m.onnx").write_bytes(_conv_depth_model(w, h))
+    (tmp_path / "m.json").write_text(json.dumps(_manifest("m.onnx", w, h)))
+    rng = np.random.default_rng(2)
+    frames = [rng.uniform(0, 1, (1, 3, h, w)).astype(np.float32) for _ in range(4)]
+
+    def float_convs(**kw) -> int:
+        out = tmp_path / f"q{len(kw)}.onnx"
+        res = models_cmd.quantize(tmp_path / "m.onnx", frames, out, tmp_path / "m.json", **kw)
+        g = onnx.load(res["model"]).graph
+        weights = {i.name for i in g.initializer}
+        # a quantised Conv reads its weights through a DequantizeLinear; a float one reads the
+        # float initializer itself
+        return sum(1 for n in g.node if n.op_type == "Conv" and n.input[1] in weights)
+
+    assert float_convs() == 0
+    assert float_convs(float_last=1) == 1
+    assert float_convs(float_last=5) == 2
