@@ -5,7 +5,9 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
     python -m models.train.all --stages bundle         # export + quantise + score what is trained
     python -m models.train.all --stages detector --minutes 60 --resume
 
-Stages: data, detector, depth, ppcdo_pairs, ppcdo, bundle. Training stages resume from
+Stages: data, detector, depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
+unit over held-out named scenarios with the bundled INT8 models, then with the default config's
+INT8 detector + FP32 depth). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
 model cards (models/*.md) quote them.
 """
@@ -24,7 +26,7 @@ from .data import DATA_DIR, build, load_frames
 
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
-STAGES = ("data", "detector", "depth", "ppcdo_pairs", "ppcdo", "bundle")
+STAGES = ("data", "detector", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
 
 
 def calib_recordings(count: int = 48) -> Path:
@@ -169,6 +171,11 @@ def main(argv=None) -> int:
             fn(results)
             write_json(path, results)
         print(json.dumps(results, indent=1))
+    if "e2e" in stages:
+        from . import end_to_end
+        end_to_end.main(["--write", "--tag", "int8"])
+        end_to_end.main(["--write", "--tag", "default", "--depth",
+                         str(MODELS_DIR / f"{DEPTH_STEM}.fp32.json")])
     return 0
 
 

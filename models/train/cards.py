@@ -10,9 +10,17 @@ from pathlib import Path
 from .common import MODELS_DIR
 from .data import CLASSES, HELDOUT_SEED, NAMED_HELDOUT, NAMED_SEED, TRAIN_SEED
 
-PRELIM = ("> **PRELIMINARY.** Trained for under an hour on one CPU core of a shared 2-core "
-          "machine, on under a thousand twin frames (or pairs). It loads, runs and scores something; it is far from the "
-          "issue's bars. Do not point the unit's default config at it for real alarms.\n")
+def prelim(r: dict, what: str = "frames") -> str:
+    """The warning every card opens with, with this model's own training size."""
+    mins = (r.get("train_seconds") or 0) / 60
+    n = r.get("train_frames") or r.get("train_pairs") or "?"
+    return (f"> **PRELIMINARY.** Trained for {mins:.0f} min on one CPU thread of a shared 2-core "
+            f"machine, on {n} twin {what}. It runs and scores; it falls short of the issue's bars "
+            "(below). Do not rely on it alone for real alarms.\n")
+
+
+def version(r: dict) -> str:
+    return r.get("config", {}).get("version", "?")
 
 
 def f(x, nd=3):
@@ -33,7 +41,7 @@ def cpu() -> str:
 
 def detector_card(r: dict) -> str:
     c = r["config"]
-    L = [f"# twdet-s — bundled detector (v0.1.0)\n", PRELIM,
+    L = [f"# twdet-s — bundled detector (v{version(r)})\n", prelim(r),
          "## Files\n`twdet-s.fp32.onnx` + `twdet-s.fp32.json`, `twdet-s.int8.onnx` + "
          "`twdet-s.int8.json` (static INT8 QDQ), checkpoint `checkpoints/detector.pt`.\n",
          "## Architecture\nAnchor-free single-stage: conv-BN-SiLU stem, 4 strided stages with "
@@ -47,7 +55,7 @@ def detector_card(r: dict) -> str:
          "0–64 / 32–160 / 96+ px, nearest stride-8 anchor forced for tiny objects), varifocal-style "
          "BCE with IoU soft targets, GIoU + smooth-L1 on the box, GUPNet's Laplace loss "
          "√2·e^(−ln σ)·|ΔH| + ln σ on the height; AdamW, warm-up + cosine, batch "
-         f"{c.get('batch')}, lr {c.get('lr')}, h-flip and brightness jitter.\n",
+         f"{c.get('batch')}, lr {c.get('lr')}; augmentation: {c.get('augment', 'h-flip, gain')}.\n",
          "## Training data\n"
          f"Twin generator (sim/) at commit `{r.get('generator', '?')}`; random scenes of seed "
          f"{TRAIN_SEED} (`sim.dataset.random_scenario`: both bundled spans with jittered camera "
@@ -108,7 +116,7 @@ def detector_card(r: dict) -> str:
 def depth_card(r: dict) -> str:
     c = r["config"]
     fp, q8 = r["fp32"], r["int8"]
-    L = ["# twdepth-s — bundled relative-depth network (v0.1.0)\n", PRELIM,
+    L = [f"# twdepth-s — bundled relative-depth network (v{version(r)})\n", prelim(r),
          "## Files\n`twdepth-s.fp32.onnx` + `.json`, `twdepth-s.int8.onnx` + `.json`, checkpoint "
          "`checkpoints/depth.pt`.\n",
          "## Architecture\nU-Net: 4 strided encoder stages (24/40/64/96 ch, residual depthwise "
@@ -167,7 +175,7 @@ def ppcdo_card(r: dict) -> str:
     if "skipped" in r:
         return f"# twppcdo-s — PPCDO refiner\n\nNot bundled: {r['skipped']}.\n"
     e = r["fp32"]
-    L = ["# twppcdo-s — PPCDO pseudo-point refiner (v0.1.0)\n", PRELIM,
+    L = [f"# twppcdo-s — PPCDO pseudo-point refiner (v{version(r)})\n", prelim(r, "pairs"),
          "## Architecture\nPer-point embedding (64), two set-abstraction layers (kNN k = 16 around "
          "all 512 points, shared MLP on relative xyz + features, max pool), 2 pre-norm "
          "Transformer blocks (4 heads, d = 64), decoder MLP on [SA1, Transformer, global max] "
