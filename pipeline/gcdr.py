@@ -414,6 +414,37 @@ def rescale_points(points, fused_depth: float, camera: Camera | None = None
     return origin + scale * (p - origin), scale
 
 
+FAR_TAIL_SPAN = 1.5
+"""How far behind the fused depth an object's points may lie, in units of the object's larger
+box side at that depth (plus 3 σ): a boom leaning away from the camera reaches about as deep as
+it rises, so real points stay inside; pixels of thin parts seen against the sky, which a depth
+network pulls towards the sky by tens to hundreds of metres, do not."""
+
+
+def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,
+                  span: float = FAR_TAIL_SPAN) -> tuple[np.ndarray, int]:
+    """Site-frame ``points`` whose planar depth lies more than ``span`` × (the box's larger side
+    in metres at ``fused_depth``) + 3 ``sigma`` behind ``fused_depth`` are moved along their rays
+    to ``fused_depth``: their pixel is the object's, their depth is not. Only the far side is
+    gated: that is where a depth network smears thin parts (towards the sky), while a boom
+    pointing at the camera is real structure in front; gating the near side as well changed
+    crane_breach's error by 2 points only. Returns the points and how many were moved."""
+    p = np.array(points, dtype=float).reshape(-1, 3)
+    z = float(fused_depth)
+    if len(p) == 0 or not (math.isfinite(z) and z > 0):
+        return p, 0
+    x1, y1, x2, y2 = (float(v) for v in box)
+    k = camera.intrinsics
+    side = max((x2 - x1) / k.fx, (y2 - y1) / k.fy) * z
+    limit = z + span * side + 3.0 * (sigma if math.isfinite(sigma) else 0.0)
+    depth = _planar_depth(camera, p)
+    far = np.isfinite(depth) & (depth > limit)
+    if far.any():
+        origin = camera.pose.centre
+        p[far] = origin + (p[far] - origin) * (z / depth[far])[:, None]
+    return p, int(far.sum())
+
+
 def rescale_depth(depth, fused_depth: float) -> tuple[np.ndarray, float]:
     """The same for pixels with depths (uv stay): depths scaled so their median is fused_depth."""
     d = np.array(depth, dtype=float)

@@ -18,7 +18,8 @@ from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor,
 from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
 from .frame import Frame
-from .gcdr import DEFAULT_DSF, ClassPrior, DistanceSensitivity, GcdrResult, refine, rescale_points
+from .gcdr import (DEFAULT_DSF, ClassPrior, DistanceSensitivity, GcdrResult, gate_far_tail, refine,
+                   rescale_points)
 from .hazard import HazardMeasurement, measure
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
@@ -96,6 +97,9 @@ class ObjectResult:
     clearance: HazardMeasurement | None = None
     track_id: int | None = None
     skipped: str = ""
+    n_gated: int = 0
+    """Points pulled in from far behind the object (gcdr.gate_far_tail): a measure of how much
+    the depth map smeared it."""
 
     @property
     def ok(self) -> bool:
@@ -106,7 +110,7 @@ class ObjectResult:
         out: dict[str, Any] = {"class": d.class_name, "hazard": d.hazard, "score": round(d.score, 4),
                                "box2d": [round(float(v), 2) for v in d.box], "truth_id": d.truth_id,
                                "track_id": self.track_id, "skipped": self.skipped or None,
-                               "n_points": self.n_points}
+                               "n_points": self.n_points, "n_gated": self.n_gated}
         if self.gcdr is not None:
             out["gcdr"] = self.gcdr.as_dict()
         if self.box3d is not None:
@@ -321,6 +325,7 @@ class Perception:
             return res
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
+            points, res.n_gated = gate_far_tail(points, g.z, g.sigma, det.box, self.camera)
         else:
             points = self._box_plane(det.box, g.z)
         if self.ppcdo is not None and len(points) >= self.ppcdo.points:

@@ -244,3 +244,28 @@ def test_anchor_lift_refine_chain_on_a_site():
     pts, scale = rescale_points(lifted.points, res.z, camera=cam)
     assert np.median(cam.world_to_camera(pts)[:, 2]) == pytest.approx(res.z)
     assert math.isfinite(scale)
+
+
+def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
+    from pipeline.gcdr import gate_far_tail
+    z = 100.0
+    box = (300.0, 200.0, 340.0, 260.0)                     # 40 x 60 px
+    rng = np.random.default_rng(0)
+    uv = np.column_stack([rng.uniform(300, 340, 60), rng.uniform(200, 260, 60)])
+    depth = np.full(60, z)
+    depth[:20] = rng.uniform(90.0, 110.0, 20)              # the object's own relief
+    depth[20:30] = rng.uniform(60.0, 80.0, 10)             # nearer: left alone
+    depth[30:45] = rng.uniform(400.0, 1400.0, 15)          # a smear towards the sky
+    pts = CAM.unproject(uv, depth)
+    side = max(40 / INTR.fx, 60 / INTR.fy) * z
+    out, moved = gate_far_tail(pts, z, 1.0, box, CAM)
+    assert moved == 15
+    back, _ = CAM.project(out)
+    assert np.allclose(back, uv, atol=1e-6)                # same pixels
+    new_depth = np.asarray(out - np.asarray(CAM.pose.centre)) @ CAM.pose.R_cw[:, 2]
+    assert np.allclose(new_depth[30:45], z)
+    assert np.allclose(out[:30], pts[:30]) and np.allclose(out[45:], pts[45:])
+    # a point just inside the allowed span is real relief and stays
+    edge = CAM.unproject(uv[:1], np.array([z + 1.5 * side + 2.9]))
+    assert gate_far_tail(edge, z, 1.0, box, CAM)[1] == 0
+    assert gate_far_tail(pts, math.nan, 1.0, box, CAM)[1] == 0
