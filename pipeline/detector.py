@@ -174,7 +174,8 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
            transform: ImageTransform, score_threshold: float | None = None) -> list[Detection]:
     """Raw model outputs -> detections in frame pixels: decode per ``output.decoder``, threshold,
     map back through the letterbox, clip to the frame, drop degenerate boxes and "ignore" classes,
-    class-wise NMS (not for decoder "nms"), best score first, at most ``max_detections``."""
+    class-wise NMS (not for decoder "nms"), then class-agnostic NMS where the manifest gives
+    ``agnostic_nms_iou``, best score first, at most ``max_detections``."""
     thr = manifest.score_threshold if score_threshold is None else score_threshold
     source = manifest.model_path
     out = manifest.output
@@ -218,6 +219,12 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
                                        float(manifest.nms_iou))
         kept = np.asarray(kept, dtype=np.int64).reshape(-1)
         order = kept[np.argsort(-scores[kept], kind="stable")]
+    if manifest.agnostic_nms_iou is not None and len(order) > 1:
+        sub = b[order]
+        xywh = np.column_stack([sub[:, 0], sub[:, 1], sub[:, 2] - sub[:, 0], sub[:, 3] - sub[:, 1]])
+        again = np.asarray(cv2.dnn.NMSBoxes(xywh, scores[order].astype(np.float32), 0.0,
+                                            float(manifest.agnostic_nms_iou)), np.int64).reshape(-1)
+        order = order[np.sort(again)]
     order = order[:manifest.max_detections]
 
     result = []

@@ -56,6 +56,9 @@ Schema (JSON; every key listed is read, any other key is refused as a typo)::
                         height for the height cue; false for classes whose height varies (cranes)
       score_threshold number in (0, 1], default 0.35
       nms_iou         number in (0, 1], default 0.45: class-wise NMS (not applied for decoder nms)
+      agnostic_nms_iou number in (0, 1], optional: then a class-agnostic pass drops a detection
+                        overlapping a better-scoring one of another class by more than this
+                        (one machine read as both a crane and a pump truck is one object)
       max_detections  integer >= 1, default 100
       height_head     table, optional: a second output regressing each object's 3D height
         output          text, required: the output's name
@@ -179,6 +182,7 @@ class DetectorManifest(_Common):
     nms_iou: float
     max_detections: int
     height_head: HeightHead | None
+    agnostic_nms_iou: float | None = None
 
 
 @dataclass(frozen=True)
@@ -338,6 +342,7 @@ def _detector(root: Node, common: dict[str, Any]) -> DetectorManifest | None:
     classes = _classes(root)
     score = root.number("score_threshold", 0.35, min=0, max=1, exclusive_min=True)
     iou = root.number("nms_iou", 0.45, min=0, max=1, exclusive_min=True)
+    agnostic = root.number("agnostic_nms_iou", None, min=0, max=1, exclusive_min=True)
     max_det = root.integer("max_detections", 100, min=1)
     head: HeightHead | None = None
     head_ok = True
@@ -358,7 +363,7 @@ def _detector(root: Node, common: dict[str, Any]) -> DetectorManifest | None:
         return None
     return DetectorManifest(**common, input=inp, output=output, classes=tuple(classes),
                             score_threshold=score, nms_iou=iou, max_detections=max_det,
-                            height_head=head)
+                            height_head=head, agnostic_nms_iou=agnostic)
 
 
 def _depth(root: Node, common: dict[str, Any]) -> DepthManifest | None:

@@ -158,6 +158,18 @@ def test_nms_suppresses_duplicates_of_one_class_but_not_other_classes() -> None:
     assert_box(found[1], BOX_A)
 
 
+def test_agnostic_nms_keeps_one_of_a_machine_read_as_two_classes() -> None:
+    a = to_input(BOX_A)
+    shifted = (a[0] + 1.0, a[1], a[2], a[3])              # IoU ~0.9 with a
+    out = yolov8_output([(a, 1, 0.6), (shifted, 0, 0.8), (to_input(BOX_B), 1, 0.5)])
+    found = Detector(manifest(agnostic_nms_iou=0.7), constant_model({"output0": out})).detect(frame())
+    assert [(d.class_id, round(d.score, 3)) for d in found] == [(0, 0.8), (1, 0.5)]
+    lax = Detector(manifest(agnostic_nms_iou=0.95), constant_model({"output0": out})).detect(frame())
+    assert len(lax) == 3                                   # IoU 0.9 is under 0.95: both stay
+    with pytest.raises(Exception, match="agnostic_nms_iou"):
+        manifest(agnostic_nms_iou=1.5)
+
+
 @pytest.mark.parametrize("layout,uncertainty", [("channels_first", "log_sigma"),
                                                 ("channels_last", "log_variance")])
 def test_height_head_values_follow_their_boxes(layout: str, uncertainty: str) -> None:

@@ -41,7 +41,7 @@ SIZE_RANGES = ((0.0, 64.0), (32.0, 160.0), (96.0, 1e9))   # max(w, h) in input p
 INPUT_W, INPUT_H = 512, 288
 CENTRE_RADIUS = 2.5
 NAME = "twdet-s"
-VERSION = "0.1.0"
+VERSION = "0.2.0"
 
 
 # ----------------------------------------------------------------------------------- network
@@ -335,7 +335,7 @@ def manifest_dict(onnx_file: str, score_threshold: float = 0.3) -> dict:
             "input": {"name": "images", "width": INPUT_W, "height": INPUT_H, "colour": "rgb",
                       "scale": 1 / 255, "letterbox": True, "pad_value": 114},
             "output": {"name": "output0", "decoder": "yolov8"},
-            "classes": classes, "score_threshold": score_threshold, "nms_iou": 0.5,
+            "classes": classes, "score_threshold": score_threshold, "nms_iou": 0.5, "agnostic_nms_iou": 0.7,
             "max_detections": 100,
             "height_head": {"output": "height", "layout": "channels_first",
                             "uncertainty": "log_sigma"}}
