@@ -4,6 +4,7 @@ Needs PyTorch (a development dependency): skipped, with the reason, where it is 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -164,3 +165,32 @@ def test_zoom_crop_boxes_follow_the_pixels() -> None:
             x1, y1, x2, y2 = xs[sel].min(), ys[sel].min(), xs[sel].max() + 1, ys[sel].max() + 1
             assert np.allclose([x1, y1, x2, y2], b, atol=2.5), (b, (x1, y1, x2, y2))
     assert kept >= 10                                  # the object survives most crops
+
+
+def test_sigma_scale_shifts_only_the_exported_log_sigma() -> None:
+    from models.train import detector as M
+    torch.manual_seed(0)
+    net = M.TwDet().eval()
+    x = torch.rand(1, 3, M.INPUT_H, M.INPUT_W)
+    with torch.no_grad():
+        o1, h1 = M.ExportWrapper(net, M.INPUT_H, M.INPUT_W).eval()(x)
+        o2, h2 = M.ExportWrapper(net, M.INPUT_H, M.INPUT_W, sigma_scale=2.0).eval()(x)
+    assert torch.allclose(o1, o2) and torch.allclose(h1[:, 0], h2[:, 0])
+    assert torch.allclose(h2[:, 1] - h1[:, 1], torch.full_like(h1[:, 1], math.log(2.0)), atol=1e-6)
+
+
+def test_laplace_sigma_scale_from_matched_errors() -> None:
+    from models.train.detector import LAPLACE_1SIGMA, evaluate_detections
+    rng = np.random.default_rng(0)
+    n = 400
+    boxes = np.column_stack([np.arange(n) * 0.0 + 10, np.full(n, 10.0), np.full(n, 50.0),
+                             np.full(n, 40.0)]).astype(np.float32)
+    # per frame one object; the head says sigma = 0.5 m but the errors are Laplace with std 1 m
+    err = rng.laplace(0, 1 / math.sqrt(2), n)
+    targets = [{"box": boxes[i:i + 1], "cls": np.array([0]), "height": np.array([10.0], np.float32),
+                "range": np.array([60.0], np.float32)} for i in range(n)]
+    dets = [[((10, 10, 50, 40), 0.9, 0, 10.0 + err[i], math.log(0.5))] for i in range(n)]
+    h = evaluate_detections(dets, targets)["height"]
+    assert h["coverage_1sigma"] < 0.6                       # over-confident as given
+    assert h["sigma_scale_for_laplace"] == pytest.approx(2.0, rel=0.15)
+    assert 0.75 < LAPLACE_1SIGMA < 0.76

@@ -60,19 +60,21 @@ def _frame(w=640, h=360):
 
 
 def _bundle_image_model(module, checkpoint: str, stem: str, *, with_depth: bool, score: Callable,
-                        run: Callable, score_kw: dict | None = None) -> dict:
+                        run: Callable, score_kw: dict | None = None,
+                        export_kw: Callable | None = None) -> dict:
     """Export FP32, quantise INT8 on the training seed's frames, and score both through the
     pipeline's own runner: held-out and named-scenario splits, ms at 1 and 2 threads.
     ``score(runner, frames)`` evaluates one split; ``run(runner, image)`` is one inference."""
     from models.quantize import quantize
     from models.verify import load_runner
     net, st = module.load_net(CKPT_DIR / checkpoint)
-    fp32 = module.export(net, MODELS_DIR, f"{stem}.fp32")
+    kw = export_kw(net) if export_kw else {}
+    fp32 = module.export(net, MODELS_DIR, f"{stem}.fp32", **kw)
     write_json(MODELS_DIR / f"{stem}.fp32.json", module.manifest_dict(fp32.name))
     q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{stem}.int8.onnx",
                  MODELS_DIR / f"{stem}.fp32.json", frames=48,
                  out_manifest=MODELS_DIR / f"{stem}.int8.json")
-    r = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
+    r = {"version": module.VERSION, "export": kw, "step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
          "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
          "generator": data_generator(),
@@ -100,7 +102,10 @@ def bundle_detector(results: dict) -> None:
 
     results["detector"] = _bundle_image_model(D, "detector.pt", DET_STEM, with_depth=False, score=score,
                                               run=lambda det, img: det.detect(img),
-                                              score_kw={"score_threshold": 0.05})
+                                              score_kw={"score_threshold": 0.05},
+                                              export_kw=lambda net: {"sigma_scale": D.sigma_scale(
+                                                  net, load_frames(DATA_DIR / "train", limit=400,
+                                                                   with_depth=False))})
 
 
 def bundle_depth(results: dict) -> None:
@@ -125,7 +130,7 @@ def bundle_ppcdo(results: dict) -> None:
     runner = load_runner(MODELS_DIR / f"{PPCDO_STEM}.json", 2)[1]
     pairs, meta = C.load_pairs(pairs_path)
     pts = pairs["pseudo"][0].astype(np.float64)
-    results["ppcdo"] = {"step": st["step"], "train_seconds": st["config"].get("train_seconds"),
+    results["ppcdo"] = {"version": C.VERSION, "step": st["step"], "train_seconds": st["config"].get("train_seconds"),
                         "train_pairs": st["config"].get("train_pairs"),
                         "params": count_params(net), "bytes": path.stat().st_size,
                         "heldout_pairs_meta": meta, "fp32": C.evaluate(runner.refine, pairs),

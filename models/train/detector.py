@@ -146,9 +146,10 @@ class ExportWrapper(nn.Module):
     """The YOLOv8 contract: images [1,3,H,W] float (RGB / 255) -> output0 [1, 4+nc, N] (cx, cy,
     w, h, sigmoid scores), height [1, 2, N] (H m, ln sigma m)."""
 
-    def __init__(self, net: TwDet, h: int, w: int):
+    def __init__(self, net: TwDet, h: int, w: int, sigma_scale: float = 1.0):
         super().__init__()
         self.net = net
+        self.log_scale = math.log(sigma_scale)
         a, s = anchor_points(h, w)
         self.register_buffer("anchors", a)
         self.register_buffer("strides", s)
@@ -160,7 +161,7 @@ class ExportWrapper(nn.Module):
         wh = ltrb[..., :2] + ltrb[..., 2:]
         out = torch.cat([xy, wh, torch.sigmoid(cls)], -1).transpose(1, 2)
         hm, ls = height_from(hgt)
-        return out, torch.stack([hm, ls], 1)
+        return out, torch.stack([hm, ls + self.log_scale], 1)
 
 
 # ----------------------------------------------------------------------------------- targets
@@ -374,7 +375,7 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
     GTs outside ``range_band`` (m) or smaller than ``min_px`` on their short side are 'ignore':
     a detection matching one is neither TP nor FP. Also the height head's errors on TPs."""
     per = {c: {"scores": [], "tp": [], "n": 0} for c in range(len(CLASSES))}
-    h_err, h_rel, h_cov1, h_cov2 = [], [], [], []
+    h_err, h_rel, h_cov1, h_cov2, h_ratio = [], [], [], [], []
     for dets, t in zip(dets_per_frame, targets):
         gb, gc = np.asarray(t["box"]).reshape(-1, 4), np.asarray(t["cls"])
         short = np.minimum(gb[:, 2] - gb[:, 0], gb[:, 3] - gb[:, 1]) if len(gb) else np.zeros(0)
@@ -405,6 +406,7 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
                         s = math.exp(d[4]) if d[4] is not None else float("inf")
                         h_err.append(e); h_rel.append(e / H)
                         h_cov1.append(e <= s); h_cov2.append(e <= 2 * s)
+                        h_ratio.append(e / s)
                 else:
                     per[c]["scores"].append(d[1]); per[c]["tp"].append(0)
     aps = {CLASSES[c]: average_precision(v["scores"], v["tp"], v["n"]) for c, v in per.items()}
@@ -416,11 +418,23 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
                          "median_rel": float(np.median(h_rel)),
                          "coverage_1sigma": float(np.mean(h_cov1)),
                          "coverage_2sigma": float(np.mean(h_cov2)),
-                         "laplace_expected": [0.757, 0.941], "n": len(h_err)}
+                         "laplace_expected": [0.757, 0.941], "n": len(h_err),
+                         "sigma_scale_for_laplace": float(np.quantile(h_ratio, LAPLACE_1SIGMA))}
     return res
 
 
 MACHINES = ("mobile_crane", "excavator", "pump_truck", "dump_truck")
+LAPLACE_1SIGMA = 1 - math.exp(-math.sqrt(2))      # P(|x| <= sigma) of a Laplace with std sigma
+
+
+def sigma_scale(net, fs) -> float:
+    """The factor that makes the height head's sigma cover a Laplace's share (75.7 %) of its
+    errors on ``fs`` -- training frames, never the held-out ones it is scored on. The head
+    learns an over-confident sigma on a small set; the export multiplies sigma by this."""
+    res = evaluate_detections([[(d.box, d.score, d.class_id, d.height_m, d.height_log_sigma)
+                                for d in TorchRunner(net, 0.05)(img)] for img in fs.images],
+                              fs.targets)
+    return float((res.get("height") or {}).get("sigma_scale_for_laplace", 1.0))
 
 
 def evaluate_runner(detect, fs, range_band=None):
@@ -503,8 +517,8 @@ def load_net(path):
     return load_weights(path, TwDet())
 
 
-def export(net, out_dir=MODELS_DIR, name="detector") -> Path:
-    wrap = ExportWrapper(net.eval(), INPUT_H, INPUT_W).eval()
+def export(net, out_dir=MODELS_DIR, name="detector", sigma_scale: float = 1.0) -> Path:
+    wrap = ExportWrapper(net.eval(), INPUT_H, INPUT_W, sigma_scale).eval()
     path = Path(out_dir) / f"{name}.onnx"
     export_onnx(wrap, torch.zeros(1, 3, INPUT_H, INPUT_W), path, ["images"],
                 ["output0", "height"])
