@@ -3,6 +3,7 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
 
     python -m models.train.all                         # `make models`: all stages (long)
     python -m models.train.all --stages bundle         # export + quantise + score what is trained
+    python -m models.train.all --stages bundle --bundle depth   # one model only
     python -m models.train.all --stages detector --minutes 60 --resume
 
 Stages: data, detector, depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
@@ -143,7 +144,9 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, default=240.0, help="training time per model")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--train-scenes", type=int, default=2000)
+    ap.add_argument("--train-scenes", type=int, default=2500)
+    ap.add_argument("--bundle", default="detector,depth,ppcdo",
+                    help="with the bundle stage: which models to export, quantise and score")
     a = ap.parse_args(argv)
     stages = [s.strip() for s in a.stages.split(",") if s.strip()]
     common = ["--threads", str(a.threads), "--max-minutes", str(a.minutes)] + (
@@ -170,12 +173,16 @@ def main(argv=None) -> int:
         ppcdo.main(["--steps", "5000"] + common)
     if "bundle" in stages:
         path = MODELS_DIR / "eval.json"
-        results = json.loads(path.read_text()) if path.exists() else {}
-        results["measured_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        for fn in (bundle_detector, bundle_depth, bundle_ppcdo):
-            fn(results)
+        fns = {"detector": bundle_detector, "depth": bundle_depth, "ppcdo": bundle_ppcdo}
+        for name in [m.strip() for m in a.bundle.split(",") if m.strip()]:
+            part: dict = {}
+            fns[name](part)
+            # re-read before writing: another bundle process may have stored its model meanwhile
+            results = json.loads(path.read_text()) if path.exists() else {}
+            results.update(part)
+            results["measured_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
             write_json(path, results)
-        print(json.dumps(results, indent=1))
+            print(json.dumps(part, indent=1), flush=True)
     if "e2e" in stages:
         from . import end_to_end
         end_to_end.main(["--write", "--tag", "int8"])
