@@ -182,7 +182,7 @@ def evaluate_runner(predict, fs) -> dict:
 def manifest_dict(onnx_file: str) -> dict:
     return {"name": NAME, "version": VERSION, "kind": "depth", "file": onnx_file,
             "description": "towerwatch bundled relative-inverse-depth network, trained on the "
-                           "synthetic twin only (models/depth.md). PRELIMINARY.",
+                           "synthetic twin only (models/twdepth-s.md). PRELIMINARY.",
             "input": {"name": "images", "width": INPUT_W, "height": INPUT_H, "colour": "rgb",
                       "scale": 1 / 255, "letterbox": True, "pad_value": 114},
             "output": {"name": "depth", "kind": "relative_inverse"}}

@@ -332,7 +332,7 @@ def manifest_dict(onnx_file: str, score_threshold: float = 0.3) -> dict:
         classes.append({"name": c, "hazard": e["hazard"], "height_prior": prior})
     return {"name": NAME, "version": VERSION, "kind": "detector", "file": onnx_file,
             "description": "towerwatch bundled detector, trained on the synthetic twin only "
-                           "(models/detector.md). PRELIMINARY.",
+                           "(models/twdet-s.md). PRELIMINARY.",
             "input": {"name": "images", "width": INPUT_W, "height": INPUT_H, "colour": "rgb",
                       "scale": 1 / 255, "letterbox": True, "pad_value": 114},
             "output": {"name": "output0", "decoder": "yolov8"},

@@ -45,7 +45,7 @@ N_POINTS = 512
 K_NEIGHBOURS = 16
 MIN_PIXELS = 40
 NAME = "twppcdo-s"
-VERSION = "0.1.0"
+VERSION = "0.2.0"
 RANGE_BANDS = ((0, 40), (40, 80), (80, 1e9))
 
 
@@ -286,7 +286,7 @@ def evaluate(refine, pairs) -> dict:
 def manifest_dict(onnx_file: str) -> dict:
     return {"name": NAME, "version": VERSION, "kind": "ppcdo", "file": onnx_file,
             "description": "towerwatch PPCDO point refiner trained on twin pairs "
-                           "(models/ppcdo.md). PRELIMINARY.",
+                           "(models/twppcdo-s.md). PRELIMINARY.",
             "points": N_POINTS, "input": {"name": "points"}, "output": {"name": "offsets"}}
 
 
