@@ -20,7 +20,7 @@ def prelim(r: dict, what: str = "frames") -> str:
 
 
 def version(r: dict) -> str:
-    return r.get("config", {}).get("version", "?")
+    return r.get("version") or r.get("config", {}).get("version", "?")
 
 
 def f(x, nd=3):
@@ -39,7 +39,68 @@ def cpu() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def detector_card(r: dict) -> str:
+AIM_MAP, AIM_INT8_POINTS, AIM_ABSREL, AIM_E2E_REL = 0.8, 0.02, 0.08, 0.02
+
+
+def detector_shortfalls(r: dict) -> list[str]:
+    fp, q8 = r["fp32"]["heldout"], r["int8"]["heldout"]
+    m = fp["machines_20_150m_mAP50"]
+    out = ["## What falls short\n"]
+    if m < AIM_MAP:
+        out.append(f"* Machines at 20–150 m: mAP@0.5 {m:.3f} held-out (FP32), aim ≥ {AIM_MAP}, "
+                   f"after {r.get('step')} steps on {r.get('train_frames')} frames (v0.1: 0.496 "
+                   "after 2 992 steps on 800). Which of more steps or more data helps most next "
+                   "was not measured.")
+    nm = r["fp32"]["named"]["machines_20_150m_mAP50"]
+    out.append(f"* The named scenarios score lower than the random held-out scenes (machines "
+               f"{nm:.3f}): their sites, poses and actions (a dump truck tipping, a crane "
+               "luffing under the wire) are rarer in the random training scenes, and each has "
+               "only 6 frames, so single objects swing the figure.")
+    d = abs(fp["mAP50"] - q8["mAP50"])
+    out.append(f"* INT8 vs FP32: {d * 100:.1f} points of held-out mAP (aim ≤ "
+               f"{AIM_INT8_POINTS * 100:.0f}){'' if d <= AIM_INT8_POINTS else ' — misses'}.")
+    weak = [c for c, v in fp["AP50"].items() if v == v and v < 0.3]
+    if weak:
+        out.append(f"* Weak classes (held-out AP < 0.3): {', '.join(weak)} — few, small or thin "
+                   "examples in the twin data.")
+    h = fp.get("height") or {}
+    if h:
+        out.append(f"* Height head: median error {h['median_abs_m']:.2f} m, σ covers "
+                   f"{h['coverage_1sigma'] * 100:.0f} % (a calibrated Laplace covers 76 %)"
+                   + (": σ is too small, an over-confident head." if h["coverage_1sigma"] < 0.7
+                      else "."))
+    out.append("* Class confusion among machines (crane / pump truck / excavator) is common, and "
+               "a transmission tower is sometimes called a tower crane; the end-to-end runs below "
+               "show what that costs.")
+    out.append("* Twin only: no real images, so the domain gap to a real camera is unknown.\n")
+    return out
+
+
+def end_to_end_section(e2e: dict | None) -> list[str]:
+    """The unit end to end (models/train/end_to_end.py) with each measured model set."""
+    if not e2e:
+        return ["## End to end\nNot measured yet (`python -m models.train.end_to_end --write`).\n"]
+    out = ["## End to end: the unit on held-out named scenarios\n",
+           "`python -m models.train.end_to_end`: `towerwatch sim` (seed 7) → `towerwatch replay` → "
+           "`towerwatch eval`. Distance error: the nearest-element distance of each matched "
+           f"object against the twin's truth, relative (aim median ≤ {AIM_E2E_REL:.0%}). "
+           "False alarms: ALARM entries with no object within the alarm distance + 1 m.\n"]
+    for tag, res in e2e.items():
+        out += [f"**{tag}** — models: `{' '.join(res['models'])}` ({res['measured_utc']})\n",
+                "| scenario | frames | detection recall / precision | distance median / p90 rel. "
+                "error (n) | alarm recall (breaches) | time to alarm s | false alarms |",
+                "|---|---|---|---|---|---|---|"]
+        for name, v in res["scenarios"].items():
+            out.append(f"| {name} | {v['frames']} | {f(v['detection_recall'], 2)} / "
+                       f"{f(v['detection_precision'], 2)} | {f(v['distance_median_rel_error'], 3)} / "
+                       f"{f(v['distance_p90_rel_error'], 2)} ({v['distance_n']}) | "
+                       f"{f(v['alarm_recall'], 2)} ({v['breaches']}) | "
+                       f"{f(v['median_time_to_alarm_s'], 1)} | {v['false_alarms']} |")
+        out.append("")
+    return out
+
+
+def detector_card(r: dict, e2e: dict | None = None) -> str:
     c = r["config"]
     L = [f"# twdet-s — bundled detector (v{version(r)})\n", prelim(r),
          "## Files\n`twdet-s.fp32.onnx` + `twdet-s.fp32.json`, `twdet-s.int8.onnx` + "
@@ -61,7 +122,9 @@ def detector_card(r: dict) -> str:
          f"{TRAIN_SEED} (`sim.dataset.random_scenario`: both bundled spans with jittered camera "
          "pose, random scenery, 1–4 actors of all 10 classes at 10–120 m, random day / dusk / "
          "night-IR, haze, rain, noise, blur, JPEG quality), 4 frames per scene 1.5 s apart, "
-         f"512×288: **{c.get('train_frames')} frames**. Training ran **{r.get('step')} steps** "
+         f"512×288: **{c.get('train_frames')} frames**. v0.1 trained 2 992 steps on 800 of these "
+         "frames with flips and gain only; this version resumed it on all of them with the "
+         f"augmentation above. Training ran **{r.get('step')} steps** in all "
          f"(schedule length {c.get('total_steps')}) in **{f((r.get('train_seconds') or 0) / 60, 1)} "
          f"min** on one thread of {cpu()} (shared with other work).\n",
          "## Held-out scores (through the pipeline's Detector runner, score threshold 0.05)\n"
@@ -100,47 +163,65 @@ def detector_card(r: dict) -> str:
                                       ("calibration_frames", "reduce_range", "float_tail_nodes",
                                        "method", "per_channel") if k in r["quantize"]}) +
           " — calibration on 48 `towerwatch sim --dataset` recordings of the training seed.\n",
-          "## What falls short\n"
-          "* mAP is far below the issue's aim (≥ 0.8 for machines at 20–150 m): under an hour "
-          "of training on 800 frames (the loss was still falling; held-out mAP was 0.295 at step "
-          "1500 and 0.290 at 2992 in the torch evaluation: more *data* is the next lever, then "
-          "steps). Needs ≥ 10 k frames and hours (see docs/models.md).\n"
-          "* Balloons, kites, birds and pump trucks are barely detected (few, small or thin "
-          "examples); person AP is low.\n"
-          "* The height head's errors are large for cranes (boom height varies with pose; the "
-          "manifest gives those classes `height_prior = false` anyway).\n"
-          "* Twin only: no real images, so the domain gap to a real camera is unknown.\n"]
+          ] + detector_shortfalls(r) + end_to_end_section(e2e)
     return "\n".join(L) + "\n"
 
 
-def depth_card(r: dict) -> str:
+def anchored_section(e2e: dict | None) -> list[str]:
+    rows = [(tag, name, v) for tag, res in (e2e or {}).items()
+            for name, v in res.get("anchored_depth", {}).items()]
+    if not rows:
+        return ["After the pipeline's scene anchoring: not measured yet.\n"]
+    out = ["## After the pipeline's own scene anchoring (what the unit measures with)\n",
+           "Every 10th frame of the end-to-end recordings (640×360, seed 7): the model's output "
+           "anchored to the site's ground by pipeline/anchoring.py, against the twin's depth "
+           "(1–400 m). Per frame: AbsRel (mean over pixels; a few pixels near the sky blow it "
+           "up) and the median pixel; per visible object, on its own mask pixels: the median "
+           "signed error (negative = read nearer).\n",
+           "| run | scenario | frames (anchor failed) | AbsRel anchored, median frame | median "
+           "pixel | best-fit AbsRel | objects | object signed error | object abs. error | "
+           "objects read nearer |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for tag, name, v in rows:
+        out.append(f"| {tag} | {name} | {v['frames']} ({v['anchor_failed']}) | "
+                   f"{f(v['absrel_anchored_mean'])} | {f(v['absrel_anchored_median_pixel'])} | "
+                   f"{f(v['absrel_aligned_mean'])} | {v['objects']} | "
+                   f"{f(v['object_signed_rel_error_median'])} | "
+                   f"{f(v['object_abs_rel_error_median'])} | "
+                   f"{f(v['object_read_nearer_share'], 2)} |")
+    return out + [""]
+
+
+def depth_card(r: dict, e2e: dict | None = None) -> str:
     c = r["config"]
     fp, q8 = r["fp32"], r["int8"]
+    w, h = c.get("input", [384, 216])
+    init = c.get("init_from") or {}
+    d_med = q8["heldout"]["absrel_aligned_median"] - fp["heldout"]["absrel_aligned_median"]
     L = [f"# twdepth-s — bundled relative-depth network (v{version(r)})\n", prelim(r),
          "## Files\n`twdepth-s.fp32.onnx` + `.json`, `twdepth-s.int8.onnx` + `.json`, checkpoint "
          "`checkpoints/depth.pt`.\n",
          "## Architecture\nU-Net: 4 strided encoder stages (24/40/64/96 ch, residual depthwise "
          "blocks) to stride 16, decoder of bilinear upsample + skip concat + conv to stride 2, "
          f"1×1 head, bilinear to the input size, softplus. **{r['params']:,} parameters.** Input "
-         "256×144 RGB/255 letterboxed; output `depth` [1,1,144,256] relative inverse depth (MiDaS "
-         "contract, manifest `kind = relative_inverse`).\n",
+         f"{w}×{h} RGB/255 letterboxed; output `depth` [1,1,{h},{w}] relative inverse depth "
+         "(MiDaS contract, manifest `kind = relative_inverse`).\n",
          "Loss: MiDaS scale-and-shift-invariant L1 on disparity 1/z (sky = 0; prediction and "
          "target each normalised per image by median and mean absolute deviation) + 0.5 × "
-         f"multi-scale gradient matching. AdamW, lr {c.get('lr')}, batch {c.get('batch')}, "
-         "h-flip, gain jitter.\n",
-         "History: v0 (2 500 steps, 28.8 min) used a free least-squares scale/shift in the loss; "
-         "its scale went negative and it learnt an *inverted* map (far = large), which scored "
-         "well on an alignment that allowed a negative scale but which the pipeline's anchoring "
-         "refused (\"no line with positive slope\"). This model is v0 with its output conv "
-         "negated, fine-tuned with the MiDaS loss above"
-         + (f" ({c['init_from']})" if c.get("init_from") else "") + ". The evaluation now "
-         "scores an inverted frame as AbsRel 1.0, and tests/test_models_verify.py checks the "
-         "sign on a twin frame.\n",
+         f"multi-scale gradient matching. AdamW, lr {c.get('lr')}, batch {c.get('batch')}; "
+         f"augmentation: {c.get('augment', 'h-flip, gain')}.\n",
+         "History: v0 (256×144, 2 500 steps) used a free least-squares scale/shift in the loss; "
+         "its scale went negative and it learnt an *inverted* map, which the pipeline's "
+         "anchoring refused. v0.1 = v0 with its output conv negated, fine-tuned 1 000 steps "
+         "with the MiDaS loss. This version starts from v0.1's weights"
+         + (f" (`{Path(init['checkpoint']).name}`, step {init.get('step')})" if init else "")
+         + f" at the larger input {w}×{h}: at 256×144 a boom one or two pixels wide smeared "
+         "into the sky. The evaluation scores an inverted frame 1.0 and "
+         "tests/test_models_verify.py checks the sign of every bundled depth model.\n",
          "## Training data\nThe same twin frames as the detector (seed "
          f"{TRAIN_SEED}, generator `{r.get('generator', '?')}`): **{c.get('train_frames')} "
-         f"frames**; the fine-tune: **{r.get('step')} steps**, "
-         f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on one thread of {cpu()} "
-         "(plus v0's 28.8 min).\n",
+         f"frames**; **{r.get('step')} steps** (schedule {c.get('total_steps')}), "
+         f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on one thread of {cpu()}, "
+         "shared with the detector's training.\n",
          "## Held-out scores (through the pipeline's DepthModel runner)\n"
          "AbsRel of depth after a per-frame least-squares scale/shift fit of the predicted "
          "inverse depth to the true inverse depth, over pixels with true depth 1–400 m, at the "
@@ -149,25 +230,22 @@ def depth_card(r: dict) -> str:
          f"| frames | {fp['heldout']['frames']} | {q8['heldout']['frames']} | {fp['named']['frames']} | {q8['named']['frames']} |",
          f"| **AbsRel (mean of frames)** | **{f(fp['heldout']['absrel_aligned_mean'])}** | **{f(q8['heldout']['absrel_aligned_mean'])}** | **{f(fp['named']['absrel_aligned_mean'])}** | **{f(q8['named']['absrel_aligned_mean'])}** |",
          f"| AbsRel (median of frames) | {f(fp['heldout']['absrel_aligned_median'])} | {f(q8['heldout']['absrel_aligned_median'])} | {f(fp['named']['absrel_aligned_median'])} | {f(q8['named']['absrel_aligned_median'])} |",
-         "", "Not yet measured: AbsRel after the perception pipeline's scene anchoring "
-         "(pipeline/anchoring.py) — the next step. Checked only that anchoring accepts it: "
-         "`towerwatch replay` of the first 120 frames of crane_breach (seed 0, 640×360) with "
-         "both INT8 models anchored 120 of 120 frames (v0: 0 of 120).\n",
+         ""] + anchored_section(e2e) + [
          "## Speed (ms per frame, 640×360 in, resize and map back to the frame included; shared "
          "machine — indicative)\n", "| | 1 thread | 2 threads | size |", "|---|---|---|---|",
          f"| FP32 | {fp['ms_1thr_640x360']} | {fp['ms_2thr_640x360']} | {fp['bytes'] / 2**20:.2f} MiB |",
          f"| INT8 | {q8['ms_1thr_640x360']} | {q8['ms_2thr_640x360']} | {q8['bytes'] / 2**20:.2f} MiB |",
-         "", "## What falls short\n* The aim is AbsRel ≤ 0.08: the median frame is near it "
-         "(FP32), the mean is not — a minority of frames (sky-heavy, night, haze) are far off. "
-         "(v0, inverted, measured with a sign-free alignment: mean 0.271 / median 0.084.)\n"
-         "* INT8 loses more than the detector does (median AbsRel "
-         f"{q8['heldout']['absrel_aligned_median'] - fp['heldout']['absrel_aligned_median']:+.3f} "
-         f"held-out, {q8['named']['absrel_aligned_median'] - fp['named']['absrel_aligned_median']:+.3f} "
-         "named): try entropy or percentile calibration, or keep the decoder's last convs float; "
-         "until then the FP32 depth model (1 MiB, ~10 ms) is the safer choice.\n"
-         "* 256×144 input: thin booms and distant people are a few pixels wide; edges smear "
-         "(the PPCDO's job to fix, partly). A 384×216 or 512×288 variant is worth measuring.\n"
-         "* Not yet measured after the pipeline's own scene anchoring.\n"]
+         "", "## What falls short\n"
+         f"* The aim is AbsRel ≤ {AIM_ABSREL}: held-out median frame "
+         f"{fp['heldout']['absrel_aligned_median']:.3f}, mean {fp['heldout']['absrel_aligned_mean']:.3f} "
+         "(FP32); sky-heavy, night and hazy frames are the worst.\n"
+         f"* INT8 costs {d_med:+.3f} of median AbsRel held-out. MinMax, Entropy and Percentile "
+         "calibration and keeping the last 8 convs float (`--float-last 8`) all left most of "
+         "the loss (docs/models.md), so the default config runs the FP32 depth model.\n"
+         "* Thin parts (booms, jibs, people far away) are still a few pixels wide and their "
+         "depth smears towards the sky; the pipeline pulls points smeared far behind an object "
+         "back to its fused depth (pipeline/gcdr.py `gate_far_tail`), which bounds the error "
+         "but reads the object nearer than it is (pessimistic).\n"]
     return "\n".join(L) + "\n"
 
 
@@ -184,13 +262,15 @@ def ppcdo_card(r: dict) -> str:
          "recordings). Contract: `points` [1,512,3] normalised → `offsets` [1,512,3].\n",
          "Loss: Chamfer (squared NN both ways) of refined pseudo vs exact + 0.1 × mean/std "
          "alignment of the encoder features of pseudo vs exact clouds (exact side detached).\n",
-         "## Training pairs\nPseudo cloud: the object's mask pixels lifted with twdepth-s **v0** "
-         "FP32 relative depth (the inverted one; the per-frame least-squares fit below absorbs "
-         "the sign, so the clouds are valid, but they should be rebuilt with v1) brought to metres by a least-squares fit of 1/z on the frame's "
-         "background pixels against true depth (a stand-in for scene anchoring). Exact cloud: an "
-         "independent sample of the same mask's pixels lifted with the renderer's depth. "
-         f"**{r.get('train_pairs')} training pairs**, **{r['step']} steps**, "
-         f"**{f((r.get('train_seconds') or 0) / 60, 1)} min**.\n",
+         "## Training pairs\nPseudo cloud: the object's mask pixels lifted with twdepth-s "
+         f"(`{(r.get('heldout_pairs_meta') or {}).get('depth_model', '?')}`, v0.2) relative depth, "
+         "brought to metres by a least-squares fit of 1/z on the frame's background pixels "
+         "against true depth (a stand-in for scene anchoring). Exact cloud: an independent "
+         "sample of the same mask's pixels lifted with the renderer's depth. Pairs come from "
+         "random scenes 5000+ of the training seed (not the image models' scenes). v0.1 "
+         "trained 390 steps on 695 pairs from depth v0; this version resumed it on pairs "
+         f"rebuilt with depth v0.2: **{r.get('train_pairs')} training pairs**, **{r['step']} "
+         f"steps** in all, **{f((r.get('train_seconds') or 0) / 60, 1)} min**.\n",
          "## Held-out Chamfer (m², through the pipeline's Ppcdo runner; paper: −32.23 %)\n",
          "Mean over pairs (dominated by a few far / sky-smeared clouds) and the median pair. "
          "Chamfer in m² (squared distances), pseudo clouds GCDR-rescaled to the exact median "
@@ -204,14 +284,13 @@ def ppcdo_card(r: dict) -> str:
                  f"| {f(v['change_pct'], 1)} % | {f(v.get('median_before_m2'))} | "
                  f"{f(v.get('median_after_m2'))} | {f(v.get('median_pair_change_pct'), 1)} % |")
     L += ["", f"Speed: {r['ms_2thr']} ms per object (2 threads).\n",
-          "## What falls short\n* 10 minutes of training on 695 pairs; the pseudo clouds "
-          "come from the preliminary depth model, so 'before' is poor and easy to improve.\n"
-          "* The mean is dominated by a few clouds whose mask pixels get sky-like depth (thin "
-          "tower-crane jibs and masts against the sky: depth tens of km after anchoring); a "
-          "pipeline would drop those points before PPCDO.\n"
-          "* The pairs were rendered with a newer twin generator than the image models' data "
-          "(commit in `heldout_pairs_meta` of models/eval.json; sim/dataset.py now also "
-          "generates spans) and one scene per split failed in the generator and was skipped.\n"
+          "## What falls short\n* The median pair improves by more than the paper's "
+          "−32.23 %, the mean less: a few clouds whose mask pixels get sky-like depth (thin "
+          "tower-crane jibs and masts against the sky, tens of km after anchoring) dominate it; "
+          "the pipeline pulls such points in before PPCDO (pipeline/gcdr.py `gate_far_tail`), "
+          "the pairs here do not.\n"
+          f"* {r.get('train_pairs')} pairs and {f((r.get('train_seconds') or 0) / 60, 0)} min "
+          "of training; tower cranes have 8 held-out pairs only.\n"
           "* Compare with the paper's −32.23 % only loosely: their real LiDAR vs ours exact "
           "twin depth of the same pixels, their KITTI objects vs our machines.\n"]
     return "\n".join(L) + "\n"
@@ -219,11 +298,12 @@ def ppcdo_card(r: dict) -> str:
 
 def main() -> int:
     r = json.loads((MODELS_DIR / "eval.json").read_text())
+    e2e = r.get("end_to_end")
     for key, fn, name in (("detector", detector_card, "twdet-s.md"),
                           ("depth", depth_card, "twdepth-s.md"),
                           ("ppcdo", ppcdo_card, "twppcdo-s.md")):
         if key in r:
-            (MODELS_DIR / name).write_text(fn(r[key]))
+            (MODELS_DIR / name).write_text(fn(r[key], e2e) if key != "ppcdo" else fn(r[key]))
             print("wrote", MODELS_DIR / name)
     return 0
 
