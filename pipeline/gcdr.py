@@ -414,11 +414,14 @@ def rescale_points(points, fused_depth: float, camera: Camera | None = None
     return origin + scale * (p - origin), scale
 
 
-FAR_TAIL_SPAN = 1.5
+FAR_TAIL_SPAN = 3.0
 """How far behind the fused depth an object's points may lie, in units of the object's larger
 box side at that depth (plus 3 σ): a boom leaning away from the camera reaches about as deep as
 it rises, so real points stay inside; pixels of thin parts seen against the sky, which a depth
-network pulls towards the sky by tens to hundreds of metres, do not."""
+network pulls towards the sky by tens to hundreds of metres, do not. Chosen on crane_breach
+frames 180-460 with the v0.2 models: at 1.5, 20 % of matched frames read more than 50 % too far
+from the wire (real boom points pulled in); at 3.0 none do, 7 % read 20-50 % too far, median
+error 53 %; without the gate 3 % read more than 50 % too far and the median error is 73 %."""
 
 
 def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,

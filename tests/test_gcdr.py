@@ -247,7 +247,7 @@ def test_anchor_lift_refine_chain_on_a_site():
 
 
 def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
-    from pipeline.gcdr import gate_far_tail
+    from pipeline.gcdr import FAR_TAIL_SPAN, gate_far_tail
     z = 100.0
     box = (300.0, 200.0, 340.0, 260.0)                     # 40 x 60 px
     rng = np.random.default_rng(0)
@@ -266,6 +266,6 @@ def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
     assert np.allclose(new_depth[30:45], z)
     assert np.allclose(out[:30], pts[:30]) and np.allclose(out[45:], pts[45:])
     # a point just inside the allowed span is real relief and stays
-    edge = CAM.unproject(uv[:1], np.array([z + 1.5 * side + 2.9]))
+    edge = CAM.unproject(uv[:1], np.array([z + FAR_TAIL_SPAN * side + 2.9]))
     assert gate_far_tail(edge, z, 1.0, box, CAM)[1] == 0
     assert gate_far_tail(pts, math.nan, 1.0, box, CAM)[1] == 0
