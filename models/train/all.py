@@ -99,6 +99,15 @@ def bundle_detector(results: dict) -> None:
     def score(det, fs):
         res = D.evaluate_runner(det.detect, fs)
         res["frames"] = len(fs)
+        if det.manifest.agnostic_nms_iou is not None:
+            # the network's own per-class figure, without the unit's one-object-per-machine pass
+            import dataclasses
+            shipped = det.manifest
+            det.manifest = dataclasses.replace(shipped, agnostic_nms_iou=None)
+            cw = D.evaluate_runner(det.detect, fs)
+            det.manifest = shipped
+            res["classwise_nms_only"] = {"mAP50": cw["mAP50"],
+                                         "machines_20_150m_mAP50": cw["machines_20_150m_mAP50"]}
         return res
 
     results["detector"] = _bundle_image_model(D, "detector.pt", DET_STEM, with_depth=False, score=score,

@@ -51,6 +51,13 @@ def detector_shortfalls(r: dict) -> list[str]:
                    f"after {r.get('step')} steps on {r.get('train_frames')} frames (v0.1: 0.496 "
                    "after 2 992 steps on 800). Which of more steps or more data helps most next "
                    "was not measured.")
+    cw = fp.get("classwise_nms_only")
+    if cw:
+        out.append(f"* Without the class-agnostic NMS the same network scores "
+                   f"{cw['machines_20_150m_mAP50']:.3f} on machines at 20–150 m (INT8 "
+                   f"{(q8.get('classwise_nms_only') or {}).get('machines_20_150m_mAP50', float('nan')):.3f}): "
+                   "where its best box has the wrong class, the agnostic pass removes the right "
+                   "one. The unit keeps the pass (one object per machine); per-class AP pays.")
     nm = r["fp32"]["named"]["machines_20_150m_mAP50"]
     out.append(f"* The named scenarios score lower than the random held-out scenes (machines "
                f"{nm:.3f}): their sites, poses and actions (a dump truck tipping, a crane "
@@ -142,6 +149,10 @@ def detector_card(r: dict, e2e: dict | None = None) -> str:
              f"{f(q8['heldout']['machines_20_150m_mAP50'])} | "
              f"{f(fp['named']['machines_20_150m_mAP50'])} | "
              f"{f(q8['named']['machines_20_150m_mAP50'])} |")
+    cw = [x.get("classwise_nms_only") for x in (fp["heldout"], q8["heldout"], fp["named"], q8["named"])]
+    if any(cw):
+        L.append("| without the class-agnostic NMS: mAP@0.5 / machines | " + " | ".join(
+            f"{f(c['mAP50'])} / {f(c['machines_20_150m_mAP50'])}" if c else "–" for c in cw) + " |")
     for cl in CLASSES:
         L.append(f"| AP {cl} (GTs {fp['heldout']['gt'][cl]} / {fp['named']['gt'][cl]}) | "
                  f"{f(fp['heldout']['AP50'][cl])} | {f(q8['heldout']['AP50'][cl])} | "

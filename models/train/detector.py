@@ -41,7 +41,7 @@ SIZE_RANGES = ((0.0, 64.0), (32.0, 160.0), (96.0, 1e9))   # max(w, h) in input p
 INPUT_W, INPUT_H = 512, 288
 CENTRE_RADIUS = 2.5
 NAME = "twdet-s"
-VERSION = "0.2.0"
+VERSION = "0.2.1"
 
 
 # ----------------------------------------------------------------------------------- network
