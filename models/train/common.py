@@ -195,6 +195,19 @@ def load_weights(path: str | Path, net) -> tuple[Any, dict]:
     return net.eval(), st
 
 
+def photometric(x, rng, bias: float = 0.0):
+    """Per-image gain 0.7-1.3, per-channel tint 0.9-1.1, a shift up to +/-``bias`` and Gaussian
+    noise of up to 0.03 on a (B, 3, H, W) batch in [0, 1]: the twin's lighting and sensors vary
+    less than a real camera's, so the networks see more than the renderer gives."""
+    import torch
+    n = x.shape[0]
+    gain = torch.from_numpy(rng.uniform(0.7, 1.3, (n, 1, 1, 1))).float()
+    tint = torch.from_numpy(rng.uniform(0.9, 1.1, (n, 3, 1, 1))).float()
+    shift = torch.from_numpy(rng.uniform(-bias, bias, (n, 1, 1, 1))).float()
+    noise = torch.from_numpy(rng.uniform(0.0, 0.03, (n, 1, 1, 1))).float()
+    return (x * gain * tint + shift + noise * torch.randn_like(x)).clamp(0, 1)
+
+
 def warmup_cosine_lr(step: int, cfg: dict) -> float:
     """Linear warm-up over ``cfg["warmup"]`` steps, then cosine down to 5 % of ``cfg["lr"]``."""
     w = cfg["warmup"]

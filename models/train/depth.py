@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
-                     load_checkpoint, load_weights, resume, setup, torch_or_exit, warmup_cosine_lr)
+                     load_checkpoint, load_weights, photometric, resume, setup, torch_or_exit,
+                     warmup_cosine_lr)
 from .data import DATA_DIR, iter_frames, load_frames
 
 torch = torch_or_exit()
@@ -246,12 +247,7 @@ def train(a) -> dict:
         flip = rng.random(len(idx)) < 0.5
         xb[flip] = xb[flip, :, ::-1]
         tb[flip] = tb[flip, :, ::-1]
-        x = to_tensor(xb)
-        n = len(idx)
-        gain = torch.from_numpy(rng.uniform(0.7, 1.3, (n, 1, 1, 1))).float()
-        tint = torch.from_numpy(rng.uniform(0.9, 1.1, (n, 3, 1, 1))).float()
-        noise = torch.from_numpy(rng.uniform(0.0, 0.03, (n, 1, 1, 1))).float()
-        x = (x * gain * tint + noise * torch.randn_like(x)).clamp(0, 1)
+        x = photometric(to_tensor(xb), rng)
         loss, parts = ssi_loss(net(x), torch.from_numpy(tb.astype(np.float32))[:, None])
         if not run.update(loss, parts, clip=5.0):
             break

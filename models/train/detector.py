@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
-                     load_weights, resume, setup, torch_or_exit, warmup_cosine_lr)
+                     load_weights, photometric, resume, setup, torch_or_exit, warmup_cosine_lr)
 from .data import CLASSES, DATA_DIR, load_frames
 
 torch = torch_or_exit()
@@ -308,14 +308,7 @@ def batch(fs, idx, rng, augment=True):
             imgs[k] = cv2.GaussianBlur(imgs[k], (3, 3), 0)
         tg.append(t)
     x = to_tensor(imgs)
-    if augment:
-        n = len(idx)
-        gain = torch.from_numpy(rng.uniform(0.7, 1.3, (n, 1, 1, 1))).float()
-        tint = torch.from_numpy(rng.uniform(0.9, 1.1, (n, 3, 1, 1))).float()
-        bias = torch.from_numpy(rng.uniform(-0.08, 0.08, (n, 1, 1, 1))).float()
-        noise = torch.from_numpy(rng.uniform(0.0, 0.03, (n, 1, 1, 1))).float()
-        x = (x * gain * tint + bias + noise * torch.randn_like(x)).clamp(0, 1)
-    return x, tg
+    return (photometric(x, rng, bias=0.08) if augment else x), tg
 
 
 # ----------------------------------------------------------------------------------- eval
