@@ -119,7 +119,8 @@ class GrowingFolder:
         self.count = self._count()
 
     def _count(self) -> int:
-        return len(list(self.folder.glob("scene_*[0-9].npz")))
+        from .data import scene_files
+        return len(scene_files(self.folder))
 
     def changed(self, step: int) -> bool:
         if not self.every or step == 0 or step % self.every:

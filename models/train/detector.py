@@ -26,6 +26,7 @@ import math
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
@@ -271,7 +272,6 @@ def zoom_crop(img, t, rng, max_zoom=2.0):
     """Zoom into a random window (1..max_zoom x), resized back to the input size: distant
     machines are a few pixels tall, so this is the cheap way to show the net more of them at
     many scales. Boxes are clipped to the window; mostly-cut boxes are dropped."""
-    import cv2
     h, w = img.shape[:2]
     z = float(rng.uniform(1.0, max_zoom))
     cw, ch = w / z, h / z
@@ -304,7 +304,6 @@ def batch(fs, idx, rng, augment=True):
         if augment and rng.random() < 0.5:
             imgs[k], t = zoom_crop(imgs[k], t, rng)
         if augment and rng.random() < 0.15:
-            import cv2
             imgs[k] = cv2.GaussianBlur(imgs[k], (3, 3), 0)
         tg.append(t)
     x = to_tensor(imgs)

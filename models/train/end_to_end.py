@@ -25,7 +25,7 @@ QUIET_SCENARIOS = ("birds_flyby", "traffic_far", "empty_day")
 OUT_DIR = REPO / "out" / "e2e"
 
 
-def towerwatch(*args: str, log=print) -> str:
+def towerwatch(*args: str) -> str:
     """One `towerwatch` command; its stdout. A failure raises with the command's stderr."""
     cmd = [sys.executable, "-m", "firmware_host.cli", *args]
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
