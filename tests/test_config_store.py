@@ -76,7 +76,7 @@ def test_corrupt_override_file_is_set_aside_not_fatal(unit_config: Path):
     store = ConfigStore(unit_config)
     assert store.config.alarm.raise_s == 0.5
     assert store.warnings and "overrides.json" in store.warnings[0]
-    assert list(state.glob("overrides.json.rejected-*"))
+    assert list(state.glob("overrides.rejected-*.json"))
 
 
 def test_missing_and_malformed_files_are_named(tmp_path: Path):
@@ -131,3 +131,151 @@ def test_atomic_write_replaces_whole_file(tmp_path: Path):
     atomic_write_text(target, "new")
     assert target.read_text() == "new"
     assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+# -- every check before the save; quarantine at start-up; faults instead of log lines -------------
+BAD_RULES = [
+    ({"alarm.clearance_rule": "no-such-rule"}, "unknown clearance rule"),
+    ({"alarm.clearance_rule": "osha-1926.1408-A-500"}, "not this line's 110 kV"),  # 350-500 kV row
+    ({"alarm": {"clearance_rule": "no-such-rule", "by_class": {"person": {"alarm_m": 3.0}}}},
+     "unknown clearance rule"),
+]
+
+
+@pytest.mark.parametrize("changes,reason", BAD_RULES)
+def test_a_rule_the_thresholds_cannot_use_is_refused_before_the_save(unit_config: Path, changes, reason):
+    """The schema accepts any rule name; the clearance selection runs inside validation, so the
+    change is refused with the key named and nothing is written, audited or applied."""
+    store = ConfigStore(unit_config)
+    store.apply({"alarm.clear_s": 4.0}, source="setup")
+    seen = []
+    store.on_change(lambda cfg, change: seen.append(change))
+    files = store.overrides_path.read_bytes(), store.audit_path.read_bytes()
+    with pytest.raises(ConfigError) as exc:
+        store.apply(changes, source="zenoh")
+    assert "alarm.clearance_rule" in str(exc.value) and reason in str(exc.value)
+    assert (store.overrides_path.read_bytes(), store.audit_path.read_bytes()) == files
+    assert store.config.alarm.clearance_rule == "auto" and seen == []
+    assert ConfigStore(unit_config).faults() == [], "the next start is clean"
+
+
+def test_a_rule_that_serves_the_line_is_accepted(unit_config: Path):
+    store = ConfigStore(unit_config)
+    store.apply({"alarm.clearance_rule": "osha-1926.1408-A-200"}, source="zenoh")
+    assert ConfigStore(unit_config).config.alarm.clearance_rule == "osha-1926.1408-A-200"
+
+
+def test_a_registered_check_refuses_before_anything_is_written(unit_config: Path):
+    store = ConfigStore(unit_config)
+
+    def listener_check(cfg):
+        if cfg.alarm.raise_s > 5:
+            raise ConfigError([f"alarm.raise_s: the policy refuses {cfg.alarm.raise_s:g} s"])
+    store.add_check(listener_check)
+    with pytest.raises(ConfigError, match="alarm.raise_s: the policy refuses 7 s"):
+        store.apply({"alarm.raise_s": 7.0}, source="modbus-tcp")
+    assert not store.overrides_path.exists() and not store.audit_path.exists()
+
+    def broken_check(cfg):
+        raise RuntimeError("boom")
+    store.add_check(broken_check, "broken")
+    with pytest.raises(ConfigError, match="broken: check failed: RuntimeError: boom"):
+        store.apply({"alarm.raise_s": 1.0}, source="zenoh")
+    assert not store.overrides_path.exists(), "a check that cannot judge refuses"
+
+
+def poison(unit_config: Path, overrides: dict) -> bytes:
+    state = unit_config.parent / "state"
+    state.mkdir(exist_ok=True)
+    raw = json.dumps(overrides).encode()
+    (state / "overrides.json").write_bytes(raw)
+    return raw
+
+
+def test_poisoned_overrides_are_quarantined_with_their_reason(unit_config: Path):
+    raw = poison(unit_config, {"alarm": {"clearance_rule": "no-such-rule", "raise_s": 2.0}})
+    store = ConfigStore(unit_config)
+    assert store.config.alarm.clearance_rule == "auto" and store.config.alarm.raise_s == 0.5, \
+        "runs on the operator's file"
+    assert not store.overrides_path.exists() and store.overrides == {}
+    (q,) = store.quarantined()
+    assert q.path.name.startswith("overrides.rejected-") and q.path.suffix == ".json"
+    assert q.path.read_bytes() == raw, "kept byte for byte as evidence"
+    assert "alarm.clearance_rule" in q.reason and "unknown clearance rule" in q.reason
+    reason_file = q.path.with_suffix(".reason").read_text()
+    assert "alarm.clearance_rule" in reason_file and "towerwatch config clear-quarantine" in reason_file
+    assert store.faults() == ["CONFIG_QUARANTINED"]
+    assert store.status()["quarantined"][0]["file"] == str(q.path)
+    audit = json.loads(store.audit_path.read_text().splitlines()[-1])
+    assert audit["event"] == "quarantined" and "alarm.clearance_rule" in audit["reason"]
+    # the fault outlives restarts until an operator clears it
+    again = ConfigStore(unit_config)
+    assert again.faults() == ["CONFIG_QUARANTINED"] and len(again.quarantined()) == 1
+    moved = again.clear_quarantine()
+    assert sorted(p.name for p in moved) == sorted([q.path.name, q.path.with_suffix(".reason").name])
+    assert all(p.parent.name == "rejected" and p.exists() for p in moved)
+    assert again.faults() == [] and store.faults() == [], "a running unit sees the clear too"
+    assert ConfigStore(unit_config).faults() == []
+
+
+def test_schema_invalid_and_legacy_quarantined_files_count(unit_config: Path):
+    poison(unit_config, {"alarm": {"raise_s": -1}})
+    store = ConfigStore(unit_config)
+    assert store.faults() == ["CONFIG_QUARANTINED"] and "alarm.raise_s" in store.quarantined()[0].reason
+    legacy = store.state_dir / "overrides.json.rejected-1700000000"
+    legacy.write_text("{}")
+    assert len(store.quarantined()) == 2
+    store.clear_quarantine()
+    assert store.faults() == [] and (store.state_dir / "rejected" / legacy.name).exists()
+
+
+def test_two_quarantines_in_one_second_keep_both(unit_config: Path):
+    poison(unit_config, {"alarm": {"clearance_rule": "a"}})
+    ConfigStore(unit_config)
+    poison(unit_config, {"alarm": {"clearance_rule": "b"}})
+    store = ConfigStore(unit_config)
+    reasons = sorted(q.reason for q in store.quarantined())
+    assert len(reasons) == 2 and "'a'" in reasons[0] and "'b'" in reasons[1]
+
+
+def test_no_quarantine_when_the_operators_file_fails_the_same_checks(unit_config: Path):
+    """Then the fault is the operator's, not the remote change's: the overrides stay."""
+    unit_config.write_text(unit_config.read_text().replace('clearance_rule = "auto"',
+                                                           'clearance_rule = "no-such-rule"'))
+    assert 'clearance_rule = "no-such-rule"' in unit_config.read_text()
+    poison(unit_config, {"alarm": {"raise_s": 2.0}})
+    store = ConfigStore(unit_config)
+    assert store.overrides_path.exists() and store.quarantined() == []
+    assert any("alarm.clearance_rule" in w for w in store.warnings)
+
+
+def test_recheck_quarantines_what_a_later_check_refuses(unit_config: Path):
+    poison(unit_config, {"alarm": {"raise_s": 9.0}})
+    store = ConfigStore(unit_config)
+    assert store.config.alarm.raise_s == 9.0
+
+    def policy(cfg):
+        if cfg.alarm.raise_s >= 5:
+            raise ConfigError(["alarm.raise_s: too slow for the policy"])
+    store.add_check(policy)
+    assert store.recheck() is True
+    assert store.config.alarm.raise_s == 0.5 and store.faults() == ["CONFIG_QUARANTINED"]
+    assert "too slow" in store.quarantined()[0].reason
+    assert store.recheck() is False
+
+
+def test_a_listener_failing_after_the_save_is_the_fault_config_not_applied(unit_config: Path):
+    store = ConfigStore(unit_config)
+    calls = []
+
+    def flaky(cfg, change):
+        calls.append(cfg.alarm.raise_s)
+        if cfg.alarm.raise_s == 2.0:
+            raise RuntimeError("policy would not take it")
+    store.on_change(flaky)
+    store.apply({"alarm.raise_s": 2.0}, source="zenoh")
+    assert json.loads(store.overrides_path.read_text()) == {"alarm": {"raise_s": 2.0}}, "saved"
+    assert store.faults() == ["CONFIG_NOT_APPLIED"]
+    assert "policy would not take it" in store.status()["not_applied"][0]
+    store.apply({"alarm.raise_s": 1.0}, source="zenoh")
+    assert calls == [2.0, 1.0] and store.faults() == [], "cleared by a change that applies"

@@ -241,6 +241,8 @@ INVALID_SETS = [
     (b'{"alarm.bogus": 1}', "alarm.bogus"),
     (b'{"unit.state_dir": "/tmp"}', "unit.state_dir"),
     (b'{"links.zenoh.enabled": false}', "links.zenoh.enabled"),
+    (b'{"alarm.clearance_rule": "no-such-rule"}', "alarm.clearance_rule"),
+    (b'{"alarm.clearance_rule": "osha-1926.1408-A-500"}', "alarm.clearance_rule"),
     (b'[1, 2]', "JSON object"),
     (b'"alarm.raise_s=1"', "JSON object"),
     (b'{}', "JSON object"),
@@ -264,6 +266,24 @@ def test_invalid_sets_get_reply_err_and_change_nothing(unit: SimpleNamespace, wa
     assert unit.store.overrides_path.read_bytes() == overrides
     assert unit.store.audit_path.read_bytes() == audit
     assert unit.store.config == before
+
+
+def test_unknown_clearance_rule_is_refused_and_the_next_start_is_clean(unit: SimpleNamespace,
+                                                                        watcher: zenoh.Session):
+    """The seam of issue 15: the schema accepts any rule name, the threshold computation does
+    not. It runs inside validation, so the plain client gets reply_err naming the key,
+    overrides.json is byte-identical and a restart is clean."""
+    assert get_replies(watcher, f"{unit.base}/config", payload=b'{"alarm.raise_s": 0.75}')[0][0]
+    overrides = unit.store.overrides_path.read_bytes()
+    (ok, body, _), = get_replies(watcher, f"{unit.base}/config",
+                                 payload=b'{"alarm.clearance_rule": "no-such-rule"}')
+    assert not ok and body["schema"] == "towerwatch.error/1"
+    assert body["problems"] and all(p.startswith("alarm.clearance_rule:") for p in body["problems"])
+    assert "unknown clearance rule 'no-such-rule'" in body["error"]
+    assert unit.store.overrides_path.read_bytes() == overrides
+    assert unit.store.config.alarm.clearance_rule == "auto"
+    reopened = ConfigStore(unit.cfg_path)
+    assert reopened.faults() == [] and reopened.config.alarm.raise_s == 0.75
 
 
 def malformed_payloads(n: int, rng: random.Random) -> Iterator[bytes]:
