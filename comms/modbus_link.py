@@ -320,7 +320,8 @@ class ModbusLink(Link):
     acknowledges events up to ``seq``.
 
     State keys read from ``publish("state", ...)`` (all optional; a missing one reads as n/a):
-    ``faults`` (list of StatusBit names), ``unit_level`` (0..3 or a level name), ``nearest``
+    ``faults`` (list of fault names: register_map.FAULT_BITS gives each its bit in 30002 or
+    30025), ``unit_level`` (0..3 or a level name), ``nearest``
     ({distance_m, d_low_m, hazard_class, track_id} or None), ``track_count``,
     ``last_event_seq``, ``last_event_time``, ``fps``, ``latency_ms`` (a number, or the
     Health.snapshot() statistics: p90 is shown), ``temperatures`` ({cpu_c, camera_c}; or
@@ -354,7 +355,8 @@ class ModbusLink(Link):
         self._voltage_kv = voltage_kv
         # what the input registers are computed from
         self._heartbeat = 0
-        self._faults = 0
+        self._faults = 0            # 30002 as the unit's faults set it (link-set bits added on read)
+        self._faults2 = 0           # 30025
         self._unit_level = 0
         self._tracks: dict[Any, tuple[str | None, int]] = {}
         self._snapshot: dict[str, Any] = {}
@@ -460,11 +462,9 @@ class ModbusLink(Link):
 
     def _apply_state(self, state: dict[str, Any]) -> None:
         with self._lock:
-            faults = 0
-            for name in state.get("faults") or ():
-                bit = rm.StatusBit.__members__.get(str(name).upper(), rm.StatusBit.OTHER_FAULT)
-                if bit not in (rm.StatusBit.STATE_STALE, rm.StatusBit.WRITES_UNLOCKED):
-                    faults |= 1 << bit
+            names = state.get("faults") or ()
+            words = rm.fault_words(names if isinstance(names, (list, tuple)) else (names,))
+            faults = words["status"]
             comms = _dict(state.get("comms"))
             if comms.get("storage_ok") is False:
                 faults |= 1 << rm.StatusBit.STORAGE_FULL
@@ -472,6 +472,7 @@ class ModbusLink(Link):
                    if k != self.name):
                 faults |= 1 << rm.StatusBit.LINK_DOWN
             self._faults = faults
+            self._faults2 = words["status2"]
             level = _level(state.get("unit_level"))
             if level is not None:
                 self._unit_level = level
@@ -584,6 +585,7 @@ class ModbusLink(Link):
         rm.put(ir, P("warning_threshold_dm"), _num(thr.get("warning")))
         rm.put(ir, P("notice_threshold_dm"), _num(thr.get("notice")))
         rm.put(ir, P("map_version"), rm.MAP_VERSION)
+        rm.put(ir, P("status2"), self._faults2)
         rm.put(self._hr, rm.point(rm.HOLDING, "acknowledge"), self._acked_seq)
 
     def _refresh_config(self) -> None:

@@ -26,7 +26,7 @@ from enum import IntEnum
 from pathlib import Path
 from typing import Any, Iterable
 
-MAP_VERSION = 1
+MAP_VERSION = 2  # 2: 30025 status2 appended; 30001-30024 unchanged
 
 INPUT = "input"
 HOLDING = "holding"
@@ -76,8 +76,58 @@ STATUS_BIT_TEXT = {
     StatusBit.WRITES_UNLOCKED: "a master (TCP or RTU) holds write access (40001)",
     StatusBit.DEPTH_ANCHOR_FAILED: "the depth map could not be anchored to the site: distances are"
                                    " less certain (wider sigma) until it is",
-    StatusBit.OTHER_FAULT: "a fault without a bit of its own; the unit's log and Zenoh state name it",
+    StatusBit.OTHER_FAULT: "a fault without a bit of its own in 30002 or 30025 (newer software);"
+                           " the unit's log and Zenoh state name it",
 }
+
+
+class StatusBit2(IntEnum):
+    """Bits of the second status register (30025), for fault names that found no free bit in
+    30002. Same rules: set while the condition holds, none latches, names as in state["faults"]."""
+
+    CONFIG_QUARANTINED = 0
+    CONFIG_NOT_APPLIED = 1
+    HAZARD_UNMEASURED = 2
+    DETECTIONS_CAPPED = 3
+
+
+STATUS2_BIT_TEXT = {
+    StatusBit2.CONFIG_QUARANTINED: "a remote override file was refused at start-up and set aside"
+                                   " (`state_dir/overrides.rejected-*.json`): the unit runs on the"
+                                   " operator's file; set until an operator clears it"
+                                   " (`towerwatch config clear-quarantine`)",
+    StatusBit2.CONFIG_NOT_APPLIED: "an accepted and saved config change could not be applied live:"
+                                   " the unit runs on the previous values until a later change"
+                                   " applies or it restarts",
+    StatusBit2.HAZARD_UNMEASURED: "a hazard is in view that cannot be ranged: it raises no"
+                                  " distance alarm, and it is not reported as safe",
+    StatusBit2.DETECTIONS_CAPPED: "a frame reached the per-frame detection cap: objects beyond it"
+                                  " were not tracked or ranged",
+}
+
+# Link-set bits: the Modbus link sets them itself; a fault name never does.
+LINK_BITS = (StatusBit.STATE_STALE, StatusBit.WRITES_UNLOCKED)
+# fault name (as in state["faults"]) -> (status register point name, bit)
+FAULT_BITS: dict[str, tuple[str, int]] = {
+    **{b.name: ("status", int(b)) for b in StatusBit if b not in LINK_BITS},
+    **{b.name: ("status2", int(b)) for b in StatusBit2},
+}
+STATUS_REGISTERS = ("status", "status2")
+_LINK_BIT_NAMES = frozenset(b.name for b in LINK_BITS)
+
+
+def fault_words(names: Iterable[Any]) -> dict[str, int]:
+    """The status bitfields for a list of fault names: {"status": .., "status2": ..}. A name
+    without a bit of its own sets OTHER_FAULT (30002 bit 14); the link-set names (STATE_STALE,
+    WRITES_UNLOCKED) are ignored: only the Modbus link itself sets those bits."""
+    words = dict.fromkeys(STATUS_REGISTERS, 0)
+    for name in names:
+        key = str(name).upper()
+        if key in _LINK_BIT_NAMES:
+            continue
+        register, bit = FAULT_BITS.get(key, ("status", int(StatusBit.OTHER_FAULT)))
+        words[register] |= 1 << bit
+    return words
 
 
 class AlarmBit(IntEnum):
@@ -177,7 +227,7 @@ class Point:
     writable: bool = False
     config_key: str | None = None  # holding registers that map to a config key
     command: bool = False      # unlock / acknowledge: written alone, never mixed with others
-    bits: str | None = None    # "status" | "alarm" | "enables": the register is a bitfield
+    bits: str | None = None    # "status" | "status2" | "alarm" | "enables": a bitfield
 
     @property
     def width(self) -> int:
@@ -314,6 +364,8 @@ INPUT_POINTS: tuple[Point, ...] = (
     _ir(22, "notice_threshold_dm", "u16", "NOTICE threshold in force; 0 = unknown", unit="m",
         scale=0.1, na=0),
     _ir(23, "map_version", "u16", f"version of this register map (now {MAP_VERSION})"),
+    _ir(24, "status2", "u16", "second status bitfield, see Status bits 2 (map version 2 on)",
+        bits="status2"),
 )
 
 HOLDING_POINTS: tuple[Point, ...] = (
@@ -546,6 +598,7 @@ def markdown_table() -> str:
                          f"{_range(p)} | {_na(p)} | {p.access} | {key} | {p.description} |")
         lines.append("")
     lines += _bits_table("Status bits (30002)", StatusBit, STATUS_BIT_TEXT)
+    lines += _bits_table("Status bits 2 (30025)", StatusBit2, STATUS2_BIT_TEXT)
     lines += _bits_table("Active-alarm bits (30004)", AlarmBit, ALARM_BIT_TEXT)
     lines += _bits_table("Enable bits (40016)", EnableBit, ENABLE_BIT_TEXT)
     lines += ["#### Hazard class codes (30009)", "", "| code | class | also | active-alarm bit |",

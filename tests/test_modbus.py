@@ -97,7 +97,8 @@ def no_tracebacks(caplog) -> None:
 
 
 KNOWN_STATE = {
-    "faults": ["CAMERA_MOVED", "CONFIG_UNVERIFIED_RULE", "NOT_A_FAULT"],
+    "faults": ["CAMERA_MOVED", "CONFIG_UNVERIFIED_RULE", "NOT_A_FAULT", "CONFIG_QUARANTINED",
+               "HAZARD_UNMEASURED"],
     "unit_level": 2,
     "nearest": {"distance_m": 7.25, "d_low_m": 6.13, "hazard_class": "excavator", "track_id": 17},
     "track_count": 3,
@@ -114,6 +115,7 @@ UNIT_EVENT = {"seq": 41, "time": 1765432100.2, "scope": "unit", "track_id": 17,
 EXPECTED = {  # engineering values the client must decode after KNOWN_STATE and the two events
     (rm.INPUT, "status"): (1 << rm.StatusBit.CAMERA_MOVED) | (1 << rm.StatusBit.CONFIG_UNVERIFIED_RULE)
                           | (1 << rm.StatusBit.OTHER_FAULT),
+    (rm.INPUT, "status2"): (1 << rm.StatusBit2.CONFIG_QUARANTINED) | (1 << rm.StatusBit2.HAZARD_UNMEASURED),
     (rm.INPUT, "unit_level"): 2,
     (rm.INPUT, "active_alarms"): 0b11011,  # NOTICE, WARNING, UNACKNOWLEDGED, MACHINERY
     (rm.INPUT, "nearest_distance_m"): 7.25,
@@ -381,6 +383,59 @@ def test_multi_register_write_is_all_or_nothing(make_link, client, store, servic
     t = store.config.alarm.thresholds
     assert (t.alarm_m, t.warning_m, t.notice_m) == pytest.approx((4.6, 6.6, 9.6))
     assert len(store.audit_path.read_text().splitlines()) == len(before[1].splitlines()) + 1
+
+
+def test_a_write_a_listener_would_refuse_is_an_exception_and_changes_nothing(make_link, client, store,
+                                                                             services):
+    """Checks registered by the unit's listeners run inside validation, before the save: over
+    Modbus such a refusal is exception 03 and overrides.json stays byte-identical. (No holding
+    register can make the clearance-rule selection fail: the rule and the voltage are not
+    writable, and an explicit threshold cannot be unset; so a listener's check stands in.)"""
+    def policy_check(cfg):
+        if cfg.alarm.hysteresis_m > cfg.alarm.warning_margin_m:
+            raise ConfigError([f"alarm.hysteresis_m: {cfg.alarm.hysteresis_m:g} m is more than the "
+                               f"WARNING margin {cfg.alarm.warning_margin_m:g} m"])
+    store.add_check(policy_check)
+    link, port = make_link()
+    c = client(port)
+    unlock(c)
+    before = files(store)
+    hr_before = c.read_holding_registers(3, count=N_CONFIG, device_id=UNIT).registers
+    rr = c.write_register(rm.point(rm.HOLDING, "hysteresis_dm").address, 30, device_id=UNIT)  # 3 m > 2 m
+    assert rr.isError() and rr.exception_code == 3, rr
+    assert services.calls[-1][0] == {"alarm.hysteresis_m": 3.0}, "it reached the validator"
+    assert files(store) == before and store.config.alarm.hysteresis_m == 0.5
+    assert c.read_holding_registers(3, count=N_CONFIG, device_id=UNIT).registers == hr_before
+    assert not c.write_register(rm.point(rm.HOLDING, "hysteresis_dm").address, 15, device_id=UNIT).isError()
+    assert store.config.alarm.hysteresis_m == pytest.approx(1.5)
+
+
+def test_config_faults_have_their_own_status2_bits(make_link, client):
+    """The fault names the config store publishes map to 30025, generic over state["faults"]."""
+    link, port = make_link()
+    c = client(port)
+    P = partial(rm.point, rm.INPUT)
+    link.publish("state", {"faults": ["CONFIG_QUARANTINED"]})
+    assert read_point(c, P("status2")) == 1 << rm.StatusBit2.CONFIG_QUARANTINED
+    assert not read_point(c, P("status")) & (1 << rm.StatusBit.OTHER_FAULT), "a bit of its own"
+    link.publish("state", {"faults": ["CONFIG_NOT_APPLIED", "DETECTIONS_CAPPED", "CAMERA_LOST"]})
+    assert read_point(c, P("status2")) == (1 << rm.StatusBit2.CONFIG_NOT_APPLIED) | (
+        1 << rm.StatusBit2.DETECTIONS_CAPPED)
+    assert read_point(c, P("status")) == 1 << rm.StatusBit.CAMERA_LOST
+    link.publish("state", {"faults": ["STATE_STALE", "WRITES_UNLOCKED"]})
+    assert read_point(c, P("status2")) == 0 and read_point(c, P("status")) == 0, \
+        "the link's own bits are never set by a fault name"
+    link.publish("state", {"faults": []})
+    assert read_point(c, P("status2")) == 0
+
+
+def test_every_fault_name_has_one_bit():
+    assert set(rm.FAULT_BITS) >= {"CONFIG_QUARANTINED", "CONFIG_NOT_APPLIED", "HAZARD_UNMEASURED",
+                                  "DETECTIONS_CAPPED", "CAMERA_LOST", "OTHER_FAULT"}
+    assert len(set(rm.FAULT_BITS.values())) == len(rm.FAULT_BITS)
+    assert all(b in rm.STATUS2_BIT_TEXT for b in rm.StatusBit2)
+    assert max(rm.StatusBit2) < 16 and rm.fault_words(["no_such"]) == {
+        "status": 1 << rm.StatusBit.OTHER_FAULT, "status2": 0}
 
 
 def test_writing_back_what_was_read_pins_nothing(make_link, client, store, services):
@@ -865,7 +920,7 @@ def fuzz(make_link, store, caplog, frames: int, batch: int = 500) -> None:
             failures += [r for r in asyncio.run(run_batch(chunk)) if r]
             assert check.connect()  # after each batch the unit still answers a proper request
             rr = check.read_input_registers(0, count=rm.TABLE_SIZE[rm.INPUT], device_id=UNIT)
-            assert not rr.isError() and rr.registers[rm.point(rm.INPUT, "map_version").address] == 1
+            assert not rr.isError() and rr.registers[rm.point(rm.INPUT, "map_version").address] == rm.MAP_VERSION
             assert not check.read_holding_registers(0, count=rm.TABLE_SIZE[rm.HOLDING],
                                                     device_id=UNIT).isError()
             check.close()
