@@ -1,73 +1,79 @@
-"""`towerwatch eval REC --results DIR [--json]`: score a replay against the recording's truth.
+"""`towerwatch eval`: score replays against the twin's truth, frame by frame (firmware_host.scoring).
 
-distance: per matched object and frame, |d − d_true| / d_true, d taken over the same elements the
-truth measures (conductors and towers) with each wire on its nominal curve (the twin's wires hang
-there; alarms use the sag envelope's worst case instead), banded by the object's range from the
-camera;
-alarms: a true breach is the truth distance under the ALARM threshold for ≥ 1 s; it is alarmed
-when the unit level is ALARM within 1 s of the breach starting; a false alarm is a unit entry into
-ALARM whose ALARM period (± 2 s) never had a truth object within the ALARM threshold + 1 m;
-detection: recall / precision of boxes at IoU ≥ 0.5.
+    towerwatch eval REC --results DIR [--config UNIT.toml] [--json]
+    towerwatch eval --suite config/eval/heldout.toml [--config UNIT.toml] [--work DIR]
+                    [--oracle-boxes] [--oracle-depth] [--json]
+
+A suite is a TOML list of runs (scenario, seed, size, optionally frames). Each run is rendered by
+the twin, replayed by the unit as configured (the product path: the config's models, by default
+the bundled ones) and scored; one table comes out, scenario x figures, with a pooled row.
+The oracle flags are a diagnostic of the geometry, never a headline: the table says which inputs
+it ran on. docs/evaluation.md says what each figure means and which seeds are held out.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import time
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from comms.atomic_file import atomic_write_text
 from comms.config_store import ConfigStore, load_clearance_file
 from pipeline.clearance import thresholds_for
-from pipeline.schema import ConfigError
+from pipeline.perception import ALARM_HAZARDS
+from pipeline.schema import ConfigError, Node, Problems
 from pipeline.site import load_site_text
 from sim.recording import Recording, RecordingError
 
-from .config_cmd import DEFAULT_CONFIG
+from . import scoring
 from .models_loader import load_hazard_classes
-from .processing import ALARM_HAZARDS
+from .replay import add_model_arguments
 
-RANGE_BANDS = ((0, 10), (10, 40), (40, 80), (80, 120), (120, 1e9))
-BREACH_MIN_S = 1.0
-ALARM_WITHIN_S = 1.0
-FALSE_ALARM_TOLERANCE_M = 1.0
-FALSE_ALARM_WINDOW_S = 2.0
+SUITE_SCHEMA = "towerwatch.eval-suite/1"
+REPO = Path(__file__).resolve().parents[1]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("eval", help="score replay results against a recording's truth")
-    p.add_argument("recording")
-    p.add_argument("--results", required=True, help="the folder `towerwatch replay --out` wrote")
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config (alarm thresholds)")
-    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("eval", help="score replay results (or a suite of runs) against the twin's truth")
+    p.add_argument("recording", nargs="?", help="recording folder (with --results)")
+    p.add_argument("--results", help="the folder `towerwatch replay --out` wrote")
+    p.add_argument("--suite", help="a suite TOML (config/eval/heldout.toml): render, replay and score each run")
+    add_model_arguments(p)
+    p.add_argument("--work", default=str(REPO / "out" / "eval"),
+                   help="suite: where recordings (kept and reused) and results go")
+    p.add_argument("--max-frames", type=int, default=None, help="suite: at most this many frames per run")
+    p.add_argument("--json", action="store_true", help="print JSON (a list of runs with --suite)")
+    p.add_argument("--save", help="suite: also write {suite, inputs, runs, pooled} as JSON to this file")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if bool(args.suite) == bool(args.recording):
+        print("eval: give a recording with --results, or --suite FILE", file=sys.stderr)
+        return 2
+    if args.suite:
+        return run_suite(args)
+    if not args.results:
+        print("eval: --results DIR is required with a recording", file=sys.stderr)
+        return 2
     try:
-        rec = Recording(args.recording)
-        store = ConfigStore(args.config, state_dir=Path(args.results) / "state")
-        site = load_site_text(rec.site_text or "", str(Path(args.recording) / "site.toml"))
-        results = _read_jsonl(Path(args.results) / "results.jsonl")
-        events = _read_jsonl(Path(args.results) / "events.jsonl")
+        score = score_run(Path(args.recording), Path(args.results), args.config)
     except (RecordingError, ConfigError, OSError, ValueError) as exc:
         print(f"eval: {exc}", file=sys.stderr)
         return 2
-    table = load_clearance_file()
-    alarm_m = lambda cls: thresholds_for(store.config.alarm, table, site.voltage_kv, cls).alarm_m  # noqa: E731
-    classes = load_hazard_classes()
-    alarmable = {name for name, c in classes.items() if c.hazard in ALARM_HAZARDS}
-    score = evaluate(rec, results, events, alarm_m, site.camera.pose.centre, alarmable)
     if args.json:
-        print(json.dumps(score, indent=2))
+        print(json.dumps(public(score), indent=2))
     else:
-        _print(score)
+        print_table([score], inputs=score.get("inputs", "unknown"))
     return 0
 
 
+# -- one run ---------------------------------------------------------------------------------------
 def _read_jsonl(path: Path) -> list[dict]:
     rows = []
     with open(path) as fh:
@@ -80,164 +86,272 @@ def _read_jsonl(path: Path) -> list[dict]:
     return rows
 
 
-def iou(a, b) -> float:
-    x1, y1 = max(a[0], b[0]), max(a[1], b[1])
-    x2, y2 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+def score_run(rec_path: Path, results_dir: Path, config: str | Path) -> dict[str, Any]:
+    """Score one replay folder against its recording under the config's thresholds."""
+    rec = Recording(rec_path)
+    if not rec.truth_by_seq:
+        raise ValueError(f"{rec_path}: the recording has no truth.jsonl to score against")
+    store = ConfigStore(config, state_dir=results_dir / "state")
+    site = load_site_text(rec.site_text or "", str(rec_path / "site.toml"))
+    results = {r["seq"]: r for r in _read_jsonl(results_dir / "results.jsonl") if "seq" in r}
+    events = _read_jsonl(results_dir / "events.jsonl")
+    table = load_clearance_file()
+    classes = load_hazard_classes()
+
+    def thresholds(cls: str) -> scoring.LevelThresholds:
+        t = thresholds_for(store.config.alarm, table, site.voltage_kv, cls)
+        return scoring.LevelThresholds(t.alarm_m, t.warning_m, t.notice_m)
+
+    def alarmable(cls: str) -> bool:  # an unknown class is a hazard, as in the unit
+        return cls in classes and classes[cls].hazard in ALARM_HAZARDS or cls not in classes
+
+    last = max(results) if results else 0
+    frames = [(e.seq, e.t) for e in rec.frame_index if e.seq <= last]
+    score = scoring.evaluate(frames, rec.truth_by_seq, results, events, scoring.SiteElements.of(site),
+                             thresholds, alarmable, site.camera.pose.centre)
+    meta = rec.meta.get("source") or {}
+    score.update({"recording": str(rec_path), "scenario": meta.get("scenario", rec_path.name),
+                  "seed": meta.get("seed"), "inputs": _inputs_of(results_dir)})
+    return score
 
 
-def match(truth_objs: list[dict], result_objs: list[dict], min_iou: float = 0.5) -> list[tuple[dict, dict]]:
-    """Oracle runs carry the truth id; otherwise greedy by IoU."""
-    pairs = []
-    by_id = {o.get("truth_id"): o for o in result_objs if o.get("truth_id") is not None}
-    if by_id:
-        return [(t, by_id[t["id"]]) for t in truth_objs if t.get("id") in by_id]
-    cand = sorted(((iou(t["box2d"], r["box2d"]), i, j) for i, t in enumerate(truth_objs)
-                   for j, r in enumerate(result_objs)), reverse=True)
-    used_t, used_r = set(), set()
-    for v, i, j in cand:
-        if v < min_iou:
-            break
-        if i not in used_t and j not in used_r:
-            used_t.add(i)
-            used_r.add(j)
-            pairs.append((truth_objs[i], result_objs[j]))
-    return pairs
+def _inputs_of(results_dir: Path) -> str:
+    p = results_dir / "inputs.json"
+    if p.exists():
+        try:
+            return json.loads(p.read_text()).get("inputs", "unknown")
+        except (OSError, json.JSONDecodeError):
+            pass
+    return "unknown"
 
 
-@dataclass
-class Interval:
-    start: float
-    end: float
+def public(score: dict[str, Any]) -> dict[str, Any]:
+    """The score without the scorer's raw rows."""
+    return {k: v for k, v in score.items() if not k.startswith("_")}
 
 
-def _level_timeline(events: list[dict]) -> list[tuple[float, str]]:
-    return [(e["time"], e["level"]) for e in events if e.get("scope") == "unit"]
+# -- the suite -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SuiteRun:
+    scenario: str
+    seed: int
+    size: tuple[int, int] | None
+    frames: int | None
+
+    @property
+    def tag(self) -> str:
+        size = f"-{self.size[0]}x{self.size[1]}" if self.size else ""
+        return f"{self.scenario}-s{self.seed}{size}" + (f"-f{self.frames}" if self.frames else "")
 
 
-def _alarm_intervals(timeline: list[tuple[float, str]], t_end: float) -> list[Interval]:
-    out, start = [], None
-    for t, level in timeline:
-        if level == "ALARM" and start is None:
-            start = t
-        elif level != "ALARM" and start is not None:
-            out.append(Interval(start, t))
-            start = None
-    if start is not None:
-        out.append(Interval(start, t_end + 1e9))
-    return out
-
-
-def evaluate(rec: Recording, results: list[dict], events: list[dict], alarm_m, camera_centre,
-             alarmable: set[str] | None = None) -> dict[str, Any]:
-    """``alarmable``: the classes whose breaches count (default all); others (birds) are scored
-    for distance and detection only."""
-    truth = rec.truth_by_seq
-    rows_by_seq = {r["seq"]: r for r in results}
-    times = {e.seq: e.t for e in rec.frame_index}
-    rel_errors: list[tuple[float, float]] = []  # (error, range)
-    tp = fp = fn = 0
-    per_object: dict[Any, list[tuple[float, float, str]]] = {}  # id -> [(t, d_true, class)]
-    for seq, row in sorted(rows_by_seq.items()):
-        t_objs = [o for o in truth.get(seq, {}).get("objects", []) if o.get("visible") and o.get("box2d")]
-        for o in truth.get(seq, {}).get("objects", []):
-            if o.get("nearest") and (alarmable is None or o.get("class") in alarmable):
-                per_object.setdefault(o["id"], []).append((times.get(seq, row["t"]), o["nearest"]["distance"], o["class"]))
-        r_objs = row.get("objects", [])
-        pairs = match(t_objs, r_objs)
-        tp += len(pairs)
-        fn += len(t_objs) - len(pairs)
-        fp += len(r_objs) - len(pairs)
-        for t_obj, r_obj in pairs:
-            d_true = t_obj["nearest"]["distance"]
-            dists = r_obj.get("distances") or {}
-            ds = [v.get("nominal_m", v["distance_m"]) for k, v in dists.items()
-                  if k in t_obj.get("distances", {}) and v.get("nominal_m", v["distance_m"]) is not None]
-            if not ds or d_true <= 0:
+def load_suite(path: str | Path) -> tuple[str, list[SuiteRun]]:
+    """Read a suite file; a ConfigError names every bad key (``runs[2].seed``)."""
+    from sim.scenario import ScenarioError, resolve
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError([f"cannot read the suite: {exc.strerror}"], str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"not valid TOML: {exc}"], str(path)) from None
+    problems = Problems()
+    root = Node(data, "", problems)
+    root.string("schema", SUITE_SCHEMA, choices=(SUITE_SCHEMA,))
+    name = root.string("name", path.stem)
+    root.string("description", "")
+    runs = []
+    for node in root.tables("runs", min_count=1):
+        scenario = node.string("scenario")
+        seed = node.integer("seed", min=0)
+        size = node.vector("size", 2, None, unit="pixels") if node.has("size") else None
+        if size is not None and not all(v >= 16 and v == int(v) for v in size):
+            node.fail("size", "[width, height] in whole pixels, each at least 16", size)
+            size = None
+        frames = node.integer("frames", None, min=1) if node.has("frames") else None
+        node.finish()
+        if scenario is not None:
+            try:
+                resolve(scenario)
+            except ScenarioError as exc:
+                problems.add(node.key_path("scenario"), str(exc))
                 continue
-            rng = float(np.linalg.norm(np.asarray(t_obj["box3d"]["center"]) - np.asarray(camera_centre)))
-            rel_errors.append((abs(min(ds) - d_true) / d_true, rng))
-    distance = _distance_summary(rel_errors)
-
-    t_end = max(times.values()) if times else 0.0
-    t_begin = min(times.values()) if times else 0.0
-    timeline = _level_timeline(events)
-    alarm_iv = _alarm_intervals(timeline, t_end)
-    breaches, alarmed, delays = 0, 0, []
-    for oid, series in per_object.items():
-        for b in _breaches(series, alarm_m(series[0][2])):
-            breaches += 1
-            hit = [max(0.0, iv.start - b.start) for iv in alarm_iv
-                   if iv.start <= b.start + ALARM_WITHIN_S and iv.end >= b.start]
-            if hit:
-                alarmed += 1
-                delays.append(min(hit))
-    false = 0
-    for iv in alarm_iv:
-        lo, hi = iv.start - FALSE_ALARM_WINDOW_S, iv.end + FALSE_ALARM_WINDOW_S
-        close = any(lo <= tt <= hi and d <= alarm_m(cls) + FALSE_ALARM_TOLERANCE_M
-                    for series in per_object.values() for tt, d, cls in series)
-        false += 0 if close else 1
-    entries = alarm_iv
-    hours = max(t_end - t_begin, 1e-9) / 3600.0
-    return {
-        "recording": str(rec.path),
-        "frames": len(rows_by_seq),
-        "distance": distance,
-        "alarms": {"breaches": breaches, "alarmed": alarmed,
-                   "recall": (alarmed / breaches) if breaches else None,
-                   "median_time_to_alarm_s": float(np.median(delays)) if delays else None,
-                   "max_time_to_alarm_s": float(max(delays)) if delays else None,
-                   "alarm_entries": len(entries), "false_alarms": false,
-                   "false_alarms_per_hour": false / hours, "hours": hours},
-        "detection": {"recall": tp / (tp + fn) if tp + fn else None,
-                      "precision": tp / (tp + fp) if tp + fp else None,
-                      "true_positives": tp, "false_positives": fp, "false_negatives": fn},
-    }
+        if scenario is not None and seed is not None:
+            runs.append(SuiteRun(scenario, int(seed), tuple(int(v) for v in size) if size is not None else None,
+                                 int(frames) if frames else None))
+    root.finish()
+    problems.raise_if_any(str(path))
+    return name or path.stem, runs
 
 
-def _breaches(series: list[tuple[float, float, str]], threshold: float) -> list[Interval]:
-    out, start, last = [], None, None
-    for t, d, _ in series:
-        if d < threshold:
-            start = t if start is None else start
-            last = t
-        elif start is not None:
-            if last - start >= BREACH_MIN_S:
-                out.append(Interval(start, last))
-            start = None
-    if start is not None and last - start >= BREACH_MIN_S:
-        out.append(Interval(start, last))
-    return out
+def render(run: SuiteRun, work: Path, with_depth: bool) -> Path:
+    """The run's recording, rendered once and reused while its source matches."""
+    from sim.scenario import load
+    from sim.twin import Twin
+    rec = work / "rec" / run.tag
+    meta = rec / "meta.json"
+    if meta.exists():
+        try:
+            m = json.loads(meta.read_text())
+            if m.get("source", {}).get("seed") == run.seed and (m.get("has_depth") or not with_depth):
+                return rec
+        except (OSError, json.JSONDecodeError):
+            pass
+    Twin(load(run.scenario), seed=run.seed, size=run.size).write(rec, frames=run.frames, with_depth=with_depth)
+    return rec
 
 
-def _distance_summary(errors: list[tuple[float, float]]) -> dict[str, Any]:
-    def stats(e: np.ndarray) -> dict[str, Any]:
-        if len(e) == 0:
-            return {"n": 0, "median_rel_error": None, "p90_rel_error": None}
-        return {"n": int(len(e)), "median_rel_error": float(np.median(e)), "p90_rel_error": float(np.percentile(e, 90))}
-
-    e = np.asarray([x for x, _ in errors])
-    r = np.asarray([y for _, y in errors])
-    out = stats(e)
-    out["by_range"] = {}
-    for lo, hi in RANGE_BANDS:
-        sel = (r >= lo) & (r < hi)
-        if sel.any():
-            out["by_range"][f"{lo:g}-{hi:g}" if hi < 1e8 else f"{lo:g}+"] = stats(e[sel])
-    return out
+def inputs_label(args: argparse.Namespace) -> str:
+    if args.oracle_boxes or args.oracle_depth:
+        parts = [p for p, on in (("truth boxes", args.oracle_boxes), ("truth depth", args.oracle_depth)) if on]
+        return "ORACLE (" + " + ".join(parts) + "): a diagnostic of the geometry, not the product"
+    named = [f"{k} {getattr(args, k)}" for k in ("detector", "depth", "ppcdo") if getattr(args, k, None)]
+    if named:
+        return "product path with " + ", ".join(named) + ("" if args.no_config_models else " (the rest from the config)")
+    return "product path (the config's models)"
 
 
-def _print(score: dict[str, Any]) -> None:
-    d, a, det = score["distance"], score["alarms"], score["detection"]
-    fmt = lambda v, p=".3f": "n/a" if v is None else format(v, p)  # noqa: E731
-    print(f"{score['recording']}: {score['frames']} frames")
-    print(f"distance   median rel error {fmt(d['median_rel_error'])}  p90 {fmt(d['p90_rel_error'])}  (n={d['n']})")
-    for band, s in d["by_range"].items():
-        print(f"  {band:>8} m  median {fmt(s['median_rel_error'])}  p90 {fmt(s['p90_rel_error'])}  (n={s['n']})")
-    print(f"alarms     breaches {a['breaches']}  alarmed {a['alarmed']}  recall {fmt(a['recall'], '.2f')}  "
-          f"median time to alarm {fmt(a['median_time_to_alarm_s'], '.2f')} s  false alarms {a['false_alarms']} "
-          f"({a['false_alarms_per_hour']:.1f}/h)")
-    print(f"detection  recall {fmt(det['recall'])}  precision {fmt(det['precision'])}")
+def replay_run(rec: Path, out: Path, args: argparse.Namespace, progress=None) -> None:
+    from .replay import build_processor, replay
+    ns = argparse.Namespace(**{**vars(args), "out": str(out)})
+    recording = Recording(rec)
+    out.mkdir(parents=True, exist_ok=True)
+    proc = build_processor(ns, recording)
+    replay(recording, proc, out, max_frames=args.max_frames, video=False, progress=progress)
+    (out / "inputs.json").write_text(json.dumps({"inputs": inputs_label(args),
+                                                 "config": str(args.config)}) + "\n")
+
+
+class Progress:
+    """One line on stderr: [####......] run k/n scenario frame i/m."""
+
+    def __init__(self, n_runs: int, stream=sys.stderr, width: int = 30):
+        self.n, self.stream, self.width = n_runs, stream, width
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self._last = 0.0
+
+    def show(self, k: int, label: str, done: int = 0, total: int = 0, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < (0.2 if self.tty else 10.0):
+            return
+        self._last = now
+        frac = (k + (done / total if total else 0.0)) / max(self.n, 1)
+        bar = "#" * int(round(frac * self.width))
+        line = f"[{bar:<{self.width}}] {k + 1}/{self.n} {label}" + (f" {done}/{total}" if total else "")
+        self.stream.write(("\r" + line + "\x1b[K") if self.tty else line + "\n")
+        self.stream.flush()
+
+    def end(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def run_suite(args: argparse.Namespace) -> int:
+    try:
+        name, runs = load_suite(args.suite)
+        ConfigStore(args.config, state_dir=Path(args.work) / "state")  # a bad config fails before rendering
+    except ConfigError as exc:
+        print(f"eval: {exc}", file=sys.stderr)
+        return 2
+    work = Path(args.work)
+    label = inputs_label(args)
+    tag = "oracle-" + ("b" if args.oracle_boxes else "") + ("d" if args.oracle_depth else "") \
+        if (args.oracle_boxes or args.oracle_depth) else "product"
+    bar = Progress(len(runs))
+    scores = []
+    for k, r in enumerate(runs):
+        bar.show(k, f"{r.scenario} seed {r.seed}: rendering", force=True)
+        try:
+            rec = render(r, work, with_depth=args.oracle_depth)
+            out = work / "results" / tag / r.tag
+            replay_run(rec, out, args, progress=lambda i, n, k=k, r=r: bar.show(k, f"{r.scenario} seed {r.seed}: replay", i, n))
+            bar.show(k, f"{r.scenario} seed {r.seed}: scoring", force=True)
+            s = score_run(rec, out, args.config)
+        except (RecordingError, ConfigError, OSError, ValueError) as exc:
+            bar.end()
+            print(f"eval: {r.tag}: {exc}", file=sys.stderr)
+            return 2
+        s["scenario"], s["seed"], s["inputs"] = r.scenario, r.seed, label
+        scores.append(s)
+    bar.end()
+    if args.save:
+        doc = {"suite": str(args.suite), "name": name, "config": str(args.config), "inputs": label,
+               "runs": [public(s) for s in scores], "pooled": public(pooled(scores))}
+        atomic_write_text(args.save, json.dumps(doc, indent=1) + "\n", mode=0o644)
+    if args.json:
+        print(json.dumps([public(s) for s in scores], indent=2))
+    else:
+        print(f"suite {name} ({args.suite}), config {args.config}")
+        print_table(scores, inputs=label)
+    return 0
+
+
+# -- output ----------------------------------------------------------------------------------------
+def pooled(scores: list[dict[str, Any]]) -> dict[str, Any]:
+    """The suite's totals: alarm counts and seconds summed; distance figures over every
+    actor-frame of every run (not a mean of medians)."""
+    a = [s["alarms"] for s in scores]
+    conf = {x: {y: sum(s["confusion"][x][y] for s in a) for y in scoring.LEVELS} for x in scoring.LEVELS}
+    seconds = sum(s["seconds"] for s in scores)
+    false = sum(x["false_alarm_entries"] for x in a)
+    rows = [r for s in scores for r in s.get("_distance_rows", [])]
+    quiet = [s for s in scores if s["alarms"]["breaches"] == 0]
+    return {"scenario": "ALL", "seed": None, "frames": sum(s["frames"] for s in scores), "seconds": seconds,
+            "alarms": {"breaches": sum(x["breaches"] for x in a),
+                       "alarmed_within_1s": sum(x["alarmed_within_1s"] for x in a),
+                       "missed_breach_s": round(sum(x["missed_breach_s"] for x in a), 3),
+                       "over_alarm_s": round(sum(x["over_alarm_s"] for x in a), 3),
+                       "over_alarm_s_no_breach_scenes": round(sum(s["alarms"]["over_alarm_s"] for s in quiet), 3),
+                       "false_alarm_entries": false,
+                       "false_alarms_per_hour": false / (seconds / 3600.0) if seconds else None,
+                       "confusion": conf},
+            "distance": scoring.distance_scores(rows) if rows else None,
+            "detection": {"recall": _ratio(scores, "true_positives", "false_negatives"),
+                          "precision": _ratio(scores, "true_positives", "false_positives")}}
+
+
+def _ratio(scores, a: str, b: str) -> float | None:
+    x = sum(s["detection"][a] for s in scores)
+    y = sum(s["detection"][b] for s in scores)
+    return x / (x + y) if x + y else None
+
+
+def _f(v: Any, fmt: str = ".2f") -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+COLUMNS = ("scenario", "seed", "breach", "missed s", "over s", "false", "cover", "err med/p90 m",
+           "near med/p90 m (n)", "unsafe", "rel>=5m", "2σ cov", "det R/P")
+
+
+def table_row(s: dict[str, Any]) -> list[str]:
+    a, d, det = s["alarms"], s["distance"] or {}, s["detection"]
+    abs_e = d.get("abs_error_m") or {}
+    near = d.get("near_threshold") or {}
+    ne = near.get("abs_error_m") or {}
+    rel = d.get("rel_error_5m_plus") or {}
+    return [str(s.get("scenario")), _f(s.get("seed"), "d") if s.get("seed") is not None else "",
+            f"{a['alarmed_within_1s']}/{a['breaches']}", _f(a["missed_breach_s"], ".1f"),
+            _f(a["over_alarm_s"], ".1f"), str(a["false_alarm_entries"]),
+            f"{_f(d.get('coverage'), '.0%')} of {d.get('n', 0)}",
+            f"{_f(abs_e.get('median'))}/{_f(abs_e.get('p90'))}",
+            f"{_f(ne.get('median'))}/{_f(ne.get('p90'))} ({near.get('n', 0)})",
+            _f(d.get("unsafe_share"), ".0%"), _f(rel.get("median"), ".1%"), _f(d.get("sigma2_coverage"), ".0%"),
+            f"{_f(det.get('recall'))}/{_f(det.get('precision'))}"]
+
+
+def print_table(scores: list[dict[str, Any]], inputs: str, stream=None) -> None:
+    stream = stream or sys.stdout
+    rows = [table_row(s) for s in scores]
+    if len(scores) > 1:
+        rows.append(table_row(pooled(scores)))
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(COLUMNS)]
+    print(f"inputs: {inputs}", file=stream)
+    print("  ".join(c.ljust(w) for c, w in zip(COLUMNS, widths)), file=stream)
+    for r in rows:
+        print("  ".join(v.ljust(w) for v, w in zip(r, widths)), file=stream)
+    print("breach = alarmed within 1 s / true breaches; missed s = truth under clearance, unit not in ALARM; "
+          "over s = ALARM while every hazard > clearance + 2 m; false = ALARM entries with no hazard within "
+          "clearance + 2 m; cover = hazard-visible frames ranged; err = |operator distance - truth|; "
+          "near = true d < 2 x clearance; unsafe = read > 1 m farther than truth (docs/evaluation.md)",
+          file=stream)

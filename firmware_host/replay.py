@@ -73,8 +73,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def replay(rec: Recording, proc: UnitProcessor, out: Path, *, max_frames: int | None = None,
-           video: bool = True) -> dict:
+           video: bool = True, progress=None) -> dict:
+    """``progress(i, n)``: called after each frame (i done of n)."""
     writer = None
+    total = min(len(rec.frame_index), max_frames) if max_frames else len(rec.frame_index)
     times, dist, sigma, true_d = [], [], [], []
     n_frames, n_events = 0, 0
     levels_seen: dict[str, int] = {}
@@ -101,6 +103,8 @@ def replay(rec: Recording, proc: UnitProcessor, out: Path, *, max_frames: int | 
                     writer = _open_video(out / "annotated.mp4", rec.fps or 10.0, img.shape[1], img.shape[0])
                 writer.write(img)
             n_frames += 1
+            if progress is not None:
+                progress(n_frames, total)
     if writer is not None:
         writer.release()
     th = proc.thresholds(None)

@@ -38,10 +38,11 @@ def test_replay_writes_everything_and_eval_reads_it(tmp_path, capsys):
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 30
     for key in ("distance", "alarms", "detection"):
         assert key in score
-    assert {"median_rel_error", "p90_rel_error", "by_range"} <= set(score["distance"])
-    assert {"breaches", "alarmed", "recall", "median_time_to_alarm_s", "false_alarms",
-            "false_alarms_per_hour"} <= set(score["alarms"])
+    assert {"n", "coverage", "abs_error_m", "near_threshold", "by_range"} <= set(score["distance"])
+    assert {"breaches", "alarmed_within_1s", "missed_breach_s", "over_alarm_s", "false_alarm_entries",
+            "false_alarms_per_hour", "confusion"} <= set(score["alarms"])
     assert score["detection"]["recall"] == 1.0  # oracle boxes
+    assert score["distance"]["coverage"] > 0.9   # oracle boxes and depth range what is in view
 
 
 def test_replay_refuses_a_missing_recording(tmp_path, capsys):
@@ -62,9 +63,8 @@ def test_crane_breach_alarms_in_time_and_clears(tmp_path, capsys):
     score = replay_and_eval(rec, tmp_path / "out", capsys, "--oracle-boxes", "--oracle-depth", "--no-video")
     a = score["alarms"]
     print(json.dumps(score, indent=1))
-    assert a["breaches"] >= 1 and a["recall"] == 1.0
-    assert a["max_time_to_alarm_s"] <= 1.0
-    assert a["false_alarms"] == 0
+    assert a["breaches"] >= 1 and a["alarmed_within_1s"] == a["breaches"]
+    assert a["false_alarm_entries"] == 0
     events = [json.loads(x) for x in (tmp_path / "out" / "events.jsonl").read_text().splitlines()]
     unit = [e for e in events if e["scope"] == "unit"]
     assert unit[-1]["level"] != "ALARM", "the alarm clears after the crane retracts"
@@ -76,4 +76,4 @@ def test_negative_scenarios_raise_no_alarm(tmp_path, capsys, scenario):
     rec = record(tmp_path, scenario, size=(640, 360))
     score = replay_and_eval(rec, tmp_path / "out", capsys, "--oracle-boxes", "--oracle-depth", "--no-video")
     print(scenario, json.dumps(score["alarms"]))
-    assert score["alarms"]["alarm_entries"] == 0
+    assert score["alarms"]["alarm_entries"] == 0 and score["alarms"]["over_alarm_s"] == 0

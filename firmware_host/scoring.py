@@ -1,0 +1,364 @@
+"""Frame-level scoring of a replay against the twin's truth: what `towerwatch eval` reports.
+
+The scorer is built so that a unit which is always in ALARM, always silent, or never ranges
+anything cannot look good (docs/evaluation.md):
+
+* **alarms** are judged per frame. The true level of a frame is the worst level over the
+  alarmable actors' true distances to conductors and towers, against the thresholds the policy
+  uses for their class; the unit's level is the one its unit-scope events put it in. Missed-breach
+  seconds, over-alarm seconds (ALARM while every alarmable actor is farther than clearance + 2 m)
+  and false ALARM entries follow from the two timelines.
+* **distance** is scored on every frame in which an alarmable actor is visible. A frame in which
+  the unit reported no distance for it lowers the coverage; it never leaves the denominator.
+  The operator's distance (to the sag envelope: the one the alarm uses and Modbus carries) and
+  the nominal-curve one are both scored, with σ calibration and the unsafe share (the unit read
+  more than 1 m farther than the truth).
+* **keep-outs** are scored on their own and never make or excuse a breach.
+
+Everything here is pure: plain dicts in (truth rows, result rows, event rows), a dict out.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+LEVELS = ("NONE", "NOTICE", "WARNING", "ALARM")
+BREACH_MIN_S = 1.0          # a true breach is under the clearance for at least this long
+ALARM_WITHIN_S = 1.0        # ... and is alarmed when the unit is in ALARM within this of its start
+OVER_ALARM_MARGIN_M = 2.0   # ALARM while every actor is farther than clearance + this is over-alarm
+UNSAFE_M = 1.0              # reading farther than the truth by more than this is unsafe
+REL_ERROR_MIN_M = 5.0       # relative error only where the true distance is at least this
+NEAR_FACTOR = 2.0           # near-threshold band: true distance < NEAR_FACTOR x clearance
+DETECTION_IOU = 0.5         # detection recall / precision
+ASSOCIATION_IOU = 0.3       # a result box is "for" the visible actor it overlaps most, at least this
+RANGE_BANDS = ((0, 40), (40, 80), (80, 120), (120, 1e9))
+ALARM_ELEMENT_KINDS = ("conductor", "tower")
+
+
+@dataclass(frozen=True)
+class LevelThresholds:
+    """The true-level thresholds of one class (metres, on the true distance)."""
+
+    alarm_m: float
+    warning_m: float
+    notice_m: float
+
+    def level(self, d: float) -> int:
+        if not math.isfinite(d):
+            return 0
+        return 3 if d < self.alarm_m else 2 if d < self.warning_m else 1 if d < self.notice_m else 0
+
+
+@dataclass(frozen=True)
+class SiteElements:
+    """Element ids of the site by kind: which truth distances are alarm distances."""
+
+    conductors: tuple[str, ...]
+    towers: tuple[str, ...]
+    keepouts: tuple[str, ...]
+
+    @property
+    def alarm_ids(self) -> tuple[str, ...]:
+        return self.conductors + self.towers
+
+    @classmethod
+    def of(cls, site) -> "SiteElements":
+        return cls(tuple(c.id for c in site.conductors), tuple(t.id for t in site.towers),
+                   tuple(k.name for k in site.keepouts))
+
+
+def iou(a, b) -> float:
+    x1, y1 = max(a[0], b[0]), max(a[1], b[1])
+    x2, y2 = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def match(truth_objs: list[dict], result_objs: list[dict], min_iou: float = DETECTION_IOU) -> list[tuple[dict, dict]]:
+    """One-to-one pairs: by truth id where the run carries it (oracle boxes), else greedy IoU."""
+    by_id = {o.get("truth_id"): o for o in result_objs if o.get("truth_id") is not None}
+    if by_id:
+        return [(t, by_id[t["id"]]) for t in truth_objs if t.get("id") in by_id]
+    cand = sorted(((iou(t["box2d"], r["box2d"]), i, j) for i, t in enumerate(truth_objs)
+                   for j, r in enumerate(result_objs)), key=lambda c: c[0], reverse=True)
+    used_t, used_r, pairs = set(), set(), []
+    for v, i, j in cand:
+        if v < min_iou:
+            break
+        if i not in used_t and j not in used_r:
+            used_t.add(i)
+            used_r.add(j)
+            pairs.append((truth_objs[i], result_objs[j]))
+    return pairs
+
+
+def associate(truth_objs: list[dict], result_objs: list[dict]) -> dict[Any, list[dict]]:
+    """Each result object goes to the visible actor it overlaps most (IoU >= ASSOCIATION_IOU), or
+    to its truth id: one crane reported as two boxes is still ranged, by the nearer of the two."""
+    out: dict[Any, list[dict]] = {}
+    ids = {t["id"] for t in truth_objs}
+    for r in result_objs:
+        tid = r.get("truth_id")
+        if tid is None:
+            best = max(((iou(t["box2d"], r["box2d"]), t["id"]) for t in truth_objs),
+                       key=lambda c: c[0], default=(0.0, None))
+            tid = best[1] if best[0] >= ASSOCIATION_IOU else None
+        if tid is not None and tid in ids:
+            out.setdefault(tid, []).append(r)
+    return out
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def true_distance(obj: dict, ids: Iterable[str]) -> float:
+    """An actor's true distance to the nearest of ``ids`` (from its truth row)."""
+    dists = obj.get("distances") or {}
+    vals = [float(dists[k]) for k in ids if _finite(dists.get(k))]
+    return min(vals) if vals else math.inf
+
+
+def reported(objs: list[dict], ids: tuple[str, ...]) -> dict | None:
+    """What the unit reported for one actor: of its result objects, the one with the smallest
+    d_low to the ``ids`` elements (the one the unit acts on), with its operator distance (to the
+    sag envelope), its nearest nominal-curve distance and σ. None when no object has a distance."""
+    best = None
+    for o in objs:
+        dists = o.get("distances") or {}
+        elems = [dists[k] for k in ids if isinstance(dists.get(k), dict) and _finite(dists[k].get("distance_m"))]
+        if not elems:
+            continue
+        d_low = lambda e: e["d_low_m"] if _finite(e.get("d_low_m")) else e["distance_m"]  # noqa: E731
+        e = min(elems, key=d_low)
+        if best is None or d_low(e) < best["d_low"]:
+            nominal = min(x["nominal_m"] if _finite(x.get("nominal_m")) else x["distance_m"] for x in elems)
+            best = {"d": float(e["distance_m"]), "d_low": float(d_low(e)), "element": e.get("element"),
+                    "nominal": float(nominal),
+                    "sigma": float(e["sigma_m"]) if _finite(e.get("sigma_m")) else None}
+    return best
+
+
+def stats(values: Iterable[float]) -> dict[str, Any]:
+    v = np.asarray(list(values), float)
+    if len(v) == 0:
+        return {"n": 0, "median": None, "p90": None}
+    return {"n": int(len(v)), "median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
+
+
+def share(flags: list[bool]) -> dict[str, Any]:
+    return {"n": len(flags), "share": (float(np.mean(flags)) if flags else None)}
+
+
+def frame_durations(times: list[float]) -> list[float]:
+    """Each frame stands for the time until the next one (the last: the median step)."""
+    if not times:
+        return []
+    steps = np.diff(np.asarray(times, float))
+    med = float(np.median(steps)) if len(steps) else 0.1
+    # a gap in the recording is not time the unit was watched
+    steps = np.minimum(np.maximum(steps, 0.0), 3.0 * med) if len(steps) else steps
+    return [float(s) for s in steps] + [med]
+
+
+def unit_levels(events: list[dict], times: list[float]) -> list[int]:
+    """The unit level at each frame time, from the unit-scope events (level after the last
+    event at or before the frame)."""
+    unit = sorted((e for e in events if e.get("scope") == "unit" and _finite(e.get("time"))),
+                  key=lambda e: (e["time"], e.get("seq", 0)))
+    out, k, level = [], 0, 0
+    for t in times:
+        while k < len(unit) and unit[k]["time"] <= t + 1e-6:
+            name = unit[k].get("level")
+            level = LEVELS.index(name) if name in LEVELS else level
+            k += 1
+        out.append(level)
+    return out
+
+
+def _intervals(flags: list[bool]) -> list[tuple[int, int]]:
+    """[start, end) frame index runs where flags hold."""
+    out, start = [], None
+    for i, f in enumerate(flags):
+        if f and start is None:
+            start = i
+        elif not f and start is not None:
+            out.append((start, i))
+            start = None
+    if start is not None:
+        out.append((start, len(flags)))
+    return out
+
+
+def evaluate(frames: list[tuple[int, float]], truth: dict[int, dict], results: dict[int, dict],
+             events: list[dict], elements: SiteElements,
+             thresholds: Callable[[str], LevelThresholds], alarmable: Callable[[str], bool],
+             camera_centre=None) -> dict[str, Any]:
+    """Score one replay. ``frames``: (seq, capture time) of the frames scored, in order;
+    ``truth`` / ``results``: rows by seq; ``thresholds(class)``: the levels in force for a class;
+    ``alarmable(class)``: whether its distance can alarm (others are scored for detection only)."""
+    times = [t for _, t in frames]
+    dts = frame_durations(times)
+    unit = unit_levels(events, times)
+    th_cache: dict[str, LevelThresholds] = {}
+
+    def th(cls: str) -> LevelThresholds:
+        if cls not in th_cache:
+            th_cache[cls] = thresholds(cls)
+        return th_cache[cls]
+
+    true_level, near_margin = [], []            # per frame
+    series: dict[Any, list[tuple[int, float, str]]] = {}   # actor -> [(frame index, d_true, class)]
+    conf = {a: {b: 0 for b in LEVELS} for a in LEVELS}
+    dist_rows: list[dict] = []
+    keep_rows: list[dict] = []
+    tp = fp = fn = 0
+    tp_alarm = fn_alarm = 0
+    for i, (seq, _) in enumerate(frames):
+        objs = (truth.get(seq) or {}).get("objects", [])
+        row = results.get(seq) or {}
+        r_objs = [o for o in row.get("objects", []) if o.get("box2d")]
+        level, within_margin = 0, False
+        for o in objs:
+            if not alarmable(o.get("class")):
+                continue
+            d = true_distance(o, elements.alarm_ids)
+            t = th(o["class"])
+            level = max(level, t.level(d))
+            within_margin |= d <= t.alarm_m + OVER_ALARM_MARGIN_M
+            series.setdefault(o.get("id"), []).append((i, d, o["class"]))
+        true_level.append(level)
+        near_margin.append(within_margin)
+        conf[LEVELS[level]][LEVELS[unit[i]]] += 1
+
+        visible = [o for o in objs if o.get("visible") and o.get("box2d")]
+        pairs = match(visible, r_objs)
+        tp += len(pairs)
+        fn += len(visible) - len(pairs)
+        fp += len(r_objs) - len(pairs)
+        paired = {t["id"] for t, _ in pairs}
+        for o in visible:
+            if alarmable(o.get("class")):
+                tp_alarm += o["id"] in paired
+                fn_alarm += o["id"] not in paired
+        assoc = associate(visible, r_objs)
+        for o in visible:
+            if not alarmable(o.get("class")):
+                continue
+            d_true = true_distance(o, elements.alarm_ids)
+            if not math.isfinite(d_true):
+                continue
+            rep = reported(assoc.get(o["id"], []), elements.alarm_ids)
+            rng = None
+            if camera_centre is not None and (o.get("box3d") or {}).get("center") is not None:
+                rng = float(np.linalg.norm(np.asarray(o["box3d"]["center"], float) - np.asarray(camera_centre, float)))
+            dist_rows.append({"d_true": d_true, "rep": rep, "alarm_m": th(o["class"]).alarm_m, "range": rng})
+            if elements.keepouts:
+                k_true = true_distance(o, elements.keepouts)
+                if math.isfinite(k_true):
+                    keep_rows.append({"d_true": k_true, "rep": reported(assoc.get(o["id"], []), elements.keepouts),
+                                      "unit": unit[i]})
+
+    alarms = _alarm_scores(times, dts, unit, true_level, near_margin, series, th, conf)
+    return {"frames": len(frames), "seconds": float(sum(dts)), "alarms": alarms,
+            "distance": distance_scores(dist_rows), "_distance_rows": dist_rows,
+            "detection": {"iou": DETECTION_IOU,
+                          "recall": tp / (tp + fn) if tp + fn else None,
+                          "precision": tp / (tp + fp) if tp + fp else None,
+                          "alarmable_recall": tp_alarm / (tp_alarm + fn_alarm) if tp_alarm + fn_alarm else None,
+                          "true_positives": tp, "false_positives": fp, "false_negatives": fn},
+            "keepouts": _keepout_scores(keep_rows, elements.keepouts, dts and float(np.median(dts)))}
+
+
+def _alarm_scores(times, dts, unit, true_level, near_margin, series, th, conf) -> dict[str, Any]:
+    n = len(times)
+    breaches, alarmed, delays, missed_list = 0, 0, [], []
+    for actor, rows in series.items():
+        cls = rows[0][2]
+        under = [False] * n
+        for i, d, _ in rows:
+            under[i] = d < th(cls).alarm_m
+        for s, e in _intervals(under):
+            if sum(dts[s:e]) < BREACH_MIN_S - 1e-9:
+                continue
+            breaches += 1
+            t0 = times[s]
+            on = [times[i] - t0 for i in range(s, e) if unit[i] == 3]
+            if on and on[0] <= ALARM_WITHIN_S + 1e-9:
+                alarmed += 1
+            delays.append(on[0] if on else None)
+            if not on or on[0] > ALARM_WITHIN_S + 1e-9:
+                missed_list.append({"actor": actor, "class": cls, "start_s": round(t0 - times[0], 2),
+                                    "duration_s": round(sum(dts[s:e]), 2),
+                                    "alarm_after_s": None if not on else round(on[0], 2)})
+    missed_s = sum(dt for dt, tl, ul in zip(dts, true_level, unit) if tl == 3 and ul != 3)
+    over_s = sum(dt for dt, nm, ul in zip(dts, near_margin, unit) if ul == 3 and not nm)
+    alarm_iv = _intervals([u == 3 for u in unit])
+    false_entries = sum(1 for s, e in alarm_iv if not any(near_margin[s:e]))
+    seconds = float(sum(dts))
+    hours = seconds / 3600.0 if seconds > 0 else None
+    got = [d for d in delays if d is not None]
+    return {
+        "breaches": breaches, "alarmed_within_1s": alarmed,
+        "missed_breach_s": round(float(missed_s), 3), "over_alarm_s": round(float(over_s), 3),
+        "alarm_entries": len(alarm_iv), "false_alarm_entries": false_entries,
+        "false_alarms_per_hour": (false_entries / hours) if hours else None,
+        "alarm_s": round(float(sum(dt for dt, u in zip(dts, unit) if u == 3)), 3),
+        "true_alarm_s": round(float(sum(dt for dt, tl in zip(dts, true_level) if tl == 3)), 3),
+        "median_time_to_alarm_s": float(np.median(got)) if got else None,
+        "max_time_to_alarm_s": float(max(got)) if got else None,
+        "missed_breaches": missed_list, "confusion": conf, "hours": hours,
+    }
+
+
+def _distance_block(rows: list[dict]) -> dict[str, Any]:
+    ranged = [r for r in rows if r["rep"] is not None]
+    err = [r["rep"]["d"] - r["d_true"] for r in ranged]
+    nominal = [abs(r["rep"]["nominal"] - r["d_true"]) for r in ranged if math.isfinite(r["rep"]["nominal"])]
+    return {"n": len(rows), "ranged": len(ranged),
+            "coverage": (len(ranged) / len(rows)) if rows else None,
+            "abs_error_m": stats(abs(e) for e in err),
+            "nominal_abs_error_m": stats(nominal),
+            "signed_error_m": stats(err),
+            "unsafe_share": (float(np.mean([e > UNSAFE_M for e in err])) if err else None)}
+
+
+def distance_scores(rows: list[dict]) -> dict[str, Any]:
+    out = _distance_block(rows)
+    ranged = [r for r in rows if r["rep"] is not None]
+    out["unsafe_n"] = len(ranged)
+    near = [r for r in rows if r["d_true"] < NEAR_FACTOR * r["alarm_m"]]
+    out["near_threshold"] = _distance_block(near)
+    far = [r for r in ranged if r["d_true"] >= REL_ERROR_MIN_M]
+    out["rel_error_5m_plus"] = stats(abs(r["rep"]["d"] - r["d_true"]) / r["d_true"] for r in far)
+    out["nominal_rel_error_5m_plus"] = stats(abs(r["rep"]["nominal"] - r["d_true"]) / r["d_true"]
+                                             for r in far if math.isfinite(r["rep"]["nominal"]))
+    cov = [r["rep"]["sigma"] is not None and abs(r["rep"]["d"] - r["d_true"]) <= 2.0 * r["rep"]["sigma"]
+           for r in ranged]
+    out["sigma2_coverage"] = float(np.mean(cov)) if cov else None
+    out["sigma2_n"] = len(cov)
+    out["by_range"] = {}
+    for lo, hi in RANGE_BANDS:
+        band = [r for r in rows if r["range"] is not None and lo <= r["range"] < hi]
+        if band:
+            b = _distance_block(band)
+            out["by_range"][f"{lo:g}-{hi:g}" if hi < 1e8 else f"{lo:g}+"] = {
+                "n": b["n"], "coverage": b["coverage"], "abs_error_m": b["abs_error_m"]}
+    return out
+
+
+def _keepout_scores(rows: list[dict], names: tuple[str, ...], dt: float) -> dict[str, Any]:
+    """Keep-outs apart: how often a visible alarmable actor was inside one, the unit's level while
+    it was, and the error of the unit's keep-out distance."""
+    inside = [r for r in rows if r["d_true"] <= 0.0]
+    level_inside = {name: 0 for name in LEVELS}
+    for r in inside:
+        level_inside[LEVELS[r["unit"]]] += 1
+    block = _distance_block(rows)
+    return {"elements": list(names), "n": len(rows), "inside_frames": len(inside),
+            "inside_s": round(len(inside) * (dt or 0.0), 3), "unit_level_inside": level_inside,
+            "coverage": block["coverage"], "abs_error_m": block["abs_error_m"]}

@@ -1,0 +1,170 @@
+"""The frame-level scorer (firmware_host.scoring): bad units must score badly.
+
+Each test builds a truth timeline whose right answer is known by construction, then feeds the
+scorer a unit behaviour (always ALARM, silent, late, blind) and checks the figure that exposes it.
+"""
+from __future__ import annotations
+
+import pytest
+
+from firmware_host import scoring
+
+DT = 0.1
+TH = scoring.LevelThresholds(alarm_m=4.0, warning_m=6.0, notice_m=10.0)
+ELEMENTS = scoring.SiteElements(conductors=("A", "B"), towers=("T1",), keepouts=("yard",))
+BOX = [100.0, 100.0, 160.0, 180.0]
+
+
+def truth_rows(distances: list[float], keepout: list[float] | None = None, cls: str = "mobile_crane",
+               visible: bool = True) -> dict[int, dict]:
+    rows = {}
+    for i, d in enumerate(distances):
+        dist = {"A": d, "B": d + 5.0, "T1": d + 30.0, "yard": (keepout[i] if keepout else 50.0)}
+        rows[i + 1] = {"seq": i + 1, "objects": [{"id": 7, "class": cls, "visible": visible,
+                                                   "box2d": BOX if visible else None, "distances": dist,
+                                                   "box3d": {"center": [0.0, 60.0, 2.0]}}]}
+    return rows
+
+
+def frames(n: int) -> list[tuple[int, float]]:
+    return [(i + 1, 1000.0 + i * DT) for i in range(n)]
+
+
+def unit_event(t: float, level: str, seq: int = 1) -> dict:
+    return {"scope": "unit", "time": t, "level": level, "seq": seq}
+
+
+def result_rows(distances: list[float | None], sigma: float = 0.5, box=BOX) -> dict[int, dict]:
+    rows = {}
+    for i, d in enumerate(distances):
+        objs = []
+        if d is not None:
+            objs.append({"box2d": box, "class": "mobile_crane", "truth_id": None, "distances": {
+                "A": {"element": "A", "kind": "conductor", "distance_m": d, "nominal_m": d + 0.2,
+                      "sigma_m": sigma, "d_low_m": d - 2 * sigma},
+                "T1": {"element": "T1", "kind": "tower", "distance_m": d + 30, "nominal_m": d + 30,
+                       "sigma_m": sigma, "d_low_m": d + 30 - 2 * sigma}}})
+        rows[i + 1] = {"seq": i + 1, "objects": objs}
+    return rows
+
+
+def score(dist, events, results=None, keepout=None, cls="mobile_crane", alarmable=lambda c: c != "bird"):
+    n = len(dist)
+    return scoring.evaluate(frames(n), truth_rows(dist, keepout, cls), results or {}, events, ELEMENTS,
+                            lambda c: TH, alarmable)
+
+
+# 10 s safe (20 m), 2 s breach (3 m), 8 s safe again
+BREACH = [20.0] * 100 + [3.0] * 20 + [20.0] * 80
+
+
+def test_an_always_on_alarm_over_a_safe_recording_is_all_over_alarm_and_a_false_entry():
+    s = score([20.0] * 150, [unit_event(1000.0, "ALARM")])["alarms"]
+    assert s["over_alarm_s"] == pytest.approx(15.0)
+    assert s["false_alarm_entries"] == 1
+    assert s["breaches"] == 0
+    assert s["false_alarms_per_hour"] == pytest.approx(3600.0 / 15.0)
+    assert s["confusion"]["NONE"]["ALARM"] == 150
+
+
+def test_an_always_on_alarm_over_a_breach_scores_the_safe_time_as_over_alarm():
+    s = score(BREACH, [unit_event(1000.0, "ALARM")])["alarms"]
+    # alarmed (it was in ALARM at the breach), but every second the crane was > clearance + 2 m
+    # counts against it: 10 s before and 8 s after
+    assert s["breaches"] == 1 and s["alarmed_within_1s"] == 1
+    assert s["over_alarm_s"] == pytest.approx(18.0)
+    assert s["missed_breach_s"] == 0.0
+
+
+def test_a_silent_unit_over_a_breach_misses_it():
+    s = score(BREACH, [])["alarms"]
+    assert s["breaches"] == 1
+    assert s["alarmed_within_1s"] == 0
+    assert s["missed_breach_s"] == pytest.approx(2.0)
+    assert s["confusion"]["ALARM"]["NONE"] == 20
+    assert s["missed_breaches"][0]["alarm_after_s"] is None
+
+
+def test_a_late_alarm_is_not_within_1s_and_its_lag_is_missed_time():
+    ev = [unit_event(1000.0 + 115 * DT, "ALARM"), unit_event(1000.0 + 125 * DT, "NONE", 2)]
+    s = score(BREACH, ev)["alarms"]
+    assert s["alarmed_within_1s"] == 0
+    assert s["missed_breach_s"] == pytest.approx(1.5)
+    assert s["missed_breaches"][0]["alarm_after_s"] == pytest.approx(1.5)
+    # the ALARM held 0.5 s after the breach ended, while the crane was 20 m away
+    assert s["over_alarm_s"] == pytest.approx(0.5)
+    assert s["false_alarm_entries"] == 0
+
+
+def test_a_timely_alarm_that_clears_after_the_breach_scores_clean():
+    ev = [unit_event(1000.0 + 100 * DT, "ALARM"), unit_event(1000.0 + 120 * DT, "NOTICE", 2)]
+    s = score(BREACH, ev)["alarms"]
+    assert (s["breaches"], s["alarmed_within_1s"], s["false_alarm_entries"]) == (1, 1, 0)
+    assert s["missed_breach_s"] == 0.0 and s["over_alarm_s"] == 0.0
+    assert s["median_time_to_alarm_s"] == pytest.approx(0.0)
+
+
+def test_a_short_dip_under_the_clearance_is_not_a_breach_but_is_still_missed_time():
+    s = score([20.0] * 50 + [3.0] * 5 + [20.0] * 50, [])["alarms"]
+    assert s["breaches"] == 0
+    assert s["missed_breach_s"] == pytest.approx(0.5)
+
+
+def test_a_unit_that_never_ranges_scores_zero_coverage_not_no_error():
+    d = score(BREACH, [], results=result_rows([None] * len(BREACH)))["distance"]
+    assert d["n"] == len(BREACH)
+    assert d["coverage"] == 0.0
+    assert d["abs_error_m"]["n"] == 0
+    assert d["near_threshold"]["n"] == 20 and d["near_threshold"]["coverage"] == 0.0
+
+
+def test_distance_errors_sigma_coverage_and_unsafe_share():
+    n = len(BREACH)
+    # the unit reads 1.5 m too far on the breach frames (unsafe), exact elsewhere, and misses
+    # every 10th frame
+    reads = [None if i % 10 == 0 else (BREACH[i] + (1.5 if BREACH[i] < 5 else 0.0)) for i in range(n)]
+    d = score(BREACH, [], results=result_rows(reads, sigma=0.5))["distance"]
+    assert d["coverage"] == pytest.approx(0.9)
+    near = d["near_threshold"]
+    assert near["n"] == 20 and near["ranged"] == 18
+    assert near["abs_error_m"]["median"] == pytest.approx(1.5)
+    assert d["unsafe_share"] == pytest.approx(18 / 180)
+    assert d["sigma2_coverage"] == pytest.approx(162 / 180)      # |1.5| > 2 x 0.5 on 18 frames
+    assert d["nominal_abs_error_m"]["median"] == pytest.approx(0.2)
+    assert d["rel_error_5m_plus"]["n"] == 162 and d["rel_error_5m_plus"]["median"] == pytest.approx(0.0)
+
+
+def test_a_box_that_does_not_overlap_the_hazard_does_not_range_it():
+    elsewhere = [400.0, 10.0, 450.0, 40.0]
+    d = score(BREACH, [], results=result_rows(BREACH, box=elsewhere))["distance"]
+    assert d["coverage"] == 0.0
+
+
+def test_a_keepout_approach_is_neither_a_breach_nor_an_excuse():
+    dist = [20.0] * 100                       # always far from every wire and tower
+    keep = [30.0] * 40 + [0.0] * 30 + [30.0] * 30   # 3 s inside the keep-out
+    ev = [unit_event(1000.0 + 40 * DT, "ALARM"), unit_event(1000.0 + 70 * DT, "NONE", 2)]
+    s = score(dist, ev, keepout=keep)
+    assert s["alarms"]["breaches"] == 0
+    assert s["alarms"]["false_alarm_entries"] == 1       # not excused by the keep-out
+    assert s["alarms"]["over_alarm_s"] == pytest.approx(3.0)
+    k = s["keepouts"]
+    assert k["inside_frames"] == 30 and k["unit_level_inside"]["ALARM"] == 30
+
+
+def test_non_alarmable_actors_neither_breach_nor_count_for_distance():
+    s = score(BREACH, [unit_event(1000.0, "ALARM")], cls="bird")
+    assert s["alarms"]["breaches"] == 0
+    assert s["alarms"]["over_alarm_s"] == pytest.approx(20.0)
+    assert s["distance"]["n"] == 0
+
+
+def test_a_hidden_actor_still_counts_for_the_alarm_truth():
+    s = scoring.evaluate(frames(len(BREACH)), truth_rows(BREACH, visible=False), {}, [], ELEMENTS,
+                         lambda c: TH, lambda c: True)
+    assert s["alarms"]["breaches"] == 1 and s["alarms"]["missed_breach_s"] == pytest.approx(2.0)
+    assert s["distance"]["n"] == 0
+
+
+def test_true_levels_follow_the_thresholds():
+    assert [TH.level(d) for d in (3.9, 4.0, 5.9, 9.9, 10.0, float("inf"))] == [3, 2, 2, 1, 0, 0]
