@@ -7,8 +7,8 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
     python -m models.train.all --stages detector --minutes 60 --resume
 
 Stages: data, detector, depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
-unit over held-out named scenarios with the bundled INT8 models, then with the default config's
-INT8 detector + FP32 depth). Training stages resume from
+unit over the held-out suite config/eval/heldout.toml with the bundled config's models, scored
+frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
 model cards (models/*.md) quote them.
 """
@@ -194,9 +194,7 @@ def main(argv=None) -> int:
             print(json.dumps(part, indent=1), flush=True)
     if "e2e" in stages:
         from . import end_to_end
-        end_to_end.main(["--write", "--tag", "int8"])
-        end_to_end.main(["--write", "--tag", "default", "--depth",
-                         str(MODELS_DIR / f"{DEPTH_STEM}.fp32.json")])
+        end_to_end.main(["--write", "--tag", "default"])   # the held-out suite, bundled config
     return 0
 
 

@@ -83,28 +83,39 @@ def detector_shortfalls(r: dict) -> list[str]:
     return out
 
 
-def end_to_end_section(e2e: dict | None) -> list[str]:
-    """The unit end to end (models/train/end_to_end.py) with each measured model set."""
-    if not e2e:
+def heldout_section(suite: dict | None) -> list[str]:
+    """The unit end to end on the held-out suite (config/eval/heldout.toml), frame-level scores."""
+    if not suite:
         return ["## End to end\nNot measured yet (`python -m models.train.end_to_end --write`).\n"]
-    out = ["## End to end: the unit on held-out named scenarios\n",
-           "`python -m models.train.end_to_end`: `towerwatch sim` (seed 7) → `towerwatch replay` → "
-           "`towerwatch eval`. Distance error: the nearest-element distance of each matched "
-           f"object against the twin's truth, relative (aim median ≤ {AIM_E2E_REL:.0%}). "
-           "False alarms: ALARM entries with no object within the alarm distance + 1 m.\n"]
-    for tag, res in e2e.items():
-        out += [f"**{tag}** — models: `{' '.join(res['models'])}` ({res['measured_utc']})\n",
-                "| scenario | frames | detection recall / precision | distance median / p90 rel. "
-                "error (n) | alarm recall (breaches) | time to alarm s | false alarms |",
-                "|---|---|---|---|---|---|---|"]
-        for name, v in res["scenarios"].items():
-            out.append(f"| {name} | {v['frames']} | {f(v['detection_recall'], 2)} / "
-                       f"{f(v['detection_precision'], 2)} | {f(v['distance_median_rel_error'], 3)} / "
-                       f"{f(v['distance_p90_rel_error'], 2)} ({v['distance_n']}) | "
-                       f"{f(v['alarm_recall'], 2)} ({v['breaches']}) | "
-                       f"{f(v['median_time_to_alarm_s'], 1)} | {v['false_alarms']} |")
+    out = ["## End to end: the unit on the held-out suite\n",
+           "`towerwatch eval --suite config/eval/heldout.toml` (docs/evaluation.md): every bundled "
+           "scenario at a seed never used for training, tests or tuning, 640×360, scored frame by frame. "
+           "breach: alarmed within 1 s / true breaches; missed / over: seconds not in ALARM while the truth "
+           "is under the clearance / in ALARM while every hazard is farther than clearance + 2 m; "
+           "coverage: hazard-visible frames ranged; error: |operator distance − truth| in metres; near: "
+           "true distance < 2 × clearance; unsafe: read > 1 m farther than the truth. "
+           f"Aims: near-wire median ≤ 0.5 m, relative ≤ {AIM_E2E_REL:.0%}, coverage ≥ 95 %, 0 s over-alarm.\n"]
+    for tag, res in suite.items():
+        out += [f"**{tag}** — {res.get('inputs')}; models `{' '.join(res['models']) or 'of the bundled config'}` "
+                f"({res['measured_utc']})\n",
+                "| scenario | seed | frames | breach | missed s | over s | false entries | coverage (n) | "
+                "error median / p90 m | near median / p90 m (n) | unsafe | rel. ≥ 5 m | truth in ±2σ | "
+                "det. R / P |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for v in res["runs"] + [res["pooled"]]:
+            out.append(f"| {v['scenario']} | {v['seed'] if v['seed'] is not None else ''} | {v['frames']} | "
+                       f"{v['alarmed_within_1s']}/{v['breaches']} | {f(v['missed_breach_s'], 1)} | "
+                       f"{f(v['over_alarm_s'], 1)} | {v['false_alarm_entries']} | "
+                       f"{pct(v['coverage'])} ({v['distance_n']}) | {f(v['abs_error_median_m'], 2)} / "
+                       f"{f(v['abs_error_p90_m'], 2)} | {f(v['near_abs_error_median_m'], 2)} / "
+                       f"{f(v['near_abs_error_p90_m'], 2)} ({v['near_n']}) | {pct(v['unsafe_share'])} | "
+                       f"{pct(v['rel_error_5m_plus_median'])} | {pct(v['sigma2_coverage'])} | "
+                       f"{f(v['detection_recall'], 2)} / {f(v['detection_precision'], 2)} |")
         out.append("")
     return out
+
+
+def pct(x) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f} %"
 
 
 def detector_card(r: dict, e2e: dict | None = None) -> str:
@@ -174,12 +185,12 @@ def detector_card(r: dict, e2e: dict | None = None) -> str:
                                       ("calibration_frames", "reduce_range", "float_tail_nodes",
                                        "method", "per_channel") if k in r["quantize"]}) +
           " — calibration on 48 `towerwatch sim --dataset` recordings of the training seed.\n",
-          ] + detector_shortfalls(r) + end_to_end_section(e2e)
+          ] + detector_shortfalls(r) + heldout_section((e2e or {}).get("suite"))
     return "\n".join(L) + "\n"
 
 
 def anchored_section(e2e: dict | None) -> list[str]:
-    rows = [(tag, name, v) for tag, res in (e2e or {}).items()
+    rows = [(tag, name, v) for tag, res in ((e2e or {}).get("anchored") or {}).items()
             for name, v in res.get("anchored_depth", {}).items()]
     if not rows:
         return ["After the pipeline's scene anchoring: not measured yet.\n"]
@@ -309,7 +320,10 @@ def ppcdo_card(r: dict) -> str:
 
 def main() -> int:
     r = json.loads((MODELS_DIR / "eval.json").read_text())
-    e2e = r.get("end_to_end")
+    # anchored depth: measured on the seed-7 named recordings (old end_to_end runs or --anchored-depth)
+    anchored = {tag: {"anchored_depth": v.get("anchored_depth", {})} for tag, v in r.get("end_to_end", {}).items()}
+    anchored.update({tag: {"anchored_depth": v.get("scenarios", {})} for tag, v in r.get("anchored_depth", {}).items()})
+    e2e = {"suite": r.get("heldout_suite"), "anchored": anchored}
     for key, fn, name in (("detector", detector_card, "twdet-s.md"),
                           ("depth", depth_card, "twdepth-s.md"),
                           ("ppcdo", ppcdo_card, "twppcdo-s.md")):

@@ -1,12 +1,12 @@
-"""End-to-end scores of a model set: render held-out named scenarios with the twin, run the unit
-over them with `towerwatch replay`, and score them with `towerwatch eval` -- the same three
-commands an engineer would type, so the figures in the model cards are the product's own.
+"""End-to-end scores of a model set: the held-out suite (config/eval/heldout.toml) through
+`towerwatch eval --suite`, the command an engineer types, so the figures in the model cards are
+the product's own and scored frame by frame (docs/evaluation.md).
 
-No named scenario is ever drawn for training (training scenes are random ones of TRAIN_SEED), and
-the recordings here use their own seed, so these are held-out runs.
+    python -m models.train.end_to_end --write                  # the bundled config's models
+    python -m models.train.end_to_end --tag int8 --depth models/twdepth-s.int8.json --write
 
-    python -m models.train.end_to_end                         # the bundled INT8 models
-    python -m models.train.end_to_end --oracle-boxes          # bundled depth, truth boxes
+``--anchored-depth`` also measures the depth model after the pipeline's anchoring on the named
+scenarios at seed 7 (a tuning seed: a diagnostic of the depth model, not a held-out figure).
 """
 from __future__ import annotations
 
@@ -97,68 +97,65 @@ def anchored_depth(rec_path: Path, depth_manifest: str | Path, every: int = 10) 
             "object_read_nearer_share": float(np.mean([v < 0 for v in objects])) if objects else None}
 
 
-def score_scenario(name: str, tag: str, model_args: list[str], out: Path = OUT_DIR) -> dict:
-    rec = recording(name, out)
-    res = out / tag / name
-    t0 = time.perf_counter()
-    towerwatch("replay", str(rec), "--out", str(res), "--no-video", "--no-config-models",
-               *model_args)
-    seconds = time.perf_counter() - t0
-    score = json.loads(towerwatch("eval", str(rec), "--results", str(res), "--json"))
-    score["replay_seconds"] = round(seconds, 1)
-    score["recording"] = str(rec.relative_to(REPO))
-    return score
+HELDOUT_SUITE = REPO / "config" / "eval" / "heldout.toml"
 
 
-def summarise(scores: dict[str, dict]) -> dict:
-    """The figures the issue asks for: distance median error and alarm recall on the breach
-    scenarios, false alarms on the quiet ones."""
-    out = {}
-    for name, s in scores.items():
-        a, d, det = s["alarms"], s["distance"], s["detection"]
-        out[name] = {"distance_median_rel_error": d.get("median_rel_error"),
-                     "distance_p90_rel_error": d.get("p90_rel_error"), "distance_n": d.get("n"),
-                     "alarm_recall": a["recall"], "breaches": a["breaches"],
-                     "median_time_to_alarm_s": a["median_time_to_alarm_s"],
-                     "false_alarms": a["false_alarms"], "detection_recall": det["recall"],
-                     "detection_precision": det["precision"], "frames": s["frames"],
-                     "replay_seconds": s["replay_seconds"]}
-    return out
-
-
-def run(tag: str, model_args: list[str], scenarios=BREACH_SCENARIOS + QUIET_SCENARIOS,
-        depth_manifest: str | None = None, log=print) -> dict:
-    scores, depth = {}, {}
-    for name in scenarios:
-        scores[name] = score_scenario(name, tag, model_args)
-        log(f"{tag} {name}: {json.dumps(summarise({name: scores[name]})[name])}", flush=True)
-        if depth_manifest:
-            depth[name] = anchored_depth(recording(name), depth_manifest)
-            log(f"{tag} {name} depth: {json.dumps(depth[name])}", flush=True)
-    return {"models": [a.replace(str(REPO) + "/", "") for a in model_args], "seed": E2E_SEED,
+def heldout_suite(model_args: list[str], suite: Path = HELDOUT_SUITE, work: Path = REPO / "out" / "eval") -> dict:
+    """`towerwatch eval --suite` on the held-out suite with these models: per-run figures and the
+    pooled row, as eval.json and the model cards store them."""
+    saved = work / "suite.json"
+    towerwatch("eval", "--suite", str(suite), "--work", str(work), "--save", str(saved), *model_args)
+    doc = json.loads(saved.read_text())
+    return {"suite": str(suite.relative_to(REPO)), "models": [a.replace(str(REPO) + "/", "") for a in model_args],
             "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "scenarios": summarise(scores), "anchored_depth": depth}
+            "inputs": doc["inputs"], "runs": [summary(r) for r in doc["runs"]], "pooled": summary(doc["pooled"])}
+
+
+def summary(s: dict) -> dict:
+    """The headline figures of one scored run (eval JSON), flat, as the cards print them."""
+    a, d, det = s["alarms"], s["distance"] or {}, s["detection"]
+    near = d.get("near_threshold") or {}
+    g = lambda blk, k: (blk or {}).get(k)  # noqa: E731
+    return {"scenario": s.get("scenario"), "seed": s.get("seed"), "frames": s["frames"],
+            "breaches": a["breaches"], "alarmed_within_1s": a["alarmed_within_1s"],
+            "missed_breach_s": a["missed_breach_s"], "over_alarm_s": a["over_alarm_s"],
+            "false_alarm_entries": a["false_alarm_entries"],
+            "distance_n": d.get("n"), "coverage": d.get("coverage"),
+            "abs_error_median_m": g(d.get("abs_error_m"), "median"), "abs_error_p90_m": g(d.get("abs_error_m"), "p90"),
+            "near_n": near.get("n"), "near_abs_error_median_m": g(near.get("abs_error_m"), "median"),
+            "near_abs_error_p90_m": g(near.get("abs_error_m"), "p90"),
+            "unsafe_share": d.get("unsafe_share"), "rel_error_5m_plus_median": g(d.get("rel_error_5m_plus"), "median"),
+            "sigma2_coverage": d.get("sigma2_coverage"),
+            "detection_recall": det.get("recall"), "detection_precision": det.get("precision")}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--detector", default=str(MODELS_DIR / "twdet-s.int8.json"))
-    ap.add_argument("--depth", default=str(MODELS_DIR / "twdepth-s.int8.json"))
-    ap.add_argument("--ppcdo", default=str(MODELS_DIR / "twppcdo-s.json"))
-    ap.add_argument("--oracle-boxes", action="store_true")
-    ap.add_argument("--tag", default=None, help="results folder and eval.json key")
-    ap.add_argument("--scenarios", default=",".join(BREACH_SCENARIOS + QUIET_SCENARIOS))
+    ap.add_argument("--detector", default=None, help="detector manifest (default: the bundled config's)")
+    ap.add_argument("--depth", default=None, help="depth manifest (default: the bundled config's)")
+    ap.add_argument("--ppcdo", default=None, help="PPCDO manifest (default: the bundled config's)")
+    ap.add_argument("--tag", default="default", help="eval.json key under heldout_suite")
+    ap.add_argument("--suite", default=str(HELDOUT_SUITE))
+    ap.add_argument("--anchored-depth", action="store_true",
+                    help="also measure anchored depth on the old seed-7 named recordings")
     ap.add_argument("--write", action="store_true", help="store the result in models/eval.json")
     a = ap.parse_args(argv)
-    args = ["--depth", a.depth, "--ppcdo", a.ppcdo]
-    args += ["--oracle-boxes"] if a.oracle_boxes else ["--detector", a.detector]
-    tag = a.tag or ("oracle_boxes" if a.oracle_boxes else "bundled")
-    res = run(tag, args, tuple(s for s in a.scenarios.split(",") if s), depth_manifest=a.depth)
+    model_args = [x for k in ("detector", "depth", "ppcdo") if getattr(a, k)
+                  for x in (f"--{k}", getattr(a, k))]
+    res = heldout_suite(model_args, Path(a.suite))
     print(json.dumps(res, indent=1))
+    depth = {}
+    if a.anchored_depth:
+        manifest = a.depth or str(MODELS_DIR / "twdepth-s.fp32.json")
+        for name in BREACH_SCENARIOS:
+            depth[name] = anchored_depth(recording(name), manifest)
+            print(f"{name} depth: {json.dumps(depth[name])}", flush=True)
     if a.write:
         path = MODELS_DIR / "eval.json"
         results = json.loads(path.read_text()) if path.exists() else {}
-        results.setdefault("end_to_end", {})[tag] = res
+        results.setdefault("heldout_suite", {})[a.tag] = res
+        if depth:
+            results.setdefault("anchored_depth", {})[a.tag] = {"seed": E2E_SEED, "scenarios": depth}
         write_json(path, results)
     return 0
 
