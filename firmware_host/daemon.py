@@ -20,7 +20,7 @@ from typing import Any, Callable
 import cv2
 
 from comms.bus import Bus
-from comms.config_store import ConfigChange, ConfigStore
+from comms.config_store import ConfigChange, ConfigStore, check_thresholds
 from comms.outbox import Outbox
 from pipeline.events import EventSequence, Level
 from pipeline.schema import ConfigError
@@ -108,6 +108,11 @@ class Daemon:
         self._last_event: tuple[int | None, float | None] = (None, None)
         self._snapshots = store.state_dir / "snapshots"
         self.exit_at_end = False
+        # what _on_config_change would refuse is refused before the save (issue 15): the policy's
+        # thresholds for every class it may meet, the detector manifest's classes included
+        store.add_check(self._check_config, "alarm policy")
+        if store.recheck():  # overrides the manifest's classes refuse: quarantined, run on the file
+            self.processor.set_alarm_config(store.config.alarm)
         store.on_change(self._on_config_change)
 
     # -- construction helpers --------------------------------------------------------------------
@@ -134,11 +139,18 @@ class Daemon:
 
         return IoBoard(cfg.ioboard.port, cfg.ioboard.baudrate)
 
+    def _check_config(self, config: UnitConfig) -> None:
+        check_thresholds(config.alarm, self.processor.table, self.site.voltage_kv, self.processor.classes)
+
     # -- state -----------------------------------------------------------------------------------
+    def unit_faults(self) -> set[str]:
+        """The daemon's own faults and the config store's (CONFIG_QUARANTINED, CONFIG_NOT_APPLIED)."""
+        return set(self.faults) | set(self.store.faults())
+
     def state(self) -> dict[str, Any]:
         snap = self.health.snapshot()
         st = self.source.status()
-        faults = set(self.faults)
+        faults = self.unit_faults()
         if st.fault:
             faults.add(st.fault)
         if self.ioboard is not None and self.ioboard.status().fault:
@@ -157,15 +169,19 @@ class Daemon:
             "rule": {"id": th.rule_id, "verified": th.verified, "status": th.status},
             "voltage_kv": self.site.voltage_kv, "source": {"connected": st.connected, "frames": st.frames,
                                                            "drops": st.drops, "reconnects": st.reconnects},
-            "health": snap,
+            "health": snap, "config": self.store.status(),
         }
 
     def _on_config_change(self, config: UnitConfig, change: ConfigChange) -> None:
-        self.processor.set_alarm_config(config.alarm)
-        event = {"schema": "towerwatch.config_change/1", "seq": self.sequence.next(), "time": change.time,
-                 "site_id": self.site.site_id, "unit_id": self.site.unit_id, **change.as_dict()}
-        self.bus.publish("config", event)
-        log.info("config changed by %s: %s", change.source, json.dumps(change.as_dict()["changes"]))
+        """Apply an accepted (saved) change. Should this still fail, the store makes it the fault
+        CONFIG_NOT_APPLIED; the change event goes out either way, since the change is saved."""
+        try:
+            self.processor.set_alarm_config(config.alarm)
+        finally:
+            event = {"schema": "towerwatch.config_change/1", "seq": self.sequence.next(), "time": change.time,
+                     "site_id": self.site.site_id, "unit_id": self.site.unit_id, **change.as_dict()}
+            self.bus.publish("config", event)
+            log.info("config changed by %s: %s", change.source, json.dumps(change.as_dict()["changes"]))
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> int:
@@ -176,6 +192,8 @@ class Daemon:
         self.notify("READY=1", f"STATUS=running: {self.site.site_id}/{self.site.unit_id}")
         log.info("unit %s/%s running: %d link(s), source %s", self.site.site_id, self.site.unit_id,
                  len(self.links), self.source_cfg.kind)
+        for q in self.store.quarantined():
+            log.warning("CONFIG_QUARANTINED: %s (clear: towerwatch config clear-quarantine)", q.reason)
         last_status = 0.0
         try:
             while not self.stop_event.is_set():
@@ -189,7 +207,7 @@ class Daemon:
                 self._process(frame, t_read)
                 if time.monotonic() - last_status > 2.0:
                     last_status = time.monotonic()
-                    self.notify(f"STATUS={status_line(self.health.snapshot(), tuple(sorted(self.faults)))}")
+                    self.notify(f"STATUS={status_line(self.health.snapshot(), tuple(sorted(self.unit_faults())))}")
         finally:
             self.shutdown()
         return 0
@@ -203,7 +221,7 @@ class Daemon:
             return
         self.faults.discard("MODEL_FAILED")
         r = step.result
-        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED", "HAZARD_UNMEASURED"):
+        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED", "HAZARD_UNMEASURED", "DETECTIONS_CAPPED"):
             (self.faults.add if f in r.faults else self.faults.discard)(f)
         for name, ms in r.stage_ms.items():
             self.health.stage(name, ms / 1000.0)

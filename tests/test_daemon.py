@@ -15,7 +15,7 @@ import pytest
 from sim.scenario import load
 from sim.twin import Twin
 
-from conftest import CONFIG_DIR
+from conftest import CONFIG_DIR, wait_for
 from zenoh_helpers import Router, free_port, zconfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -205,4 +205,130 @@ def test_camera_lost_is_a_published_fault_and_the_unit_recovers(tmp_path):
     finally:
         daemon.stop_event.set()
         runner.join(timeout=10)
+    assert not runner.is_alive()
+
+
+def _status2(client, device_id: int = 1) -> int | None:
+    import comms.register_map as rm
+
+    p = rm.point(rm.INPUT, "status2")
+    try:
+        if not (client.connected or client.connect()):
+            return None
+        rr = client.read_input_registers(p.address, count=1, device_id=device_id)
+    except Exception:  # the unit is still starting
+        client.close()
+        return None
+    return None if rr.isError() else rr.registers[0]
+
+
+def test_poisoned_overrides_let_the_unit_start_and_the_fault_shows_on_zenoh_and_modbus(
+        tmp_path, short_recording):
+    """Issue 15: a remote change the thresholds cannot use, already in overrides.json (written by
+    older software, or valid before clearances.toml changed). The unit starts on the operator's
+    file, sets the file aside with its reason and says CONFIG_QUARANTINED on Zenoh state and in
+    Modbus 30025 until `towerwatch config clear-quarantine`, which ends the fault live."""
+    import zenoh
+    from pymodbus.client import ModbusTcpClient
+
+    import comms.register_map as rm
+
+    state = tmp_path / "state"
+    state.mkdir()
+    poisoned = b'{"alarm": {"clearance_rule": "no-such-rule", "raise_s": 2.0}}'
+    (state / "overrides.json").write_bytes(poisoned)
+    mport = free_port()
+    quarantined = 1 << rm.StatusBit2.CONFIG_QUARANTINED
+    with Router() as router:
+        watcher = zenoh.open(zconfig("client", connect=[router.endpoint]))
+        states = watcher.declare_subscriber("towerwatch/**/state", zenoh.handlers.FifoChannel(1000))
+        cfg = unit_toml(tmp_path, short_recording, zport=router.port, mport=mport)
+        p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth")
+        client = ModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
+        try:
+            seen = None
+            deadline = time.monotonic() + 60
+            while p.poll() is None and seen is None and time.monotonic() < deadline:
+                s = states.try_recv()
+                if s is None:
+                    time.sleep(0.1)
+                    continue
+                body = json.loads(s.payload.to_bytes())
+                if "CONFIG_QUARANTINED" in body.get("faults", []):
+                    seen = body
+            assert p.poll() is None, "the unit must not refuse to start: " + p.stderr.read()[-2000:]
+            assert seen is not None, "no Zenoh state with CONFIG_QUARANTINED"
+            (q,) = seen["config"]["quarantined"]
+            assert "alarm.clearance_rule" in q["reason"] and "unknown clearance rule" in q["reason"]
+            assert seen["rule"]["id"] == "osha-1926.1408-A-200", "thresholds from the operator's file"
+            (aside,) = state.glob("overrides.rejected-*.json")
+            assert aside.read_bytes() == poisoned and not (state / "overrides.json").exists()
+            assert wait_for(lambda: (_status2(client) or 0) & quarantined, 15), "Modbus 30025 bit 0"
+
+            clear = subprocess.run([sys.executable, "-m", "firmware_host.cli", "config", "clear-quarantine",
+                                    "--config", str(cfg)], cwd=REPO, capture_output=True, text=True,
+                                   timeout=60)
+            assert clear.returncode == 0 and aside.name in clear.stdout, clear.stderr
+            assert wait_for(lambda: _status2(client) == 0, 15), "the fault ends once cleared, live"
+            assert p.poll() is None
+        finally:
+            client.close()
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=15)
+            finally:
+                if p.poll() is None:
+                    p.kill()
+            states.undeclare()
+            watcher.close()
+    assert p.returncode == 0
+    assert (state / "rejected" / aside.name).read_bytes() == poisoned, "kept as evidence"
+
+
+def test_a_saved_change_the_policy_fails_to_apply_is_config_not_applied(tmp_path, short_recording):
+    """Over a real Modbus master: the write is saved (so it is acknowledged), the policy's apply
+    still fails, and instead of a log line the unit shows CONFIG_NOT_APPLIED (state, 30025 bit 1)
+    until a change applies."""
+    import threading
+
+    from pymodbus.client import ModbusTcpClient
+
+    import comms.register_map as rm
+    from comms.config_store import ConfigStore
+    from firmware_host.daemon import Daemon
+
+    mport = free_port()
+    cfg = unit_toml(tmp_path, short_recording, mport=mport,
+                    extra="[links.modbus]\nunlock_code = 1234\n")
+    daemon = Daemon(ConfigStore(cfg), oracle_boxes=True, oracle_depth=True, notify=lambda *a: True)
+    apply_alarm = daemon.processor.set_alarm_config
+    broken = [True]
+
+    def flaky(alarm):
+        if broken[0]:
+            raise RuntimeError("policy refused at apply time")
+        apply_alarm(alarm)
+    daemon.processor.set_alarm_config = flaky
+    runner = threading.Thread(target=daemon.run, daemon=True)
+    runner.start()
+    client = ModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
+    not_applied = 1 << rm.StatusBit2.CONFIG_NOT_APPLIED
+    raise_time = rm.point(rm.HOLDING, "raise_time_ds").address
+    try:
+        assert wait_for(lambda: _status2(client) == 0, 20)
+        assert not client.write_register(0, 1234, device_id=1).isError()
+        assert not client.write_register(raise_time, 15, device_id=1).isError(), "saved: acknowledged"
+        assert daemon.store.config.alarm.raise_s == 1.5
+        assert "CONFIG_NOT_APPLIED" in daemon.state()["faults"]
+        assert "policy refused" in daemon.state()["config"]["not_applied"][0]
+        assert wait_for(lambda: (_status2(client) or 0) & not_applied, 10), "Modbus 30025 bit 1"
+        broken[0] = False
+        assert not client.write_register(raise_time, 10, device_id=1).isError()
+        assert "CONFIG_NOT_APPLIED" not in daemon.state()["faults"]
+        assert wait_for(lambda: _status2(client) == 0, 10)
+        assert daemon.processor.policy.alarm.raise_s == 1.0, "applied this time"
+    finally:
+        client.close()
+        daemon.stop_event.set()
+        runner.join(timeout=15)
     assert not runner.is_alive()
