@@ -1,4 +1,6 @@
-"""`towerwatch config check|show`: validate the unit config and its site, print what is in force."""
+"""`towerwatch config check|show`: validate the unit config and its site, print what is in force.
+`towerwatch config clear-quarantine`: an operator has seen the override files the unit set aside
+(CONFIG_QUARANTINED); move them into <state_dir>/rejected/, which ends the fault, live."""
 from __future__ import annotations
 
 import argparse
@@ -18,7 +20,7 @@ DEFAULT_CONFIG = Path(config_pkg.__file__).resolve().parent / "default.toml"
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="check or show the unit configuration; get or set it on "
                                       "running units over Zenoh")
-    p.add_argument("action", choices=("check", "show", "get", "set"))
+    p.add_argument("action", choices=("check", "show", "get", "set", "clear-quarantine"))
     p.add_argument("changes_kv", nargs="*", metavar="KEY=VALUE", help="for set: the changes")
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config TOML (default: bundled)")
     p.add_argument("--state-dir", help="override unit.state_dir (where overrides.json lives)")
@@ -34,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
         from firmware_host.fleet import run_remote
 
         return run_remote(args)
+    if args.action == "clear-quarantine":
+        return clear_quarantine(args)
     try:
         store = ConfigStore(args.config, state_dir=args.state_dir)
         site = store.site()
@@ -45,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
     warnings = store.warnings + list(site.warnings)
+    warnings += [f"CONFIG_QUARANTINED: {q.reason} (clear: towerwatch config clear-quarantine)"
+                 for q in store.quarantined() if not any(str(q.path.name) in w for w in store.warnings)]
     if args.json:
         print(json.dumps({"config": store.config.as_dict(), "origin": store.origin,
                           "site": {"site_id": site.site_id, "unit_id": site.unit_id,
@@ -53,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
                                              "notice_m": t.notice_m, "rule": t.rule_id,
                                              "verified": t.verified, "text": t.text}
                                          for c, t in thresholds.items()},
+                          "quarantined": [q.as_dict() for q in store.quarantined()],
                           "warnings": warnings}, indent=2))
         return 0
     if args.action == "show":
@@ -69,4 +76,25 @@ def run(args: argparse.Namespace) -> int:
             print(f"warning: thresholds [{cls}] rest on a rule that is not verified ({t.status})")
     for w in warnings:
         print(f"warning: {w}")
+    return 0
+
+
+def clear_quarantine(args: argparse.Namespace) -> int:
+    try:
+        store = ConfigStore(args.config, state_dir=args.state_dir)
+        found = store.quarantined()
+        moved = store.clear_quarantine()
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"cannot clear the quarantine in {args.state_dir or 'the state folder'}: {exc}",
+              file=sys.stderr)
+        return 1
+    if not found:
+        print(f"nothing quarantined in {store.state_dir}")
+        return 0
+    for q in found:
+        print(f"cleared: {q.path.name}: {q.reason}")
+    print(f"moved {len(moved)} file(s) into {store.state_dir / 'rejected'}; CONFIG_QUARANTINED ends")
     return 0

@@ -65,3 +65,26 @@ def test_console_script_runs(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["site"]["site_id"] == "demo-110"
+
+
+def test_check_reports_a_quarantine_and_clear_quarantine_ends_it(tmp_path, capsys):
+    path = write_config(tmp_path)
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "overrides.json").write_text(json.dumps({"alarm": {"clearance_rule": "no-such-rule"}}))
+    assert cli.main(["config", "check", "--config", str(path)]) == 0, "runs on the operator's file"
+    out = capsys.readouterr().out
+    assert "thresholds [all classes]: ALARM 4.57 m" in out
+    assert "warning:" in out and "alarm.clearance_rule" in out and "overrides.rejected-" in out
+    assert cli.main(["config", "check", "--config", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "CONFIG_QUARANTINED" in out and "clear-quarantine" in out, "still told on the next run"
+    (aside,) = state.glob("overrides.rejected-*.json")
+    assert cli.main(["config", "clear-quarantine", "--config", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert f"cleared: {aside.name}" in out and "alarm.clearance_rule" in out
+    assert not list(state.glob("overrides.rejected-*")) and (state / "rejected" / aside.name).exists()
+    assert cli.main(["config", "check", "--config", str(path)]) == 0
+    assert "CONFIG_QUARANTINED" not in capsys.readouterr().out
+    assert cli.main(["config", "clear-quarantine", "--config", str(path)]) == 0
+    assert "nothing quarantined" in capsys.readouterr().out
