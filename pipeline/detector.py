@@ -18,10 +18,11 @@ from .onnx_session import (ImageTransform, ModelError, TensorInfo,
                            check_model_input, check_output_type, find_tensor, inputs_of,
                            make_session, outputs_of, preprocess, run_session)
 
-__all__ = ["Detection", "Detector", "decode", "preprocess"]
+__all__ = ["DETECTIONS_CAPPED", "Detection", "Detector", "decode", "decode_counted", "preprocess"]
 
 MIN_BOX_PX = 0.5          # boxes narrower or lower than this (frame px, after clipping) are dropped
 MAX_CANDIDATES = 1024     # highest-scoring candidates that enter NMS
+DETECTIONS_CAPPED = "DETECTIONS_CAPPED"   # the fault perception reports when max_objects bit
 
 
 @dataclass(frozen=True)
@@ -42,11 +43,15 @@ class Detector:
     """Runs a manifest-described ONNX detector on BGR frames.
 
     ``score_threshold`` overrides the manifest's (the unit config's ``models.score_threshold``).
+    ``max_objects`` (the unit config's ``models.max_objects``) bounds the detections of one frame,
+    best score first, so the per-object stages stay in budget whatever the model does; after each
+    ``detect`` ``capped`` holds how many detections the bound (or the manifest's
+    ``max_detections``) dropped, 0 when none.
     Raises ModelError at construction if the model cannot be loaded or does not match the manifest.
     """
 
     def __init__(self, manifest: DetectorManifest, model_bytes: bytes, intra_op_threads: int = 2,
-                 *, score_threshold: float | None = None):
+                 *, score_threshold: float | None = None, max_objects: int | None = None):
         if manifest.kind != "detector":
             raise ModelError([f"kind: expected a detector manifest, got {manifest.kind!r}"],
                              manifest.source)
@@ -57,6 +62,12 @@ class Detector:
         if not 0.0 < self.score_threshold <= 1.0:
             raise ModelError([f"score_threshold: expected a number in (0, 1], got "
                               f"{score_threshold!r}"], manifest.source)
+        if max_objects is not None and (isinstance(max_objects, bool)
+                                        or not isinstance(max_objects, int) or max_objects < 1):
+            raise ModelError([f"max_objects: expected an integer >= 1, got {max_objects!r}"],
+                             manifest.source)
+        self.max_objects = max_objects
+        self.capped = 0
         self.session = make_session(model_bytes, intra_op_threads, self.source)
         self.input_dtype = check_detector_model(manifest, inputs_of(self.session),
                                                 outputs_of(self.session),
@@ -65,11 +76,14 @@ class Detector:
             [manifest.height_head.output] if manifest.height_head else [])
 
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
-        """Detections in the frame, best score first, at most ``max_detections``."""
+        """Detections in the frame, best score first, at most ``max_detections`` and
+        ``max_objects``; ``capped`` says how many more there were."""
         tensor, transform = preprocess(image_bgr, self.manifest.input, self.input_dtype)
         outputs = run_session(self.session, {self.manifest.input.name: tensor}, self._outputs,
                               self.source)
-        return decode(outputs, self.manifest, transform, self.score_threshold)
+        found, self.capped = decode_counted(outputs, self.manifest, transform,
+                                            self.score_threshold, self.max_objects)
+        return found
 
 
 def check_detector_model(manifest: DetectorManifest, inputs: list[TensorInfo],
@@ -127,6 +141,10 @@ def _check_main_shape(t: TensorInfo, m: DetectorManifest) -> tuple[list[str], in
             hint = ""
             if n == 4 + nc:
                 hint = " (its last dim is 4+nc: a [1, N, C] layout; is it a YOLOX-style output?)"
+            elif n in (6, 7):
+                hint = (f" (its last dim is {n}: one row per kept box, x1, y1, x2, y2, score, "
+                        f"class; an NMS-included export, e.g. Ultralytics nms=True: use "
+                        f"\"decoder\": \"nms\")")
             return [f"classes: manifest has {nc} class names, so decoder 'yolov8' expects output "
                     f"{out.name!r} [1, 4+{nc}={4 + nc}, N]; the model's {t.describe()} has "
                     f"{c} channels = 4+{c - 4}, i.e. {c - 4} classes{hint}"], n
@@ -171,11 +189,20 @@ def _check_head_shape(t: TensorInfo, layout: str, n_main: int | str | None) -> l
 
 
 def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
-           transform: ImageTransform, score_threshold: float | None = None) -> list[Detection]:
+           transform: ImageTransform, score_threshold: float | None = None,
+           max_objects: int | None = None) -> list[Detection]:
     """Raw model outputs -> detections in frame pixels: decode per ``output.decoder``, threshold,
     map back through the letterbox, clip to the frame, drop degenerate boxes and "ignore" classes,
     class-wise NMS (not for decoder "nms"), then class-agnostic NMS where the manifest gives
-    ``agnostic_nms_iou``, best score first, at most ``max_detections``."""
+    ``agnostic_nms_iou``, best score first, at most ``max_detections`` and ``max_objects``."""
+    return decode_counted(outputs, manifest, transform, score_threshold, max_objects)[0]
+
+
+def decode_counted(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
+                   transform: ImageTransform, score_threshold: float | None = None,
+                   max_objects: int | None = None) -> tuple[list[Detection], int]:
+    """``decode``, and how many detections past NMS the bound (``max_detections``, then
+    ``max_objects``) dropped."""
     thr = manifest.score_threshold if score_threshold is None else score_threshold
     source = manifest.model_path
     out = manifest.output
@@ -192,7 +219,7 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
 
     keep = np.isfinite(boxes).all(axis=1) & (class_ids >= 0) & (class_ids < nc)
     if not keep.any():
-        return []
+        return [], 0
     boxes, scores, class_ids, index = boxes[keep], scores[keep], class_ids[keep], index[keep]
     hazards = np.array([c.hazard for c in manifest.classes])
     wanted = hazards[class_ids] != "ignore"
@@ -208,7 +235,7 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
     ok = ((b[:, 2] - b[:, 0]) >= MIN_BOX_PX) & ((b[:, 3] - b[:, 1]) >= MIN_BOX_PX)
     b, scores, class_ids, index = b[ok], scores[ok], class_ids[ok], index[ok]
     if len(scores) == 0:
-        return []
+        return [], 0
 
     if out.decoder == "nms":
         order = np.argsort(-scores, kind="stable")
@@ -225,7 +252,10 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
         again = np.asarray(cv2.dnn.NMSBoxes(xywh, scores[order].astype(np.float32), 0.0,
                                             float(manifest.agnostic_nms_iou)), np.int64).reshape(-1)
         order = order[np.sort(again)]
-    order = order[:manifest.max_detections]
+    limit = manifest.max_detections if max_objects is None else min(manifest.max_detections,
+                                                                    max_objects)
+    dropped = max(0, len(order) - limit)
+    order = order[:limit]                # order is best score first: the cap keeps the best
 
     result = []
     for i in order:
@@ -238,7 +268,7 @@ def decode(outputs: Mapping[str, np.ndarray], manifest: DetectorManifest,
         x1, y1, x2, y2 = (float(v) for v in b[i])
         result.append(Detection((x1, y1, x2, y2), float(scores[i]), int(class_ids[i]), cls.name,
                                 cls.hazard, h_m, h_ls))
-    return result
+    return result, dropped
 
 
 def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, thr: float, source: str
@@ -273,8 +303,12 @@ def _candidates(raw: np.ndarray, m: DetectorManifest, nc: int, thr: float, sourc
                           f"got shape {list(raw.shape)}"], source)
     if out.decoder == "yolov8":
         if raw.shape[1] != 4 + nc:
+            hint = ""
+            if raw.shape[2] in (6, 7):
+                hint = (f" (its last dim is {raw.shape[2]}: one row per kept box; an "
+                        f"NMS-included export, e.g. Ultralytics nms=True: use \"decoder\": \"nms\")")
             raise ModelError([f"classes: manifest has {nc} class names, so output {name!r} should "
-                              f"be [1, {4 + nc}, N]; got {list(raw.shape)}"], source)
+                              f"be [1, {4 + nc}, N]; got {list(raw.shape)}{hint}"], source)
         cls_scores = raw[0, 4:]                          # (nc, N), contiguous: reduce over axis 0
         scores = cls_scores.max(axis=0) if raw.shape[2] else np.zeros(0, np.float32)
         index = _passing(scores, thr)

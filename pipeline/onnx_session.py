@@ -6,10 +6,14 @@ with capture and links) and the same error style: a model that cannot be loaded,
 match its manifest, raises ModelError naming the file and both sides, never a raw onnxruntime
 traceback. ``preprocess`` turns a BGR frame into the tensor the manifest's ``input`` describes and
 returns the geometric transform that maps model-input pixels back to the frame.
-Pure: takes the model bytes; the caller reads the file.
+Pure: takes the model bytes; the caller reads the file. A model whose weights sit in external
+data files (torch's exporter writes ``MODEL.onnx.data`` beside large models) gets them resolved
+against the model's own folder, never the working directory (under systemd that is the state
+folder), so it loads wherever the unit runs.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -49,10 +53,15 @@ class TensorInfo:
         return f"{self.name!r} [{dims}] {self.type}"
 
 
-def make_session(model_bytes: bytes, intra_op_threads: int, source: str) -> ort.InferenceSession:
+def make_session(model_bytes: bytes, intra_op_threads: int, source: str,
+                 external_data_dir: str | None = None) -> ort.InferenceSession:
     """An InferenceSession on the CPU provider: ``intra_op_threads`` (0 = onnxruntime's choice),
     one inter-op thread, sequential execution, no spin-waiting between runs, all graph
-    optimisations. ``source`` (the model's path) names the model in every error."""
+    optimisations. ``source`` (the model's path) names the model in every error.
+
+    External data (weights in separate files) is read from ``external_data_dir``, by default the
+    folder of ``source``: a model loaded from bytes otherwise resolves it against the working
+    directory, and onnxruntime refuses it there."""
     if not isinstance(model_bytes, (bytes, bytearray, memoryview)):
         got = type(model_bytes).__name__
         raise ModelError([f"model: expected the ONNX file's bytes, got {got}"], source)
@@ -62,6 +71,7 @@ def make_session(model_bytes: bytes, intra_op_threads: int, source: str) -> ort.
             or intra_op_threads < 0:
         raise ModelError([f"intra_op_threads: expected an integer >= 0, got {intra_op_threads!r}"],
                          source)
+    folder = external_data_dir if external_data_dir is not None else model_folder(source)
     so = ort.SessionOptions()
     so.intra_op_num_threads = intra_op_threads
     so.inter_op_num_threads = 1
@@ -69,12 +79,28 @@ def make_session(model_bytes: bytes, intra_op_threads: int, source: str) -> ort.
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.add_session_config_entry(EXTERNAL_DATA_FOLDER_KEY, folder)
     so.log_severity_level = 3   # errors only: warnings about unused inputs etc. are not faults
     try:
         return ort.InferenceSession(bytes(model_bytes), so, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own pybind classes; hide them behind one type
-        raise ModelError([f"model: cannot load the ONNX model ({_ort_message(exc)})"],
+        text = _ort_message(exc)
+        hint = ""
+        if "external data" in text.lower() or "external_data" in text.lower():
+            hint = (f"; the model keeps its weights in external data file(s), which must lie "
+                    f"in {folder} (the model's folder) under the names the model gives")
+        raise ModelError([f"model: cannot load the ONNX model ({text}){hint}"],
                          source) from None
+
+
+# onnxruntime's session option for where a model loaded from bytes finds its external data
+EXTERNAL_DATA_FOLDER_KEY = "session.model_external_initializers_file_folder_path"
+
+
+def model_folder(source: str) -> str:
+    """The absolute folder of a model path (``source`` may carry a "(manifest ...)" note)."""
+    path = str(source).split(" (manifest ", 1)[0]
+    return os.path.dirname(os.path.abspath(path)) or os.sep
 
 
 def run_session(session: ort.InferenceSession, feeds: dict[str, np.ndarray],
