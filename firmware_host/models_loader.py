@@ -43,9 +43,11 @@ def read_model_bytes(manifest: Any) -> bytes:
         raise ModelError([f"file: model file {manifest.file!r} not found"], f"{p} (manifest {manifest.source})") from None
 
 
-def load_detector(path: str | Path, threads: int = 2, score_threshold: float | None = None) -> Detector:
+def load_detector(path: str | Path, threads: int = 2, score_threshold: float | None = None, *,
+                  max_objects: int | None = None) -> Detector:
     m = read_manifest(path, DetectorManifest)
-    return Detector(m, read_model_bytes(m), threads, score_threshold=score_threshold)
+    return Detector(m, read_model_bytes(m), threads, score_threshold=score_threshold,
+                    max_objects=max_objects)
 
 
 def load_depth(path: str | Path, threads: int = 2) -> DepthModel:

@@ -13,7 +13,8 @@ from pipeline.alarm_policy import AlarmPolicy
 from pipeline.clearance import ClearanceTable, Thresholds, thresholds_for
 from pipeline.events import AlarmEvent, EventSequence, Level
 from pipeline.frame import Frame
-from pipeline.perception import ALARM_HAZARDS, FrameResult, Perception, PerceptionSettings, truth_detections
+from pipeline.perception import (ALARM_HAZARDS, FrameResult, Perception, PerceptionSettings, alarm_inputs,
+                                 truth_detections)
 from pipeline.site import Site
 from pipeline.unit_config import AlarmSection, ModelsSection
 
@@ -33,7 +34,8 @@ def load_models(section: ModelsSection, resolve, *, detector: str | None = None,
     models = Models()
     threads = section.intra_op_threads
     if (p := pick(detector, section.detector)) is not None:
-        models.detector = load_detector(p, threads, section.score_threshold)
+        models.detector = load_detector(p, threads, section.score_threshold,
+                                        max_objects=section.max_objects)
     if (p := pick(depth, section.depth)) is not None:
         models.depth = load_depth(p, threads)
     if (p := pick(ppcdo, section.ppcdo)) is not None:
@@ -88,9 +90,9 @@ class UnitProcessor:
         if self.oracle_depth and depth is None:
             raise ValueError(f"frame {frame.seq}: --oracle-depth needs a recording with depth/")
         result = self.perception.process(frame, boxes=boxes, depth=depth)
-        measurements = [m for t in result.tracks if (m := t.to_measurement()) is not None
-                        and self.hazard_kind(m.hazard_class) in ALARM_HAZARDS]
-        events = self.policy.update(frame.t_capture, measurements)
+        # Alarmability is the tracker's: a track once measured as an alarmable hazard stays so
+        # until it leaves the view, whatever its votes drift to (issue 13).
+        events = self.policy.update(frame.t_capture, alarm_inputs(result))
         return StepOutput(result, events, self.policy.track_levels(), self.policy.unit_level)
 
 
