@@ -14,10 +14,12 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .alarm_policy import TrackMeasurement
 from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth
 from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
 from .frame import Frame
+from .events import Level
 from .gcdr import (DEFAULT_DSF, ClassPrior, DistanceSensitivity, GcdrResult, gate_far_tail, refine,
                    rescale_points)
 from .hazard import HazardMeasurement, measure
@@ -61,12 +63,19 @@ def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str
         off = n.number("contact_offset_m", 0.0, min=0, max=50, unit="m")
         off_s = n.number("contact_offset_sigma_m", None, min=0, max=50, unit="m")
         back = n.number("back_extent_m", 0.5, min=0, max=50, unit="m")
+        reach = n.number("reach_m", None, min=0, exclusive_min=True, max=150, unit="m")
+        pivot = n.number("pivot_height_m", 0.0, min=0, max=50, unit="m")
+        if reach is not None:
+            n.string("reach_source")  # a reach envelope must say where its figure comes from
+        elif n.has("reach_source"):
+            n.string("reach_source")
         n.finish()
-        if None not in (hazard, off, back) and (not has_prior or None not in (h, s)):
+        if None not in (hazard, off, back, pivot) and (not has_prior or None not in (h, s)):
             out[name] = HazardClass(name, hazard, ClassPrior(
                 height_m=h if has_prior else math.nan, height_sigma_m=s if has_prior else math.nan,
                 height_prior=has_prior, contact_offset_m=off,
-                contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off), back)
+                contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off,
+                reach_m=reach if reach is not None else math.nan, pivot_height_m=pivot), back)
     table.finish()
     root.finish()
     problems.raise_if_any(source)
@@ -100,17 +109,41 @@ class ObjectResult:
     n_gated: int = 0
     """Points pulled in from far behind the object (gcdr.gate_far_tail): a measure of how much
     the depth map smeared it."""
+    unmeasured: str = ""
+    """Why this hazard cannot be trusted to be ranged ("" when it can): skipped, a non-finite σ,
+    cues that disagree beyond reason. The alarm policy makes it at least WARNING."""
+    reach_d_low_m: float | None = None
+    """Articulated classes: nearest approach the working parts could make from the measured
+    base (d_low of the pivot to the nearest conductor minus the class's reach)."""
+    keepouts_entered: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
         return not self.skipped and self.clearance is not None and self.clearance.nearest is not None
+
+    @property
+    def truncated(self) -> tuple[str, ...]:
+        """The image sides cutting this object's box."""
+        return self.gcdr.truncated if self.gcdr is not None else ()
+
+    @property
+    def ranged(self) -> bool:
+        """Ranged with a usable σ: its distance can drive the alarm level."""
+        if not self.ok:
+            return False
+        near = self.clearance.nearest
+        return (math.isfinite(near.distance_m) and math.isfinite(near.sigma_m) and near.sigma_m >= 0
+                and math.isfinite(self.gcdr.sigma))
 
     def as_dict(self) -> dict[str, Any]:
         d = self.detection
         out: dict[str, Any] = {"class": d.class_name, "hazard": d.hazard, "score": round(d.score, 4),
                                "box2d": [round(float(v), 2) for v in d.box], "truth_id": d.truth_id,
                                "track_id": self.track_id, "skipped": self.skipped or None,
-                               "n_points": self.n_points, "n_gated": self.n_gated}
+                               "n_points": self.n_points, "n_gated": self.n_gated,
+                               "truncated": list(self.truncated), "unmeasured": self.unmeasured or None,
+                               "reach_d_low_m": _num(self.reach_d_low_m),
+                               "keepouts_entered": list(self.keepouts_entered)}
         if self.gcdr is not None:
             out["gcdr"] = self.gcdr.as_dict()
         if self.box3d is not None:
@@ -140,6 +173,11 @@ class FrameResult:
         ok = [o for o in self.objects if o.ok]
         return min(ok, key=lambda o: o.clearance.nearest.d_low_m) if ok else None
 
+    @property
+    def hazard_unmeasured(self) -> list[int]:
+        """Ids of the confirmed alarmable tracks seen this frame that could not be ranged."""
+        return sorted(m.track_id for m in alarm_inputs(self) if "hazard_unmeasured" in m.causes)
+
     def as_dict(self) -> dict[str, Any]:
         a = self.anchor
         m = self.motion
@@ -166,6 +204,8 @@ def _num(v: Any) -> float | None:
 
 def _track_dict(t: TrackState) -> dict[str, Any]:
     return {"id": t.track_id, "class": t.hazard_class, "confirmed": t.confirmed, "measured": t.measured,
+            "alarmable": t.alarmable, "alarm_class": t.alarm_class or None, "unmeasured": t.unmeasured or None,
+            "causes": list(t.causes),
             "position": [_num(v) for v in t.position], "velocity": [_num(v) for v in t.velocity],
             "speed_mps": _num(t.speed_mps), "stationary": t.stationary, "distance_m": _num(t.distance_m),
             "approach_speed_mps": _num(t.approach_speed_mps), "time_to_breach_s": _num(t.time_to_breach_s),
@@ -244,6 +284,8 @@ class Perception:
         if boxes is None:
             boxes = self._detect(image) if self.detector is not None else []
             stage["detect"] = (self.clock() - t0) * 1e3
+            if getattr(self.detector, "capped", 0):   # more than models.max_objects this frame
+                faults.append("DETECTIONS_CAPPED")
         t = self.clock()
 
         metric = None
@@ -281,22 +323,16 @@ class Perception:
             residual = math.nan
         oracle = depth is not None
         objects = [self._object(det, metric, residual, oracle) for det in boxes]
-        if any(o.skipped and o.detection.hazard in ALARM_HAZARDS and _box_size(o.detection.box) >= UNMEASURED_MIN_PX
-               for o in objects):
+        if any(o.unmeasured and o.detection.hazard in ALARM_HAZARDS for o in objects):
             faults.append("HAZARD_UNMEASURED")  # seen but not ranged: never a silent "safe"
         stage["objects"] = (self.clock() - t) * 1e3
         t = self.clock()
 
         inputs, index = [], []
         for i, o in enumerate(objects):
-            if not o.ok:
-                continue
-            near = o.clearance.nearest
-            pos = o.box3d.center if o.box3d is not None else np.median(o.points, axis=0)
-            inputs.append(TrackInput(o.detection.box, tuple(float(v) for v in pos), float(o.gcdr.sigma),
-                                     o.detection.class_name, o.detection.score, float(near.distance_m),
-                                     float(near.sigma_m), near.element_id))
-            index.append(i)
+            if (x := self._track_input(o)) is not None:
+                inputs.append(x)
+                index.append(i)
         tracks = self.tracker.update(frame.t_capture, inputs)
         for tr in tracks:
             if tr.measured and tr.detection is not None:
@@ -306,8 +342,42 @@ class Perception:
         self._frames += 1
         return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults)
 
+    def _track_input(self, o: ObjectResult) -> TrackInput | None:
+        """The tracker's view of one object. Ranged objects carry their position and distance;
+        a hazard that could not be ranged still goes in (position None, with the reason), so its
+        track lives and the policy hears of it; only boxes too small to be more than noise, that
+        were not ranged, stay out."""
+        d = o.detection
+        alarmable = d.hazard in ALARM_HAZARDS
+        causes = tuple(["truncated"] if o.truncated else []) + tuple(f"keepout:{k}" for k in o.keepouts_entered)
+        floor = max([Level[self.site.on_enter(k).upper()] for k in o.keepouts_entered], default=Level.NONE)
+        if o.gcdr is not None and o.gcdr.conflict and o.ranged:
+            floor, causes = max(floor, Level.WARNING), (*causes, "hazard_unmeasured", "cues_disagree")
+        if o.ranged:
+            near = o.clearance.nearest
+            pos = o.box3d.center if o.box3d is not None else np.median(o.points, axis=0)
+            return TrackInput(d.box, tuple(float(v) for v in pos), float(o.gcdr.sigma), d.class_name, d.score,
+                              float(near.distance_m), float(near.sigma_m), near.element_id, alarmable=alarmable,
+                              floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
+        if not o.unmeasured:
+            return None
+        return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,
+                          unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
+
     def _object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
                 oracle_depth: bool = False) -> ObjectResult:
+        res = self._measure_object(det, metric, residual, oracle_depth)
+        if not res.ok:
+            if _box_size(det.box) >= UNMEASURED_MIN_PX:
+                res.unmeasured = res.skipped or "not ranged"
+        elif not res.ranged:
+            res.unmeasured = "distance σ is not finite"
+        elif res.gcdr.conflict:
+            res.unmeasured = res.gcdr.conflict
+        return res
+
+    def _measure_object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
+                        oracle_depth: bool = False) -> ObjectResult:
         res = ObjectResult(det)
         lifted = None
         if metric is not None:
@@ -341,7 +411,30 @@ class Perception:
         res.clearance = measure(self.site.distances, query, self.camera.pose.centre, g.z, g.sigma,
                                 self.settings.k_sigma, footprint_m=footprint,
                                 nominal=self.site.nominal_distances, back_extent_m=self._back_extent(det))
+        res.keepouts_entered = tuple(e.element_id for e in res.clearance.elements
+                                     if e.kind == "keepout" and np.isfinite(e.d_low_m) and e.d_low_m <= 0.0)
+        res.reach_d_low_m = self._reach(det, g)
         return res
+
+    def _reach(self, det: DetectionInput, g: GcdrResult) -> float | None:
+        """Reach envelope of an articulated class: the pivot above the measured ground contact
+        (the ray through the box's bottom centre at the fused depth, dropped to the ground), its
+        d_low to the nearest conductor, less the class's reach. None without a reach figure."""
+        prior = self._prior(det)
+        if not (math.isfinite(prior.reach_m) and g.ok and math.isfinite(g.sigma)):
+            return None
+        x1, _, x2, y2 = det.box
+        base = self.camera.unproject(np.array([[0.5 * (x1 + x2), y2]]), np.array([g.z]))[0]
+        gz = float(self.site.ground.height(np.array([base[0]]), np.array([base[1]]))[0])
+        if math.isfinite(gz):
+            base[2] = gz
+        pivot = base + np.array([0.0, 0.0, prior.pivot_height_m])
+        m = measure(self.site.distances, pivot[None, :], self.camera.pose.centre, g.z, g.sigma,
+                    self.settings.k_sigma)
+        wires = [e for e in m.elements if e.kind == "conductor" and np.isfinite(e.d_low_m)]
+        if not wires:
+            return None
+        return float(min(e.d_low_m for e in wires) - prior.reach_m)
 
     def _back_extent(self, det: DetectionInput) -> float:
         known = self.classes.get(det.class_name)
@@ -354,6 +447,12 @@ class Perception:
         us, vs = np.meshgrid(np.linspace(x1, x2, FALLBACK_GRID), np.linspace(y1, y2, FALLBACK_GRID))
         uv = np.column_stack([us.ravel(), vs.ravel()])
         return self.camera.unproject(uv, np.full(len(uv), z))
+
+
+def alarm_inputs(result: FrameResult) -> list[TrackMeasurement]:
+    """The alarm policy's input from one frame: every confirmed alarmable track a detection
+    joined this frame, ranged or not (tracking.TrackState.to_measurement)."""
+    return [m for t in result.tracks if (m := t.to_measurement()) is not None]
 
 
 def _box_size(box) -> float:
