@@ -23,8 +23,23 @@ Rules, per track, on ``d_low = d − k·σ`` against the thresholds of its hazar
   (a camera outage or a clock step neither raises, clears nor loses anything by itself), and a
   longer step restarts every clearing run. Call ``update`` only for frames actually analysed.
 
-A measurement with a non-finite distance is ignored (not measured); one with a non-finite or
-negative σ is used with σ = 0 and reported with ``sigma_m = None``.
+Floors and causes (issue 13, "a hazard in view is never silent"):
+
+* a measurement may carry a ``floor`` level: evidence, this frame, that the track is at least at
+  that level (a keep-out's ``on_enter`` rule, an unmeasured hazard). Grades up to the floor are
+  counted as "under the threshold" this frame, so they are raised after raise_s and cleared after
+  clear_s without the floor, like any other evidence;
+* a hazard in view that cannot be ranged is loud: a measurement without a finite distance, or
+  with a non-finite or negative σ (a σ that cannot be trusted is never taken as 0), is
+  *unmeasured*: its floor is at least WARNING with the cause ``hazard_unmeasured``; the grades
+  above its floor get no evidence either way that frame (a track in ALARM that stops being
+  ranged keeps its ALARM);
+* ``reach_d_low_m`` (the nearest approach the class's working parts could make from the measured
+  base, see perception) under the class's ALARM threshold is a NOTICE floor with the cause
+  ``reach_envelope``;
+* every event names the ``causes`` of the track that sets it (``clearance`` when the distance
+  alone decided, plus ``hazard_unmeasured``, ``reach_envelope``, ``keepout:<name>``,
+  ``truncated``...).
 """
 from __future__ import annotations
 
@@ -42,14 +57,22 @@ ThresholdsFn = Callable[[AlarmSection, "str | None"], Thresholds]
 
 @dataclass(frozen=True)
 class TrackMeasurement:
-    """One track's distance this frame: to ``element`` (nearest conductor / tower / keep-out id)."""
+    """One track's distance this frame: to ``element`` (nearest conductor / tower / keep-out id).
+
+    ``distance_m`` None (or non-finite), or a non-finite / negative ``sigma_m``: the hazard is in
+    view but not ranged (at least WARNING, cause ``hazard_unmeasured``). ``floor``: the least
+    level this frame's evidence supports; ``causes``: why (flags passed on to the events);
+    ``reach_d_low_m``: the reach envelope's nearest possible approach (m), if the class has one."""
 
     track_id: int
     hazard_class: str
-    distance_m: float
-    sigma_m: float
+    distance_m: float | None
+    sigma_m: float | None
     element: str | None = None
     stationary: bool = False
+    floor: Level = Level.NONE
+    causes: tuple[str, ...] = ()
+    reach_d_low_m: float | None = None
 
 
 @dataclass
@@ -66,6 +89,7 @@ class _Track:
     d_low_m: float | None = None
     element: str | None = None
     stationary: bool = False
+    causes: tuple[str, ...] = ()
 
     def restart_clearing(self) -> None:
         self.above_since = dict.fromkeys(GRADES)
@@ -82,6 +106,7 @@ class _Snapshot:
     d_low_m: float | None = None
     element: str | None = None
     thresholds: Thresholds | None = None
+    causes: tuple[str, ...] = ()
 
 
 class AlarmPolicy:
@@ -117,6 +142,11 @@ class AlarmPolicy:
 
     def track_levels(self) -> dict[int, Level]:
         return {tid: tr.level for tid, tr in self._tracks.items()}
+
+    def tracks_with(self, cause: str) -> list[int]:
+        """Ids of the tracks whose latest measurement carried ``cause`` (e.g. the tracks now
+        ``hazard_unmeasured``), for the unit's state."""
+        return sorted(tid for tid, tr in self._tracks.items() if cause in tr.causes)
 
     def thresholds(self, hazard_class: str | None) -> Thresholds:
         if hazard_class not in self._cache:
@@ -161,14 +191,15 @@ class AlarmPolicy:
             elif th is not tr.thresholds:
                 tr.restart_clearing()
             tr.hazard_class, tr.thresholds, tr.last_seen = m.hazard_class, th, now
-            sigma_ok = (isinstance(m.sigma_m, (int, float)) and math.isfinite(m.sigma_m)
-                        and m.sigma_m >= 0)
-            tr.distance_m = float(m.distance_m)
-            tr.sigma_m = float(m.sigma_m) if sigma_ok else None
-            tr.d_low_m = tr.distance_m - self._alarm.k_sigma * (tr.sigma_m or 0.0)
-            tr.element, tr.stationary = m.element, m.stationary
+            ranged, floor, causes = _evidence(m, th)
+            if ranged:
+                tr.distance_m, tr.sigma_m = float(m.distance_m), float(m.sigma_m)
+                tr.d_low_m = tr.distance_m - self._alarm.k_sigma * tr.sigma_m
+            else:
+                tr.distance_m = tr.sigma_m = tr.d_low_m = None
+            tr.element, tr.stationary, tr.causes = m.element, m.stationary, causes
             previous = tr.level
-            tr.level = self._step(tr, now)
+            tr.level = self._step(tr, now, ranged, floor)
             if tr.level != previous:
                 events.append(self._track_event(t, tr, previous, _reason(previous, tr.level)))
                 if tr.level < previous:
@@ -198,20 +229,29 @@ class AlarmPolicy:
 
     @staticmethod
     def _valid(measurements: Iterable[TrackMeasurement]) -> dict[int, TrackMeasurement]:
-        """One measurement per track (the nearest, if a track comes twice), finite distances only."""
+        """One measurement per track: if a track comes twice, an unmeasured one wins (the loud
+        one), else the nearest."""
         out: dict[int, TrackMeasurement] = {}
+
+        def key(m: TrackMeasurement) -> float:
+            return float(m.distance_m) if _ranged(m) else -math.inf
+
         for m in measurements:
-            if not isinstance(m.distance_m, (int, float)) or not math.isfinite(m.distance_m):
-                continue
-            if m.track_id not in out or m.distance_m < out[m.track_id].distance_m:
+            if m.track_id not in out or key(m) < key(out[m.track_id]):
                 out[m.track_id] = m
         return out
 
-    def _step(self, tr: _Track, now: float) -> Level:
+    def _step(self, tr: _Track, now: float, ranged: bool = True, floor: Level = Level.NONE) -> Level:
         a = self._alarm
         for grade in GRADES:
             th = tr.thresholds.threshold(grade)
-            below, above = tr.d_low_m < th, tr.d_low_m > th + a.hysteresis_m
+            if grade <= floor:
+                below, above = True, False
+            elif ranged:
+                below, above = tr.d_low_m < th, tr.d_low_m > th + a.hysteresis_m
+            else:  # not ranged, above the floor: no evidence either way (keeps a rising run)
+                tr.above_since[grade] = None
+                continue
             tr.below_since[grade] = (tr.below_since[grade] if tr.below_since[grade] is not None
                                      else now) if below else None
             tr.above_since[grade] = (tr.above_since[grade] if tr.above_since[grade] is not None
@@ -231,7 +271,7 @@ class AlarmPolicy:
     def _track_event(self, t: float, tr: _Track, previous: Level, reason: str) -> AlarmEvent:
         crossed = max(previous, tr.level)
         return self._event(t, "track", _Snapshot(tr.track_id, tr.hazard_class, tr.distance_m, tr.sigma_m,
-                                                 tr.d_low_m, tr.element, tr.thresholds),
+                                                 tr.d_low_m, tr.element, tr.thresholds, tr.causes),
                            tr.level, previous, crossed, reason)
 
     def _unit_events(self, t: float, lowered_by_loss: list[bool]) -> list[AlarmEvent]:
@@ -239,9 +279,10 @@ class AlarmPolicy:
         previous, before = self._unit_level, self._unit_driver
         if level != Level.NONE:
             worst = min((tr for tr in self._tracks.values() if tr.level == level),
-                        key=lambda tr: (tr.d_low_m, tr.track_id))
+                        key=lambda tr: (math.inf if tr.d_low_m is None else tr.d_low_m, tr.track_id))
             self._unit_driver = _Snapshot(worst.track_id, worst.hazard_class, worst.distance_m,
-                                          worst.sigma_m, worst.d_low_m, worst.element, worst.thresholds)
+                                          worst.sigma_m, worst.d_low_m, worst.element, worst.thresholds,
+                                          worst.causes)
         self._unit_level = level
         if level == previous:
             return []
@@ -264,7 +305,30 @@ class AlarmPolicy:
             previous_level=previous, distance_m=s.distance_m, sigma_m=s.sigma_m, d_low_m=s.d_low_m,
             element=s.element, threshold_m=th.threshold(crossed) if th and crossed else None,
             rule_id=th.rule_id if th else None, reason=reason,
-            verified=th.verified if th else True, rule_status=th.status if th else "")
+            verified=th.verified if th else True, rule_status=th.status if th else "",
+            causes=tuple(s.causes))
+
+
+def _ranged(m: TrackMeasurement) -> bool:
+    return (isinstance(m.distance_m, (int, float)) and math.isfinite(m.distance_m)
+            and isinstance(m.sigma_m, (int, float)) and math.isfinite(m.sigma_m) and m.sigma_m >= 0)
+
+
+def _evidence(m: TrackMeasurement, th: Thresholds) -> tuple[bool, Level, tuple[str, ...]]:
+    """(ranged, floor, causes) of one measurement."""
+    ranged = _ranged(m)
+    floor = Level(max(int(m.floor), 0)) if isinstance(m.floor, int) else Level.NONE
+    causes = [c for c in m.causes if c != "clearance"]
+    if not ranged:
+        floor = max(floor, Level.WARNING)
+        causes.append("hazard_unmeasured")
+    r = m.reach_d_low_m
+    if isinstance(r, (int, float)) and math.isfinite(r) and r < th.alarm_m:
+        floor = max(floor, Level.NOTICE)
+        causes.append("reach_envelope")
+    if ranged:
+        causes.insert(0, "clearance")
+    return ranged, floor, tuple(dict.fromkeys(causes))
 
 
 def _reason(previous: Level, level: Level) -> str:

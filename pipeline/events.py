@@ -53,6 +53,7 @@ class AlarmEvent:
     reason: str
     verified: bool = True
     rule_status: str = ""
+    causes: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"schema": EVENT_SCHEMA}
@@ -60,6 +61,8 @@ class AlarmEvent:
             value = getattr(self, f.name)
             if isinstance(value, Level):
                 value = value.name
+            elif isinstance(value, tuple):
+                value = list(value)
             elif isinstance(value, float) and not math.isfinite(value):
                 value = None
             out[f.name] = value
@@ -94,6 +97,10 @@ class AlarmEvent:
         tid = values["track_id"]
         if tid is not None and (not isinstance(tid, int) or isinstance(tid, bool)):
             raise ValueError(f"track_id: expected an integer or null, got {tid!r}")
+        causes = values.get("causes", ())
+        if not isinstance(causes, (list, tuple)) or not all(isinstance(c, str) for c in causes):
+            raise ValueError(f"causes: expected a list of texts, got {causes!r}")
+        values["causes"] = tuple(causes)
         if values["scope"] not in SCOPES:
             raise ValueError(f"scope: expected one of {SCOPES}, got {values['scope']!r}")
         for key in ("time", "distance_m", "sigma_m", "d_low_m", "threshold_m"):

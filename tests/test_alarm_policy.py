@@ -265,14 +265,33 @@ def test_time_gap_neither_clears_nor_loses() -> None:
     assert feed.frame({}) == [] and feed.policy.track_levels() == {1: Level.ALARM}
 
 
-def test_non_finite_distance_is_no_evidence_and_bad_sigma_counts_as_zero() -> None:
+def test_non_finite_distance_never_clears_and_is_itself_a_warning() -> None:
     feed = Feed(make_policy())
     feed.hold(1.0, {1: 4.0})
     feed.hold(5.0, {1: math.nan})
-    assert feed.policy.unit_level == Level.ALARM              # NaN never clears
-    other = Feed(make_policy())
-    other.hold(1.0, {1: 4.0}, sigma=math.nan)
-    assert other.policy.unit_level == Level.ALARM and other.events[0].sigma_m is None
+    assert feed.policy.unit_level == Level.ALARM              # NaN never clears an ALARM
+    assert feed.policy.tracks_with("hazard_unmeasured") == [1]
+    fresh = Feed(make_policy())
+    fresh.hold(0.4, {1: math.nan})
+    assert fresh.policy.unit_level == Level.NONE              # raise_s applies to it too
+    fresh.hold(0.2, {1: math.nan})
+    (ev,) = unit_events(fresh.events)
+    assert ev.level == Level.WARNING and ev.distance_m is None and "hazard_unmeasured" in ev.causes
+
+
+@pytest.mark.parametrize("sigma", [math.nan, math.inf, -1.0])
+def test_bad_sigma_is_unmeasured_not_zero(sigma) -> None:
+    # Issue 13: a non-finite σ used to be taken as 0 (d_low = d), the unsafe direction. Now it is
+    # HAZARD_UNMEASURED: WARNING whatever the distance says, even a far one.
+    far = Feed(make_policy())
+    far.hold(1.0, {1: 40.0}, sigma=sigma)
+    assert far.policy.unit_level == Level.WARNING
+    (ev,) = unit_events(far.events)
+    assert ev.causes == ("hazard_unmeasured",) and ev.sigma_m is None and ev.d_low_m is None
+    # and a hazard that becomes ranged and far again clears after clear_s, not before
+    assert far.hold(2.9, {1: 40.0}) == [] and far.policy.unit_level == Level.WARNING
+    far.hold(0.2, {1: 40.0})
+    assert far.policy.unit_level == Level.NONE
 
 
 # -- live configuration -------------------------------------------------------------------------
