@@ -12,10 +12,27 @@ and time to breach; the distance also changes when a boom luffs while the truck 
 The alarm policy gets the frame's *measured* distance, not the smoothed one: smoothing lags an
 approach, and the policy's timers already debounce noise.
 
+Confirmation is by evidence, not by a run of hits: a track is confirmed once ``confirm_k`` of its
+last ``confirm_n`` analysed frames within ``confirm_window_s`` had a detection, so a hazard seen
+in one frame of three behind trees or in rain confirms, while a lone one-frame blob never does. A
+tentative track is dropped only when no hit is left in its confirmation window.
+
+A detection that cannot be ranged (no position, a non-finite position or σ, a non-finite distance
+or distance σ) is still a hazard in view: it joins or starts a track on 2D overlap alone and the
+track reports it as unmeasured (``unmeasured`` says why), which the alarm policy turns into at
+least WARNING (HAZARD_UNMEASURED). Nothing a detector sees is dropped for want of a range.
+
+Class: the track's class is its score-weighted vote, but a change from a class that alarms to one
+that does not (a crane whose votes drift to ``bird``) needs the new class to lead for
+``class_switch_s``; and a track once confirmed as an alarmable hazard, or with k-of-n alarmable
+evidence, stays ``alarmable`` (with ``alarm_class`` the class its thresholds come from) until it
+is dropped, i.e. until it leaves the view.
+
 Pure and frame-driven: ``update(t, detections)`` once per analysed frame, ``t`` the capture time.
 """
 from __future__ import annotations
 
+import collections
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -24,6 +41,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .alarm_policy import TrackMeasurement
+from .events import Level
 
 Box = tuple[float, float, float, float]
 
@@ -31,16 +49,26 @@ Box = tuple[float, float, float, float]
 @dataclass(frozen=True)
 class TrackInput:
     """One detection: image box (x1, y1, x2, y2 px), site-frame position (m) with its σ (m, one
-    value or per axis), class and score, and its distance to the nearest element, if measured."""
+    value or per axis), class and score, and its distance to the nearest element, if measured.
+
+    ``position`` None (or non-finite, or a non-finite σ) is a detection that could not be ranged;
+    ``unmeasured`` may say why. ``alarmable``: the class is a hazard that raises alarms.
+    ``floor`` / ``causes`` / ``reach_d_low_m`` pass through to the alarm policy (keep-out rule
+    level, flags such as ``truncated``, the reach envelope's d_low; see TrackMeasurement)."""
 
     box2d: Box
-    position: tuple[float, float, float]
+    position: tuple[float, float, float] | None
     sigma_m: float | tuple[float, float, float]
     hazard_class: str
     score: float = 1.0
     distance_m: float | None = None
     distance_sigma_m: float | None = None
     element: str | None = None
+    alarmable: bool = True
+    unmeasured: str = ""
+    floor: Level = Level.NONE
+    causes: tuple[str, ...] = ()
+    reach_d_low_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -52,8 +80,11 @@ class TrackerParams:
     accel_sigma: float = 0.5          # m/s², white-acceleration process noise of the position filter
     range_accel_sigma: float = 0.5    # m/s², the same for the distance filter
     initial_speed_sigma: float = 5.0  # m/s, velocity uncertainty of a new track
-    confirm_hits: int = 3
-    tentative_miss_s: float = 0.2
+    confirm_k: int = 3                # hits ...
+    confirm_n: int = 15               # ... among the last n analysed frames ...
+    confirm_window_s: float = 1.5     # ... within this window confirm a track
+    iou_unranged_min: float = 0.3     # an unranged detection joins a track on 2D overlap alone
+    class_switch_s: float = 3.0       # a non-alarmable class must lead this long to replace an alarmable one
     miss_timeout_s: float = 2.0
     stationary_miss_timeout_s: float = 30.0
     stationary_speed_mps: float = 0.3
@@ -67,7 +98,9 @@ class TrackState:
     """A track after this frame. ``measured``: a detection (index ``detection``) joined it this
     frame; otherwise it is coasting on its prediction. ``distance_m`` / ``distance_rate_mps`` are
     filtered; ``measured_distance_m`` / ``measured_distance_sigma_m`` are this frame's input (σ
-    falling back to the detection's position σ when the distance came without one)."""
+    falling back to the detection's position σ when the distance came without one).
+    ``unmeasured``: why this frame's detection could not be ranged ("" when it was). Position and
+    velocity are NaN for a track that has never been ranged."""
 
     track_id: int
     hazard_class: str
@@ -91,13 +124,28 @@ class TrackState:
     measured_distance_m: float | None
     measured_distance_sigma_m: float | None
     element: str | None
+    alarmable: bool = True
+    alarm_class: str = ""
+    unmeasured: str = ""
+    floor: Level = Level.NONE
+    causes: tuple[str, ...] = ()
+    reach_d_low_m: float | None = None
 
     def to_measurement(self) -> TrackMeasurement | None:
-        """This frame's input to the alarm policy: confirmed tracks measured now, else None."""
-        if not (self.confirmed and self.measured and self.measured_distance_m is not None):
+        """This frame's input to the alarm policy: confirmed alarmable tracks a detection joined
+        now, else None. One that could not be ranged goes as unmeasured (distance None, at least
+        WARNING, cause ``hazard_unmeasured``), never as nothing."""
+        if not (self.confirmed and self.measured and self.alarmable):
             return None
-        return TrackMeasurement(self.track_id, self.hazard_class, self.measured_distance_m,
-                                self.measured_distance_sigma_m, self.element, self.stationary)
+        cls = self.alarm_class or self.hazard_class
+        if self.unmeasured or self.measured_distance_m is None:
+            return TrackMeasurement(self.track_id, cls, None, None, self.element, self.stationary,
+                                    floor=max(self.floor, Level.WARNING),
+                                    causes=_add(self.causes, "hazard_unmeasured"),
+                                    reach_d_low_m=self.reach_d_low_m)
+        return TrackMeasurement(self.track_id, cls, self.measured_distance_m,
+                                self.measured_distance_sigma_m, self.element, self.stationary,
+                                floor=self.floor, causes=self.causes, reach_d_low_m=self.reach_d_low_m)
 
 
 class _ConstantVelocity:
@@ -130,7 +178,7 @@ class _ConstantVelocity:
 @dataclass
 class _Track:
     track_id: int
-    pos: _ConstantVelocity
+    pos: _ConstantVelocity | None
     rng: _ConstantVelocity | None
     box: np.ndarray
     box_velocity: np.ndarray
@@ -146,12 +194,29 @@ class _Track:
     detection: int | None = None
     measured_distance: tuple[float | None, float | None] = (None, None)
     element: str | None = None
+    history: collections.deque = field(default_factory=collections.deque)  # (t, hit, alarmable hit)
+    alarm_of: dict[str, bool] = field(default_factory=dict)
+    switch_since: float | None = None
+    alarmable: bool = False
+    alarm_class: str = ""
+    unmeasured: str = ""
+    extra: TrackInput | None = None
 
-    def vote(self, cls: str, score: float) -> None:
+    def vote(self, cls: str, score: float, alarmable: bool, t: float, switch_s: float) -> None:
+        """Score-weighted class vote. A change away from an alarmable class to one that does not
+        alarm waits until the new leader has led for ``switch_s``; any other change is at once."""
+        self.alarm_of[cls] = alarmable
         self.votes[cls] = self.votes.get(cls, 0.0) + max(score, 1e-3)
-        best = max(self.votes.values())
-        if self.votes.get(self.hazard_class, -1.0) < best:
-            self.hazard_class = max(self.votes, key=self.votes.__getitem__)
+        leader = max(self.votes, key=self.votes.__getitem__)
+        if self.votes.get(self.hazard_class, -1.0) >= self.votes[leader]:
+            self.switch_since = None
+            return
+        if self.alarm_of.get(self.hazard_class, True) and not self.alarm_of.get(leader, True):
+            if self.switch_since is None:
+                self.switch_since = t
+            if t - self.switch_since < switch_s - 1e-9:
+                return
+        self.hazard_class, self.switch_since = leader, None
 
 
 class Tracker:
@@ -168,9 +233,10 @@ class Tracker:
     def update(self, t: float, detections: Sequence[TrackInput]) -> list[TrackState]:
         """Associate this frame's detections; every live track (tentative ones too) after it."""
         p = self.params
-        dets = [(i, d) for i, d in enumerate(detections) if _usable(d)]
+        dets = [(i, d) for i, d in enumerate(detections) if _usable_box(d)]
         for tr in self._tracks:
-            tr.pos.predict(t - tr.t)
+            if tr.pos is not None:
+                tr.pos.predict(t - tr.t)
             if tr.rng is not None:
                 tr.rng.predict(t - tr.t)
             tr.t = max(tr.t, t)
@@ -180,11 +246,20 @@ class Tracker:
         for ti, tr in enumerate(self._tracks):
             box = tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)
             for di, d in dets:
-                z, var = _position(d)
-                m = math.sqrt(float(np.sum((z - tr.pos.x[:, 0]) ** 2 / (tr.pos.P[:, 0, 0] + var))))
                 iou = _iou(box, np.asarray(d.box2d, dtype=float))
-                if m > p.gate_sigma or (iou < p.iou_min and m > p.gate_no_iou_sigma):
-                    continue
+                ranged = _ranged(d)
+                if ranged and tr.pos is not None:
+                    z, var = _position(d)
+                    m = math.sqrt(float(np.sum((z - tr.pos.x[:, 0]) ** 2 / (tr.pos.P[:, 0, 0] + var))))
+                    # a one-hit track has no velocity yet: without 2D overlap its 3D gate is
+                    # only as tight as the guessed speed, which would chain lone blobs together
+                    no_iou_gate = p.gate_no_iou_sigma if tr.hits >= 2 else 0.0
+                    if m > p.gate_sigma or (iou < p.iou_min and m > no_iou_gate):
+                        continue
+                else:  # no 3D position on one side: 2D overlap alone, and a stricter one
+                    if iou < p.iou_unranged_min:
+                        continue
+                    m = p.gate_sigma / 2
                 cost = (1.0 - iou) + m / p.gate_sigma
                 if d.hazard_class != tr.hazard_class:
                     cost += p.class_penalty
@@ -203,12 +278,13 @@ class Tracker:
 
         kept = []
         for tr in self._tracks:
+            self._evidence(tr, t)
             self._update_stationary(tr, t)
             missed = t - tr.last_seen
             if tr.confirmed:
                 timeout = p.stationary_miss_timeout_s if tr.stationary else p.miss_timeout_s
             else:
-                timeout = p.tentative_miss_s
+                timeout = p.confirm_window_s  # while a hit is left in the window it may confirm
             if missed <= timeout:
                 kept.append(tr)
         self._tracks = kept
@@ -216,39 +292,71 @@ class Tracker:
 
     # -- internals ------------------------------------------------------------------------------
     def _start(self, di: int, d: TrackInput, t: float) -> _Track:
-        p = self.params
-        z, var = _position(d)
-        tr = _Track(track_id=next(self._ids),
-                    pos=_ConstantVelocity(z, var, p.accel_sigma, p.initial_speed_sigma),
-                    rng=None, box=np.asarray(d.box2d, dtype=float), box_velocity=np.zeros(4),
-                    t=t, first_seen=t, last_seen=t, hazard_class=d.hazard_class)
-        tr.vote(d.hazard_class, d.score)
-        self._measure_distance(tr, d)
-        tr.detection = di
-        tr.confirmed = p.confirm_hits <= 1
+        tr = _Track(track_id=next(self._ids), pos=None, rng=None, box=np.asarray(d.box2d, dtype=float),
+                    box_velocity=np.zeros(4), t=t, first_seen=t, last_seen=t, hits=0,
+                    hazard_class=d.hazard_class)
+        self._join(tr, di, d, t)
         return tr
 
     def _join(self, tr: _Track, di: int, d: TrackInput, t: float) -> None:
-        z, var = _position(d)
-        tr.pos.update(z, var)
+        p = self.params
+        if _ranged(d):
+            z, var = _position(d)
+            if tr.pos is None:
+                tr.pos = _ConstantVelocity(z, var, p.accel_sigma, p.initial_speed_sigma)
+            else:
+                tr.pos.update(z, var)
         box = np.asarray(d.box2d, dtype=float)
         dt = t - tr.last_seen
         if dt > 0:
             tr.box_velocity = 0.5 * tr.box_velocity + 0.5 * (box - tr.box) / dt
         tr.box, tr.last_seen, tr.detection = box, t, di
         tr.hits += 1
-        tr.confirmed = tr.confirmed or tr.hits >= self.params.confirm_hits
-        tr.vote(d.hazard_class, d.score)
+        tr.vote(d.hazard_class, d.score, d.alarmable, t, p.class_switch_s)
+        tr.extra = d
         self._measure_distance(tr, d)
 
+    def _evidence(self, tr: _Track, t: float) -> None:
+        """This frame into the track's k-of-n history; confirmation and sticky alarmability."""
+        p = self.params
+        hit = tr.detection is not None
+        alarm_hit = hit and tr.extra is not None and tr.extra.alarmable
+        tr.history.append((t, hit, alarm_hit))
+        while len(tr.history) > max(p.confirm_n, 1):
+            tr.history.popleft()
+        recent = [h for h in tr.history if t - h[0] <= p.confirm_window_s + 1e-9]
+        if not tr.confirmed and sum(h[1] for h in recent) >= p.confirm_k:
+            tr.confirmed = True
+        if tr.confirmed and not tr.alarmable:
+            # alarmable once its class is, or once alarmable detections alone meet the k-of-n rule
+            if tr.alarm_of.get(tr.hazard_class, True) or sum(h[2] for h in recent) >= p.confirm_k:
+                tr.alarmable = True
+        if tr.alarmable and tr.alarm_of.get(tr.hazard_class, True):
+            tr.alarm_class = tr.hazard_class
+        elif tr.alarmable and not tr.alarm_class:
+            alarm_votes = {c: v for c, v in tr.votes.items() if tr.alarm_of.get(c, True)}
+            tr.alarm_class = max(alarm_votes, key=alarm_votes.__getitem__) if alarm_votes else tr.hazard_class
+
     def _measure_distance(self, tr: _Track, d: TrackInput) -> None:
-        """Raw distance of this frame (σ falls back to the position σ) and the range filter."""
+        """Raw distance of this frame and the range filter. σ falls back to the position σ when
+        the distance came without one; a non-finite or negative σ, a non-finite distance or an
+        unranged detection leaves the frame unmeasured, with the reason."""
         tr.measured_distance, tr.element = (None, None), d.element
+        tr.unmeasured = d.unmeasured
+        if not _ranged(d):
+            tr.unmeasured = tr.unmeasured or "no usable position"
+            return
         if d.distance_m is None or not math.isfinite(d.distance_m):
+            tr.unmeasured = tr.unmeasured or "no finite distance"
             return
         sigma = d.distance_sigma_m
-        if sigma is None or not math.isfinite(sigma) or sigma < 0:
+        if sigma is None:
             sigma = float(np.sqrt(np.mean(_position(d)[1])))
+        elif not math.isfinite(sigma) or sigma < 0:
+            tr.unmeasured = tr.unmeasured or f"distance σ is not usable ({sigma})"
+            return
+        if tr.unmeasured:
+            return
         tr.measured_distance = (float(d.distance_m), float(sigma))
         z, var = np.array([float(d.distance_m)]), np.array([max(sigma, 0.05) ** 2])
         if tr.rng is None:
@@ -258,13 +366,16 @@ class Tracker:
 
     def _update_stationary(self, tr: _Track, t: float) -> None:
         p = self.params
+        if tr.pos is None:
+            tr.still_since, tr.stationary = None, False
+            return
         speed = float(np.linalg.norm(tr.pos.x[:, 1]))
         if speed < p.stationary_speed_mps:
             if tr.still_since is None:
                 tr.still_since = t
         elif speed > p.stationary_speed_mps * p.stationary_exit_factor or not tr.stationary:
             tr.still_since = None
-        tr.stationary = (tr.hits >= p.confirm_hits and tr.still_since is not None
+        tr.stationary = (tr.confirmed and tr.still_since is not None
                          and t - tr.still_since >= p.stationary_s)
 
     def _state(self, tr: _Track, t: float) -> TrackState:
@@ -276,19 +387,29 @@ class Tracker:
             if approach > p.min_approach_mps:
                 breach = self.breach_m(tr.hazard_class) if self.breach_m else 0.0
                 ttb = max(distance - breach, 0.0) / approach
-        pos, vel = tr.pos.x[:, 0], tr.pos.x[:, 1]
+        if tr.pos is not None:
+            pos, vel = tr.pos.x[:, 0], tr.pos.x[:, 1]
+            pos_sigma = float(np.sqrt(np.mean(tr.pos.P[:, 0, 0])))
+        else:
+            pos = vel = np.full(3, math.nan)
+            pos_sigma = math.nan
+        measured = tr.detection is not None
+        x = tr.extra if measured else None
         return TrackState(
             track_id=tr.track_id, hazard_class=tr.hazard_class, confirmed=tr.confirmed,
             measured=tr.detection is not None, detection=tr.detection, time=t,
             first_seen=tr.first_seen, last_seen=tr.last_seen, hits=tr.hits,
             box2d=tuple(float(v) for v in tr.box), position=tuple(float(v) for v in pos),
             velocity=tuple(float(v) for v in vel),
-            position_sigma_m=float(np.sqrt(np.mean(tr.pos.P[:, 0, 0]))),
+            position_sigma_m=pos_sigma,
             speed_mps=float(np.linalg.norm(vel)), stationary=tr.stationary, distance_m=distance,
             distance_rate_mps=rate, approach_speed_mps=approach, time_to_breach_s=ttb,
             measured_distance_m=tr.measured_distance[0] if tr.detection is not None else None,
             measured_distance_sigma_m=tr.measured_distance[1] if tr.detection is not None else None,
-            element=tr.element)
+            element=tr.element, alarmable=tr.alarmable, alarm_class=tr.alarm_class,
+            unmeasured=tr.unmeasured if measured else "",
+            floor=x.floor if x is not None else Level.NONE, causes=tuple(x.causes) if x is not None else (),
+            reach_d_low_m=x.reach_d_low_m if x is not None else None)
 
 
 def _position(d: TrackInput) -> tuple[np.ndarray, np.ndarray]:
@@ -297,15 +418,28 @@ def _position(d: TrackInput) -> tuple[np.ndarray, np.ndarray]:
     return z, np.maximum(sigma, 0.05) ** 2
 
 
-def _usable(d: TrackInput) -> bool:
-    """Finite position, σ and a box with area; anything else cannot be associated."""
+def _usable_box(d: TrackInput) -> bool:
+    """A finite box with area: anything else cannot be associated at all."""
     try:
-        z, var = _position(d)
         box = np.asarray(d.box2d, dtype=float).reshape(4)
     except (TypeError, ValueError):
         return False
-    return bool(np.all(np.isfinite(z)) and np.all(np.isfinite(var)) and np.all(np.isfinite(box))
-                and box[2] > box[0] and box[3] > box[1])
+    return bool(np.all(np.isfinite(box)) and box[2] > box[0] and box[3] > box[1])
+
+
+def _ranged(d: TrackInput) -> bool:
+    """A finite position with a finite σ: the detection has a place in 3D."""
+    if d.position is None:
+        return False
+    try:
+        z, var = _position(d)
+    except (TypeError, ValueError):
+        return False
+    return bool(np.all(np.isfinite(z)) and np.all(np.isfinite(var)))
+
+
+def _add(causes: tuple[str, ...], cause: str) -> tuple[str, ...]:
+    return tuple(causes) if cause in causes else (*causes, cause)
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

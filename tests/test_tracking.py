@@ -113,9 +113,9 @@ def test_no_time_to_breach_when_receding_or_parked() -> None:
         assert s.time_to_breach_s is None
 
 
-def test_confirmation_after_m_hits_and_one_frame_false_positives_die() -> None:
+def test_confirmation_after_k_hits_and_one_frame_false_positives_die() -> None:
     rng = np.random.default_rng(8)
-    tracker = Tracker(TrackerParams(confirm_hits=3))
+    tracker = Tracker(TrackerParams(confirm_k=3, confirm_n=15, confirm_window_s=1.5))
     confirmed_at = None
     ghost_ids = set()
     for k in range(30):
@@ -129,7 +129,8 @@ def test_confirmation_after_m_hits_and_one_frame_false_positives_die() -> None:
         ghost_ids |= {s.track_id for s in states if s.detection == 1}
         assert not any(s.confirmed for s in states if s.track_id in ghost_ids)
     assert confirmed_at == 2
-    assert all(s.track_id not in ghost_ids for s in tracker.update(T0 + 31 * DT, []))
+    # a tentative track lives while a hit is left in its confirmation window, then dies
+    assert all(s.track_id not in ghost_ids for s in tracker.update(T0 + 24 * DT + 1.6, []))
 
 
 def test_deleted_after_miss_timeout_but_parked_tracks_wait_longer() -> None:
@@ -164,15 +165,19 @@ def test_to_measurement_only_for_confirmed_measured_tracks() -> None:
     assert coasting.to_measurement() is None and not coasting.measured
 
 
-def test_unusable_detections_are_skipped() -> None:
+def test_boxless_detections_are_skipped_and_unranged_ones_are_tracked_as_unmeasured() -> None:
+    # Issue 13: a detection without a usable position (NaN, infinite σ) is a hazard in view that
+    # cannot be ranged; it used to be dropped here, silently. Only a box without area is dropped.
     rng = np.random.default_rng(12)
     tracker = Tracker()
     good = detect((0.0, 50.0, 4.0), 8.0, 0.4, rng)
     bad = [TrackInput((10, 10, 5, 20), (1.0, 2.0, 3.0), 0.5, "person"),
            TrackInput((10, 10, 20, 20), (math.nan, 2.0, 3.0), 0.5, "person"),
-           TrackInput((10, 10, 20, 20), (1.0, 2.0, 3.0), math.inf, "person")]
+           TrackInput((100, 10, 120, 20), (1.0, 2.0, 3.0), math.inf, "person")]
     states = tracker.update(T0, [*bad, good])
-    assert [s.detection for s in states] == [3]
+    assert sorted(s.detection for s in states) == [1, 2, 3]
+    unranged = {s.detection: s for s in states if s.detection in (1, 2)}
+    assert all(s.unmeasured and math.isnan(s.position[0]) for s in unranged.values())
 
 
 def test_class_flicker_does_not_change_the_track_class() -> None:
