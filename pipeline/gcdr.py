@@ -32,6 +32,15 @@ BORDER_PX = 1.0
 """A box edge within this many pixels of the image edge counts as touching it (truncated)."""
 MIN_NETWORK_PIXELS = 5
 REJECT_SIGMA = 3.0
+TRUNCATION_REL_SIGMA = 0.05
+"""Relative depth σ added (in quadrature) per image side that cuts the box: what is left of a
+truncated object is not the whole object, so its median depth and the bottom-centre contact of
+its visible part stand for the object less well. An engineering assumption (5 % per side), not a
+fitted figure; it only ever widens σ."""
+CONFLICT_RATIO = 2.0
+"""Cues that disagree "beyond reason": the largest valid cue over the smallest above this ratio.
+Then one of them is grossly wrong and which is unknown, so the result carries ``conflict`` (the
+unit raises HAZARD_UNMEASURED) and σ is grown to span every valid cue."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +92,11 @@ class ClassPrior:
     height_prior: bool = True
     contact_offset_m: float = 0.0
     contact_offset_sigma_m: float = 0.0
+    reach_m: float = math.nan
+    """Articulated machines: the farthest its working parts (boom, arm, jib) can reach from the
+    pivot, m; NaN for classes without one (config/hazard_classes.toml, with its source)."""
+    pivot_height_m: float = 0.0
+    """Height of that pivot above the ground contact, m."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +130,25 @@ class DistanceSensitivity:
 
 
 DEFAULT_DSF = DistanceSensitivity()
+
+
+def truncated_sides(box, image_size: tuple[int, int], border_px: float = BORDER_PX) -> tuple[str, ...]:
+    """The image sides a box (x1, y1, x2, y2) touches: ("left", "top", "right", "bottom") subset."""
+    try:
+        x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+    except (TypeError, ValueError):
+        return ()
+    w, h = image_size
+    out = []
+    if x1 <= border_px - 0.5:
+        out.append("left")
+    if y1 <= border_px - 0.5:
+        out.append("top")
+    if x2 >= w - 0.5 - border_px:
+        out.append("right")
+    if y2 >= h - 0.5 - border_px:
+        out.append("bottom")
+    return tuple(out)
 
 
 def check_box(box, image_size: tuple[int, int], min_box_px: float = MIN_BOX_PX) -> str:
@@ -289,7 +322,9 @@ def network_cue(depth, *, anchor_residual: float = 0.05, dsf: DistanceSensitivit
 class GcdrResult:
     """Fused depth ``z`` (m) and its σ (Gaussian-equivalent std of the fused Laplace, m), every
     cue by name, the names fused, and the dropped ones with their reasons. z and σ are NaN with
-    ``reason`` set when no cue survives."""
+    ``reason`` set when no cue survives. ``truncated``: the image sides that cut the box (its
+    cues were chosen and σ grown for it); ``conflict``: why the cues disagree beyond reason
+    (CONFLICT_RATIO), "" when they do not."""
 
     z: float
     sigma: float
@@ -297,6 +332,8 @@ class GcdrResult:
     used: list[str]
     dropped: dict[str, str]
     reason: str = ""
+    truncated: tuple[str, ...] = ()
+    conflict: str = ""
 
     @property
     def ok(self) -> bool:
@@ -309,6 +346,7 @@ class GcdrResult:
     def as_dict(self) -> dict:
         return {"z": _num(self.z), "sigma": _num(self.sigma), "used": list(self.used),
                 "dropped": dict(self.dropped), "reason": self.reason,
+                "truncated": list(self.truncated), "conflict": self.conflict or None,
                 "cues": {k: c.as_dict() for k, c in self.cues.items()}}
 
 
@@ -393,7 +431,35 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
                    ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
                    contact_offset_sigma_m=prior.contact_offset_sigma_m)
     n = network_cue(fg_depth, anchor_residual=anchor_residual, dsf=dsf, rel_floor=network_rel_floor)
-    return fuse([h, g, n], reject_sigma=reject_sigma)
+    result = fuse([h, g, n], reject_sigma=reject_sigma)
+    return _guard(result, truncated_sides(box, (k.width, k.height)))
+
+
+def _guard(result: GcdrResult, sides: tuple[str, ...]) -> GcdrResult:
+    """Truncation and gross cue conflict on a fused result: both only ever widen σ.
+
+    A truncated box has already lost the cues it cannot use (height when the top or bottom is
+    cut, ground contact when the bottom is); what is left is widened by TRUNCATION_REL_SIGMA per
+    cut side. Valid cues more than CONFLICT_RATIO apart mark the result ``conflict`` and widen σ
+    to half their span, so whichever cue is right lies within about 1σ."""
+    from dataclasses import replace
+
+    valid = [c for c in result.cues.values() if c.valid and math.isfinite(c.z) and c.z > 0]
+    conflict = ""
+    if len(valid) >= 2:
+        lo, hi = min(valid, key=lambda c: c.z), max(valid, key=lambda c: c.z)
+        if hi.z > CONFLICT_RATIO * lo.z:
+            conflict = (f"cues disagree beyond reason: {hi.name} {hi.z:.3g} m vs {lo.name} {lo.z:.3g} m "
+                        f"(ratio > {CONFLICT_RATIO:g})")
+    if not result.ok:
+        return replace(result, truncated=sides,
+                       reason=result.reason + (f" (box cut by the {'/'.join(sides)} image border)" if sides else ""))
+    sigma = result.sigma
+    if sides:
+        sigma = math.hypot(sigma, TRUNCATION_REL_SIGMA * len(sides) * result.z)
+    if conflict:
+        sigma = max(sigma, 0.5 * (hi.z - lo.z))
+    return replace(result, sigma=sigma, truncated=sides, conflict=conflict)
 
 
 def rescale_points(points, fused_depth: float, camera: Camera | None = None

@@ -20,6 +20,10 @@ from .schema import ConfigError, Node, Problems
 from .structures import KeepOut, Prism, Tower
 
 CONDUCTOR_KINDS = ("phase", "shield")
+ON_ENTER = ("notice", "warning", "alarm")
+DEFAULT_ON_ENTER = "notice"
+"""A keep-out without ``on_enter`` still raises NOTICE when a hazard enters it: a volume declared
+in the site file is never silently ignored."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,12 @@ class Site:
     calibration: dict[str, Any] | None = None
     warnings: tuple[str, ...] = field(default=(), compare=False)
     source: str = field(default="", compare=False)
+    keepout_on_enter: tuple[tuple[str, str], ...] = ()
+    """(keep-out name, level entered when a hazard is inside it: "notice" | "warning" | "alarm")."""
+
+    def on_enter(self, keepout_name: str) -> str:
+        """The level a hazard inside keep-out ``keepout_name`` raises (DEFAULT_ON_ENTER if unset)."""
+        return dict(self.keepout_on_enter).get(keepout_name, DEFAULT_ON_ENTER)
 
     @cached_property
     def distances(self) -> SiteDistances:
@@ -127,17 +137,19 @@ def site_from_dict(data: dict[str, Any], source: str = "") -> Site:
     ground = _ground(root.table("ground"))
     towers = [_tower(t) for t in root.tables("towers", min_count=1)]
     conductors = [_conductor(c, warnings) for c in root.tables("conductors", min_count=1)]
-    keepouts = [_keepout(k) for k in root.tables("keepouts")]
+    keepout_rows = [_keepout(k) for k in root.tables("keepouts")]
+    keepouts = [k[0] if k else None for k in keepout_rows]
     root.finish()
 
     _unique_ids(problems, "towers", [t.id if t else None for t in towers])
     _unique_ids(problems, "conductors", [c.id if c else None for c in conductors])
+    _unique_ids(problems, "keepouts", [k.name if k else None for k in keepouts], key="name")
     problems.raise_if_any(source)
     cam, calibration = camera
     return Site(site_id=site_id, unit_id=unit_id, name=name, voltage_kv=voltage_kv, camera=cam,
                 ground=ground, towers=tuple(towers), conductors=tuple(conductors),
                 keepouts=tuple(keepouts), calibration=calibration, warnings=tuple(warnings),
-                source=source)
+                source=source, keepout_on_enter=tuple((k.name, rule) for k, rule in keepout_rows))
 
 
 def _key_segment(node: Node, key: str) -> str | None:
@@ -149,13 +161,13 @@ def _key_segment(node: Node, key: str) -> str | None:
     return value
 
 
-def _unique_ids(problems: Problems, table: str, ids: list[str | None]) -> None:
+def _unique_ids(problems: Problems, table: str, ids: list[str | None], key: str = "id") -> None:
     seen: dict[str, int] = {}
     for i, ident in enumerate(ids):
         if ident is None:
             continue
         if ident in seen:
-            problems.add(f"{table}[{i}].id", f"duplicate id {ident!r} (also {table}[{seen[ident]}])")
+            problems.add(f"{table}[{i}].{key}", f"duplicate {key} {ident!r} (also {table}[{seen[ident]}])")
         seen.setdefault(ident, i)
 
 
@@ -338,10 +350,12 @@ def _prism_fields(node: Node, frame: str) -> tuple[list[list[float]] | None, lis
     return footprint, z
 
 
-def _keepout(node: Node) -> KeepOut | None:
+def _keepout(node: Node) -> tuple[KeepOut, str] | None:
+    """A keep-out volume and its ``on_enter`` rule."""
     name = node.string("name")
     footprint, z = _prism_fields(node, "in the site frame")
+    on_enter = node.string("on_enter", DEFAULT_ON_ENTER, choices=ON_ENTER)
     node.finish()
-    if None in (name, footprint, z):
+    if None in (name, footprint, z, on_enter):
         return None
-    return KeepOut(name, Prism(np.asarray(footprint), z[0], z[1]))
+    return KeepOut(name, Prism(np.asarray(footprint), z[0], z[1])), on_enter
