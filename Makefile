@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench models venv clean
+.PHONY: demo demo-oracle test test-slow bench models venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,9 @@ venv: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m firmware_host.demo
+
+demo-oracle: $(STAMP)
+	$(PY) -m firmware_host.demo --oracle
 
 test: $(STAMP)
 	$(PY) -m pytest -q

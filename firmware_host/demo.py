@@ -6,9 +6,11 @@ subscriber; 4. runs the real daemon (`towerwatch run`) on the recording with its
 Modbus TCP on 127.0.0.1, polling the Modbus registers as SCADA would; 5. writes the annotated
 video and the distance chart; 6. prints what arrived and where the files are.
 
-The bundled ONNX models are not trained yet (open issue): the pipeline is fed the twin's truth
-boxes and truth depth (`--oracle-boxes --oracle-depth`), so what this shows is the geometry,
-tracking, alarm policy and links, not the networks.
+By default this is the product path: the bundled models, the bundled config. The models are
+still preliminary, and the demo says so in its verdict, with the figures that fall short.
+`python -m firmware_host.demo --oracle` feeds the twin's truth boxes and truth depth instead
+(`--oracle-boxes --oracle-depth`): a diagnostic of the geometry, tracking, alarm policy and
+links, not of the networks.
 """
 from __future__ import annotations
 
@@ -32,6 +34,8 @@ from firmware_host import cli
 import config as config_pkg
 
 OUT = Path("demo_out")
+MODELS = Path(__file__).resolve().parents[1] / "models"
+AIMS = {"near_median_m": 0.5, "coverage": 0.95}
 NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
@@ -47,7 +51,7 @@ def zenoh_session(mode: str, listen: list[str], connect: list[str]) -> zenoh.Ses
         "scouting": NO_SCOUTING})))
 
 
-def unit_config(path: Path, recording: Path, zport: int, mport: int) -> Path:
+def unit_config(path: Path, recording: Path, zport: int, mport: int, oracle: bool) -> Path:
     site = Path(config_pkg.__file__).resolve().parent / "sites" / "span_110kv.toml"
     path.write_text(f"""# written by `make demo`
 [unit]
@@ -60,8 +64,8 @@ uri = "{recording.resolve()}"
 realtime = false
 
 [models]
-detector = ""
-depth = ""
+detector = "{'' if oracle else (MODELS / 'twdet-s.int8.json').resolve()}"
+depth = "{'' if oracle else (MODELS / 'twdepth-s.fp32.json').resolve()}"
 
 [links.zenoh]
 enabled = true
@@ -111,10 +115,39 @@ class ModbusWatcher(threading.Thread):
         client.close()
 
 
-def main() -> int:
+def verdict(score: dict, oracle: bool) -> list[str]:
+    """What the demo's run shows, in plain words, with the figures that fall short."""
+    a, d = score["alarms"], score["distance"] or {}
+    near = (d.get("near_threshold") or {}).get("abs_error_m") or {}
+    short = []
+    if a["alarmed_within_1s"] < a["breaches"]:
+        short.append(f"{a['breaches'] - a['alarmed_within_1s']} of {a['breaches']} breaches not alarmed within 1 s")
+    if a["missed_breach_s"] > 1.0:
+        short.append(f"{a['missed_breach_s']:.1f} s under the clearance without ALARM")
+    if a["over_alarm_s"] > 0:
+        short.append(f"{a['over_alarm_s']:.1f} s of ALARM while the crane was farther than clearance + 2 m")
+    if near.get("median") is not None and near["median"] > AIMS["near_median_m"]:
+        short.append(f"near-wire distance error {near['median']:.2f} m median (aim <= {AIMS['near_median_m']} m)")
+    if d.get("coverage") is not None and d["coverage"] < AIMS["coverage"]:
+        short.append(f"the crane was ranged in {d['coverage']:.0%} of the frames it was in view (aim >= 95 %)")
+    what = ("ORACLE inputs (truth boxes and depth): this shows the geometry, not the product"
+            if oracle else "PRODUCT PATH (bundled models, default config)")
+    if not short:
+        return [f"verdict: {what}: every figure on this run meets its aim (held-out figures: "
+                "towerwatch eval --suite config/eval/heldout.toml)"]
+    head = "NOT GOOD YET" if not oracle else "short of the aims even with truth inputs"
+    return [f"verdict: {what}: {head}:"] + [f"  - {x}" for x in short] + [
+        "  the held-out figures are in the README (towerwatch eval --suite config/eval/heldout.toml)"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    oracle = "--oracle" in argv
     config_dir = Path(config_pkg.__file__).resolve().parent
     OUT.mkdir(exist_ok=True)
-    print("== towerwatch demo ==\n\n-- 1. the bundled unit config and site (towerwatch config check)")
+    inputs = ("ORACLE: the twin's truth boxes and truth depth (a diagnostic, not the product)" if oracle
+              else "PRODUCT PATH: the bundled models (preliminary, models/*.md) and the default config")
+    print(f"== towerwatch demo ==\ninputs: {inputs}\n\n-- 1. the bundled unit config and site (towerwatch config check)")
     rc = cli.main(["config", "check", "--config", str(config_dir / "default.toml"), "--state-dir", str(OUT / "state")])
     if rc:
         return rc
@@ -135,7 +168,8 @@ def main() -> int:
     watcher_session = zenoh_session("client", [], [f"tcp/127.0.0.1:{zport}"])
     alarms = watcher_session.declare_subscriber("towerwatch/**/alarm", zenoh.handlers.FifoChannel(10000))
     states = watcher_session.declare_subscriber("towerwatch/**/state", zenoh.handlers.FifoChannel(10000))
-    cfg = unit_config(OUT / "unit.toml", rec, zport, mport)
+    cfg = unit_config(OUT / "unit.toml", rec, zport, mport, oracle)
+    oracle_args = ["--oracle-boxes", "--oracle-depth"] if oracle else []
 
     print(f"\n-- 4. the daemon (towerwatch run) on the recording; Modbus TCP on 127.0.0.1:{mport}")
     shutil.rmtree(OUT / "state", ignore_errors=True)
@@ -143,7 +177,7 @@ def main() -> int:
     modbus.start()
     t0 = time.time()
     daemon = subprocess.run([sys.executable, "-m", "firmware_host.cli", "run", "--config", str(cfg),
-                             "--oracle-boxes", "--oracle-depth", "--exit-at-end"],
+                             *oracle_args, "--exit-at-end"],
                             stdout=subprocess.DEVNULL, stderr=open(OUT / "daemon.log", "w"), timeout=600)
     modbus.stop.set()
     modbus.join(timeout=3)
@@ -171,22 +205,27 @@ def main() -> int:
         print(f"     {name:<7} nearest {'n/a' if dist is None else f'{dist:.2f} m'}")
 
     print("\n-- 5. annotated video and distance chart (towerwatch replay, same inputs)")
-    replay_out = OUT / "replay"
-    rc = cli.main(["replay", str(rec), "--out", str(replay_out), "--oracle-boxes", "--oracle-depth"])
+    replay_out = OUT / ("replay-oracle" if oracle else "replay")
+    rc = cli.main(["replay", str(rec), "--out", str(replay_out), *oracle_args])
     if rc:
         return rc
-    print("\n-- 6. scored against the twin's truth (towerwatch eval)")
-    cli.main(["eval", str(rec), "--results", str(replay_out)])
+    print("\n-- 6. scored frame by frame against the twin's truth (towerwatch eval, docs/evaluation.md)")
+    from firmware_host.eval_cmd import print_table, score_run
+    score = score_run(rec, replay_out, cfg)
+    print_table([score], inputs=inputs)
+    print("\n" + "\n".join(verdict(score, oracle)))
     print(f"""
 files:
   recording           {rec.resolve()}
   preview             {(OUT / 'crane_breach_preview.png').resolve()}
   annotated video     {(replay_out / 'annotated.mp4').resolve()}
   distance chart      {(replay_out / 'distance.png').resolve()}
+  inputs              {inputs}
   results / events    {(replay_out / 'results.jsonl').resolve()}, events.jsonl
   unit state (outbox, snapshots of each level change)  {(OUT / 'state').resolve()}
 """)
-    return 0 if daemon.returncode == 0 and unit_events else 1
+    # the product's shortfalls are in the verdict; the demo fails only when the unit or a link did
+    return 0 if daemon.returncode == 0 and n_states > 0 else 1
 
 
 if __name__ == "__main__":
