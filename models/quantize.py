@@ -1,18 +1,76 @@
 """Static INT8 (QDQ) quantisation of a manifest-described detector or depth model, calibrated on
 recording frames preprocessed exactly as the manifest says (`towerwatch models quantize`).
-A models/ tool: imports pipeline and sim only; needs the ``onnx`` package (development)."""
+A models/ tool: imports pipeline and sim only; needs the ``onnx`` package (development).
+
+A dynamic-shape export (Ultralytics ``dynamic=True``: input [batch, 3, height, width]) is first
+fixed to batch 1 and the manifest's input size, since the calibration and the unit feed exactly
+that; a model whose fixed shape still cannot be inferred is refused with one line, not a
+traceback. Every intermediate file goes to a temporary folder that is removed afterwards; the
+quantiser's INFO / WARNING chatter is silenced unless ``verbose``. Sizes count external data.
+"""
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
-from .verify import find_manifests
+from .verify import find_manifests, model_bytes_on_disk
+
+
+class QuantizeError(ValueError):
+    """Why a model cannot be quantised, in one line naming the file."""
+
+
+@contextlib.contextmanager
+def _quiet(verbose: bool) -> Iterator[None]:
+    """onnxruntime.quantization logs through the root logger and onnxruntime's own; keep both at
+    errors only for the duration, unless ``verbose``."""
+    if verbose:
+        yield
+        return
+    import onnxruntime as ort
+    root = logging.getLogger()
+    saved = root.level, [(h, h.level) for h in root.handlers]
+    root.setLevel(logging.ERROR)
+    ort.set_default_logger_severity(3)
+    try:
+        yield
+    finally:
+        root.setLevel(saved[0])
+        ort.set_default_logger_severity(2)
+
+
+def fix_input_shape(model, input_name: str, layout: str, width: int, height: int) -> list[str]:
+    """Set the image input's dynamic dims (batch, height, width) to 1 x height x width in place;
+    returns what was changed ("batch -> 1", ...). Output and intermediate shapes are cleared so
+    that shape inference derives them from the fixed input."""
+    want = [1, 3, height, width] if layout == "NCHW" else [1, height, width, 3]
+    changed = []
+    for inp in model.graph.input:
+        if inp.name != input_name:
+            continue
+        for d, v in zip(inp.type.tensor_type.shape.dim, want):
+            if d.HasField("dim_value") and d.dim_value != v:
+                raise QuantizeError(f"input {input_name!r} has fixed size {d.dim_value} where "
+                                    f"the manifest says {v}")
+            if not d.HasField("dim_value"):
+                changed.append(f"{d.dim_param or '?'} -> {v}")
+                d.ClearField("dim_param")
+                d.dim_value = v
+    if changed:
+        del model.graph.value_info[:]
+        for out in model.graph.output:
+            for d in out.type.tensor_type.shape.dim:
+                if not d.HasField("dim_value"):
+                    d.ClearField("dim_param")
+    return changed
 
 
 def manifest_for(model: Path, explicit: str | None) -> Path:
@@ -26,7 +84,8 @@ def manifest_for(model: Path, explicit: str | None) -> Path:
     for p in find_manifests(model.parent):
         if json.loads(p.read_text())["file"] == model.name:
             return p
-    raise SystemExit(f"{model}: no manifest found (give --manifest M.json)")
+    raise QuantizeError(f"{model}: no manifest found (give --manifest M.json, or run "
+                        f"`towerwatch models import {model}`)")
 
 
 def recordings_under(path: str | Path) -> list[Path]:
@@ -36,7 +95,7 @@ def recordings_under(path: str | Path) -> list[Path]:
         return [p]
     subs = sorted(q for q in p.iterdir() if (q / "frames.jsonl").exists()) if p.is_dir() else []
     if not subs:
-        raise SystemExit(f"{path}: not a recording, nor a folder of recordings")
+        raise QuantizeError(f"{path}: not a recording, nor a folder of recordings")
     return subs
 
 
@@ -50,7 +109,7 @@ def calibration_tensors(manifest, recording: str | Path, frames: int) -> list[np
         rec = Recording(r)
         entries += [(rec, e.seq) for e in rec.frame_index]
     if not entries:
-        raise SystemExit(f"{recording}: no frames")
+        raise QuantizeError(f"{recording}: no frames")
     picks = np.linspace(0, len(entries) - 1, min(frames, len(entries))).round().astype(int)
     out = []
     for k in sorted(set(picks.tolist())):
@@ -109,28 +168,40 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
              manifest: str | Path | None = None, frames: int = 64, per_channel: bool = True,
              reduce_range: bool | None = None, method: str = "minmax",
              out_manifest: str | Path | None = None,
-             keep_tail_float: bool = True, float_last: int = 0) -> dict[str, Any]:
+             keep_tail_float: bool = True, float_last: int = 0,
+             verbose: bool = False) -> dict[str, Any]:
     """Static INT8 QDQ of a detector or depth model; returns what was written. ``calib`` is a
     recording folder or a list of ready input tensors. ``float_last`` keeps that many of the
-    last compute nodes float as well."""
+    last compute nodes float as well. Raises QuantizeError (one line) for what it cannot do."""
     try:
+        import onnx
         from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod,
                                               QuantFormat, QuantType, quant_pre_process,
                                               quantize_static)
     except ImportError as exc:
-        raise SystemExit(f"quantization needs the onnx package ({exc}); pip install onnx") \
+        raise QuantizeError(f"quantization needs the onnx package ({exc}); pip install onnx") \
             from None
     from pipeline.manifest import parse_manifest
+    from pipeline.schema import ConfigError
     model = Path(model)
+    if not model.is_file():
+        raise QuantizeError(f"{model}: no such model file")
     mpath = manifest_for(model, str(manifest) if manifest else None)
-    m = parse_manifest(mpath.read_text(encoding="utf-8"), str(mpath))
+    try:
+        m = parse_manifest(mpath.read_text(encoding="utf-8"), str(mpath))
+    except FileNotFoundError:
+        raise QuantizeError(f"{mpath}: manifest not found") from None
+    except ConfigError as exc:
+        raise QuantizeError(" ".join(str(exc).split())) from None
     if m.kind not in ("detector", "depth"):
-        raise SystemExit(f"{mpath}: static image calibration needs a detector or depth model, "
-                         f"not {m.kind!r}")
+        raise QuantizeError(f"{mpath}: static image calibration needs a detector or depth "
+                            f"model, not {m.kind!r}")
+    if method not in ("minmax", "entropy", "percentile"):
+        raise QuantizeError(f"method: expected minmax, entropy or percentile, got {method!r}")
     out = Path(out) if out else model.with_name(model.stem + ".int8.onnx")
     tensors = list(calib) if isinstance(calib, list) else calibration_tensors(m, calib, frames)
     if not tensors:
-        raise SystemExit("no calibration frames")
+        raise QuantizeError("no calibration frames")
     name = m.input.name
 
     class Reader(CalibrationDataReader):
@@ -145,19 +216,49 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
     methods = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
                "percentile": CalibrationMethod.Percentile}
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
+    fixed: list[str] = []
+    with tempfile.TemporaryDirectory(prefix="towerwatch-quant-") as tmp, _quiet(verbose):
+        src = Path(tmp) / "fixed.onnx"
+        try:
+            graph = onnx.load(str(model))           # external data read from the model's folder
+        except Exception as exc:
+            raise QuantizeError(f"{model}: cannot read the ONNX model "
+                                f"({' '.join(str(exc).split())[:200]})") from None
+        fixed = fix_input_shape(graph, name, m.input.layout, m.input.width, m.input.height)
+        onnx.save(graph, str(src))
         pre = Path(tmp) / "pre.onnx"
-        quant_pre_process(str(model), str(pre))
+        try:
+            quant_pre_process(str(src), str(pre))
+        except Exception as exc:
+            try:      # symbolic inference gave up: onnx's own shape inference is enough for QDQ
+                quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+            except Exception:
+                raise QuantizeError(
+                    f"{model}: shape inference failed even with the input fixed to "
+                    f"{m.input.width}x{m.input.height} from {mpath} "
+                    f"({' '.join(str(exc).split())[:160]}); export it with a static input "
+                    f"(Ultralytics: dynamic=False, imgsz=[h, w])") from None
         exclude: list[str] = []
         if keep_tail_float or float_last:
-            import onnx
             pm = onnx.load(str(pre))
             exclude = (tail_nodes(pm) if keep_tail_float else []) + last_compute_nodes(pm, float_last)
             onnx.save(pm, str(pre))
-        quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        per_channel=per_channel, reduce_range=reduce_range,
-                        calibrate_method=methods[method], nodes_to_exclude=exclude)
+        tmp_out = Path(tmp) / "int8.onnx"
+        cwd_before = set(os.listdir("."))
+        try:
+            quantize_static(str(pre), str(tmp_out), Reader(), quant_format=QuantFormat.QDQ,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            per_channel=per_channel, reduce_range=reduce_range,
+                            calibrate_method=methods[method], nodes_to_exclude=exclude)
+        except Exception as exc:
+            raise QuantizeError(f"{model}: quantisation failed "
+                                f"({' '.join(str(exc).split())[:200]})") from None
+        finally:
+            for leftover in set(os.listdir(".")) - cwd_before:     # the calibrator's scratch
+                if leftover.startswith("augmented_model") or leftover.endswith(".onnx.data"):
+                    Path(leftover).unlink(missing_ok=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        onnx.save(onnx.load(str(tmp_out)), str(out))             # one file beside the manifest
     data = json.loads(mpath.read_text(encoding="utf-8"))
     om = Path(out_manifest) if out_manifest else out.with_suffix(".json")
     data["file"] = os.path.relpath(out.resolve(), om.resolve().parent).replace(os.sep, "/")
@@ -169,7 +270,8 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
     om.write_text(json.dumps(data, indent=1) + "\n")
     parse_manifest(om.read_text(), str(om))     # still valid
     return {"model": str(out), "manifest": str(om), "calibration_frames": len(tensors),
-            "bytes": out.stat().st_size, "fp32_bytes": model.stat().st_size,
+            "bytes": model_bytes_on_disk(out), "fp32_bytes": model_bytes_on_disk(model),
+            "input_fixed": fixed,
             "seconds": round(time.perf_counter() - t0, 1), "reduce_range": reduce_range,
             "float_tail_nodes": len(exclude), "float_last_compute": float_last, "method": method,
             "per_channel": per_channel}
