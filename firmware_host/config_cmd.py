@@ -51,6 +51,17 @@ def run(args: argparse.Namespace) -> int:
     warnings = store.warnings + list(site.warnings)
     warnings += [f"CONFIG_QUARANTINED: {q.reason} (clear: towerwatch config clear-quarantine)"
                  for q in store.quarantined() if not any(str(q.path.name) in w for w in store.warnings)]
+    models_found: list[str] = []
+    if args.action == "check":   # open every model the config names, as the daemon will
+        from firmware_host.models_loader import check_configured_models
+        src = store.config.source
+        problems, models_found, model_warnings = check_configured_models(
+            store.config.models, store.resolve, (src.width, src.height))
+        if problems:
+            print(f"config error: {store.config_path}:\n  " + "\n  ".join(problems),
+                  file=sys.stderr)
+            return 2
+        warnings += model_warnings
     if args.json:
         print(json.dumps({"config": store.config.as_dict(), "origin": store.origin,
                           "site": {"site_id": site.site_id, "unit_id": site.unit_id,
@@ -70,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"config OK: {store.config_path}")
     print(f"site OK:   {site.source} ({site.site_id}/{site.unit_id}, {site.voltage_kv:g} kV, "
           f"{len(site.towers)} towers, {len(site.conductors)} conductors)")
+    for line in models_found:
+        print(f"model OK:  {line}")
     for cls, t in thresholds.items():
         print(f"thresholds [{'all classes' if cls == '*' else cls}]: {t.text}")
         if not t.verified:

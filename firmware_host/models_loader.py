@@ -14,6 +14,7 @@ from pipeline.detector import Detector
 from pipeline.gcdr import ClassPrior
 from pipeline.manifest import DepthManifest, DetectorManifest, PpcdoManifest, parse_manifest
 from pipeline.onnx_session import ModelError
+from pipeline.schema import ConfigError
 from pipeline.perception import HazardClass, hazard_classes_from_dict
 from pipeline.ppcdo import Ppcdo
 
@@ -81,3 +82,46 @@ class Models:
     detector: Detector | None = None
     depth: DepthModel | None = None
     ppcdo: Ppcdo | None = None
+
+
+def check_configured_models(section: Any, resolve: Any, source_size: tuple[int, int]
+                            ) -> tuple[list[str], list[str], list[str]]:
+    """Open every model the unit config's ``[models]`` names, as the daemon will: the manifest,
+    the graph against it, and the network input against the source frame size.
+
+    Returns (problems, found, warnings): problems as ``models.detector: <file>: <why>`` (what
+    ``config check`` fails on), a line per model that loaded, and warnings (a stretched input
+    whose aspect differs from the frame's, a network input larger than the frame)."""
+    problems: list[str] = []
+    found: list[str] = []
+    warnings: list[str] = []
+    loaders = {"detector": load_detector, "depth": load_depth, "ppcdo": load_ppcdo}
+    fw, fh = source_size
+    for key, loader in loaders.items():
+        value = getattr(section, key, "")
+        if not value:
+            continue
+        path = resolve(value)
+        try:
+            runner = loader(path, 1)
+        except ConfigError as exc:       # names the file and the manifest key
+            problems.append(f"models.{key}: {' '.join(str(exc).split())}")
+            continue
+        except OSError as exc:
+            problems.append(f"models.{key}: {path}: cannot read ({exc.strerror or exc})")
+            continue
+        m = runner.manifest
+        inp = getattr(m, "input", None)
+        if inp is not None and hasattr(inp, "width"):
+            found.append(f"models.{key}: {path} ({m.kind} {m.name} {m.version}, input "
+                         f"{inp.width}x{inp.height} for {fw}x{fh} frames)")
+            if not inp.letterbox and abs((inp.width / inp.height) / (fw / fh) - 1) > 0.1:
+                warnings.append(f"models.{key}: {path}: the input {inp.width}x{inp.height} is "
+                                f"stretched from {fw}x{fh} frames (letterbox false), distorting "
+                                f"the aspect by {abs((inp.width / inp.height) / (fw / fh) - 1):.0%}")
+            if inp.width > fw and inp.height > fh:
+                warnings.append(f"models.{key}: {path}: the network input {inp.width}x"
+                                f"{inp.height} is larger than the {fw}x{fh} frames (upscaled)")
+        else:
+            found.append(f"models.{key}: {path} ({m.kind} {m.name} {m.version})")
+    return problems, found, warnings

@@ -15,6 +15,7 @@ def write_config(tmp_path: Path, **replace: str) -> Path:
     text = (CONFIG_DIR / "default.toml").read_text()
     text = text.replace('site = "sites/span_110kv.toml"', f'site = "{CONFIG_DIR / "sites/span_110kv.toml"}"')
     text = text.replace('state_dir = "/var/lib/towerwatch"', f'state_dir = "{tmp_path / "state"}"')
+    text = text.replace('"../models/', f'"{CONFIG_DIR.parent / "models"}/')  # config check opens them
     for old, new in replace.items():
         assert old in text
         text = text.replace(old, new)
@@ -88,3 +89,19 @@ def test_check_reports_a_quarantine_and_clear_quarantine_ends_it(tmp_path, capsy
     assert "CONFIG_QUARANTINED" not in capsys.readouterr().out
     assert cli.main(["config", "clear-quarantine", "--config", str(path)]) == 0
     assert "nothing quarantined" in capsys.readouterr().out
+
+
+def test_check_opens_the_models_and_fails_on_a_missing_one(tmp_path, capsys):
+    """`config check` opens every model it names; a detector path that does not exist is a
+    config error naming the key, not "config OK"."""
+    good = write_config(tmp_path)
+    assert cli.main(["config", "check", "--config", str(good)]) == 0
+    assert "model OK:  models.detector:" in capsys.readouterr().out
+    text = good.read_text()
+    detector_line = next(l for l in text.splitlines() if l.startswith("detector = "))
+    good.write_text(text.replace(detector_line, f'detector = "{tmp_path / "nope.json"}"'))
+    assert cli.main(["config", "check", "--config", str(good)]) == 2
+    captured = capsys.readouterr()
+    assert "config OK" not in captured.out
+    assert "models.detector:" in captured.err and "nope.json" in captured.err
+    assert "manifest not found" in captured.err
