@@ -389,3 +389,62 @@ def test_non_finite_outputs_and_unknown_class_ids_are_dropped_not_raised() -> No
                     np.float32)
     (found,) = decode({"output0": rows}, manifest("nms"), t)   # class 7 and NaN rows dropped
     assert found.class_id == 1 and found.score == pytest.approx(0.7)
+
+
+# -- max_objects: a per-frame bound on detections -------------------------------------------------
+def flood_output(n_boxes: int, width: int, height: int, nc: int = 3) -> np.ndarray:
+    """A badly calibrated model: ``n_boxes`` separate person boxes on a grid, scores falling
+    from 0.99, each its own object after NMS."""
+    cols = int(math.ceil(math.sqrt(n_boxes)))
+    cell_w, cell_h = width / cols, height / cols
+    rows = []
+    for i in range(n_boxes):
+        cx, cy = (i % cols + 0.5) * cell_w, (i // cols + 0.5) * cell_h
+        rows.append(((cx, cy, cell_w * 0.6, cell_h * 0.8), 1, 0.99 - 0.005 * i))
+    return yolov8_output(rows, nc=nc, n=n_boxes)
+
+
+def test_max_objects_keeps_the_best_scores_and_counts_what_it_dropped() -> None:
+    out = flood_output(60, 64, 64)
+    stretch = manifest(input={"letterbox": False})
+    free = Detector(stretch, constant_model({"output0": out}))
+    all_found = free.detect(frame())
+    assert len(all_found) > 40 and free.capped == 0
+    capped = Detector(stretch, constant_model({"output0": out}), max_objects=8)
+    found = capped.detect(frame())
+    assert len(found) == 8 and capped.capped == len(all_found) - 8
+    assert [d.score for d in found] == [d.score for d in all_found[:8]]   # top score first
+    few = Detector(manifest(), constant_model({"output0": yolov8_output(
+        [(to_input(BOX_A), 0, 0.9)])}), max_objects=8)
+    assert len(few.detect(frame())) == 1 and few.capped == 0
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ModelError, match="max_objects"):
+            Detector(manifest(), constant_model({"output0": out}), max_objects=bad)
+
+
+def test_the_cap_holds_the_objects_stage_in_budget_on_a_model_that_floods_boxes() -> None:
+    """30 boxes a frame: uncapped every one goes through the per-object stages; with
+    max_objects = 6 only six do, the frame says DETECTIONS_CAPPED, and the objects stage takes
+    a fraction of the time."""
+    from firmware_host.models_loader import load_hazard_classes
+    from pipeline.frame import Frame
+    from pipeline.perception import Perception
+    from sim.scenario import load
+    from sim.twin import Twin
+    tw = Twin(load("crane_breach"), seed=2, size=(320, 180))
+    f = tw.render(100, with_truth=False)
+    m = manifest(width=320, height=180, input={"letterbox": False})
+    out = flood_output(30, 320, 180)
+    classes = load_hazard_classes()
+    results = {}
+    for cap in (None, 6):
+        det = Detector(m, constant_model({"output0": out}, width=320, height=180),
+                       max_objects=cap)
+        p = Perception(tw.site, tw.size, classes, detector=det)
+        results[cap] = p.process(Frame(1, 1.7e9, f.image))
+    flood, capped = results[None], results[6]
+    assert len(flood.objects) >= 25 and "DETECTIONS_CAPPED" not in flood.faults
+    assert len(capped.objects) == 6 and "DETECTIONS_CAPPED" in capped.faults
+    assert capped.stage_ms["objects"] < flood.stage_ms["objects"] / 2
+    print(f"objects stage: {flood.stage_ms['objects']:.1f} ms for {len(flood.objects)} objects, "
+          f"{capped.stage_ms['objects']:.1f} ms capped at 6")
