@@ -148,8 +148,12 @@ class ConfigStore:
 
     def __init__(self, config_path: str | Path, state_dir: str | Path | None = None, *,
                  clearance_table: ClearanceTable | None = None,
-                 hazard_classes: Iterable[str] | None = None):
+                 hazard_classes: Iterable[str] | None = None, read_only: bool = False):
+        """``read_only``: look, never touch the state folder (``config check`` / ``show`` on a
+        live unit's folder): an override file the unit would quarantine is reported in
+        ``warnings`` and left where it is."""
         self.config_path = Path(config_path).resolve()
+        self.read_only = read_only
         self.file_data = read_toml(self.config_path)
         self.warnings: list[str] = []
         base_config, _ = unit_config_from_layers([self._file_layer()])
@@ -180,6 +184,8 @@ class ConfigStore:
 
     def _remove_stale_temp_files(self) -> None:
         """Temp files of a writer killed mid-write (the target itself is always whole)."""
+        if self.read_only:
+            return
         for tmp in self.state_dir.glob(f".{OVERRIDES_NAME}.*.tmp"):
             try:
                 tmp.unlink()
@@ -249,6 +255,9 @@ class ConfigStore:
     def _quarantine(self, reason: str) -> None:
         """A bad override file must not stop the unit guarding the line: set it aside with its
         reason, run on the operator's file, and say so loudly (fault CONFIG_QUARANTINED)."""
+        if self.read_only:
+            self.warnings.append(f"{self.overrides_path} would be quarantined when the unit starts: {reason}")
+            return
         now = time.time()
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(now))
         aside = self.state_dir / f"{REJECTED_PREFIX}{stamp}.json"

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "clear-quarantine":
         return clear_quarantine(args)
     try:
-        store = ConfigStore(args.config, state_dir=args.state_dir)
+        store = ConfigStore(args.config, state_dir=args.state_dir, read_only=True)
         site = store.site()
         table = load_clearance_file()
         alarm = store.config.alarm
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
 def clear_quarantine(args: argparse.Namespace) -> int:
     try:
-        store = ConfigStore(args.config, state_dir=args.state_dir)
+        store = ConfigStore(args.config, state_dir=args.state_dir, read_only=True)
         found = store.quarantined()
         moved = store.clear_quarantine()
     except ConfigError as exc:

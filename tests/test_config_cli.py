@@ -69,17 +69,22 @@ def test_console_script_runs(tmp_path):
 
 
 def test_check_reports_a_quarantine_and_clear_quarantine_ends_it(tmp_path, capsys):
+    from comms.config_store import ConfigStore
     path = write_config(tmp_path)
     state = tmp_path / "state"
     state.mkdir()
-    (state / "overrides.json").write_text(json.dumps({"alarm": {"clearance_rule": "no-such-rule"}}))
+    poisoned = json.dumps({"alarm": {"clearance_rule": "no-such-rule"}})
+    (state / "overrides.json").write_text(poisoned)
     assert cli.main(["config", "check", "--config", str(path)]) == 0, "runs on the operator's file"
     out = capsys.readouterr().out
     assert "thresholds [all classes]: ALARM 4.57 m" in out
-    assert "warning:" in out and "alarm.clearance_rule" in out and "overrides.rejected-" in out
+    assert "warning:" in out and "alarm.clearance_rule" in out and "would be quarantined" in out
+    # check only looks: a live unit's state folder is not touched
+    assert (state / "overrides.json").read_text() == poisoned and not list(state.glob("overrides.rejected-*"))
+    ConfigStore(path)                                   # the unit starting: it quarantines
     assert cli.main(["config", "check", "--config", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "CONFIG_QUARANTINED" in out and "clear-quarantine" in out, "still told on the next run"
+    assert "CONFIG_QUARANTINED" in out and "clear-quarantine" in out, "told until an operator clears it"
     (aside,) = state.glob("overrides.rejected-*.json")
     assert cli.main(["config", "clear-quarantine", "--config", str(path)]) == 0
     out = capsys.readouterr().out

@@ -99,6 +99,7 @@ def test_override_write_killed_at_random_points_never_leaves_a_broken_file(unit_
     rng = random.Random(7)
     valid = {1.0, 2.0}
     store = ConfigStore(unit_config)
+    store.apply(_payload(0), source="kill-test")   # a complete version exists before the first kill
     for attempt in range(200):
         pid = os.fork()
         if pid == 0:  # child: write forever until killed
