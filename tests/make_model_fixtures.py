@@ -19,8 +19,9 @@ size, its weights are what is big). Equivalent means what towerwatch reads is th
 * ``yolov8n_320_dynamic.onnx``: ``dynamic=True``: input [batch, 3, height, width], output
   [batch, 84, anchors]; the anchor grid is a constant of the 320 x 320 grid, so it runs at
   320 x 320 only (Ultralytics builds the grid in the graph).
-* ``yolov8n_320_ext.onnx`` + ``yolov8n_320_ext.onnx.data``: the plain model with every weight in
-  an external data file, as torch 2.13's default (dynamo) exporter writes large models.
+* ``yolov8n_320_ext.onnx`` + ``yolov8n_320_ext.onnx.data``: the plain model with every tensor over
+  1 KB in an external data file, as torch 2.13's default (dynamo) exporter writes large models
+  (small shape constants stay inline: onnxruntime cannot read a Reshape shape from external data).
 * ``depth_relative.onnx`` / ``depth_metric.onnx``: Depth Anything V2 through transformers
   (``torch.onnx.export`` of ``AutoModelForDepthEstimation``): input ``pixel_values`` [batch, 3,
   height, width], output ``predicted_depth`` [batch, height, width]; the relative head ends in
