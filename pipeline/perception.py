@@ -19,6 +19,7 @@ from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor,
 from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
 from .frame import Frame
+from .distance import SiteDistances
 from .events import Level
 from .gcdr import (DEFAULT_DSF, ClassPrior, DistanceSensitivity, GcdrResult, gate_far_tail, refine,
                    rescale_points)
@@ -250,6 +251,8 @@ class Perception:
         # picks up tower pixels and measures itself onto the tower.
         self.background = background_depth(self.site, cam)
         self.background_solid = background_depth(self.site, cam, include_towers=True)
+        self._wires = SiteDistances(conductors=[(c.id, c.envelope_polylines(), c.envelope_extremes())
+                                                for c in self.site.conductors])  # the reach envelope's
         self._motion: CameraMotionDetector | None = None
         self._last_motion: MotionResult | None = None
         self._frames = 0
@@ -418,23 +421,20 @@ class Perception:
 
     def _reach(self, det: DetectionInput, g: GcdrResult) -> float | None:
         """Reach envelope of an articulated class: the pivot above the measured ground contact
-        (the ray through the box's bottom centre at the fused depth, dropped to the ground), its
-        d_low to the nearest conductor, less the class's reach. None without a reach figure."""
+        (the ray through the box's bottom centre, dropped to the ground) anywhere in its depth
+        interval z ± k·σ, its least distance to a conductor there, less the class's reach. None
+        without a reach figure or a usable depth."""
         prior = self._prior(det)
         if not (math.isfinite(prior.reach_m) and g.ok and math.isfinite(g.sigma)):
             return None
         x1, _, x2, y2 = det.box
-        base = self.camera.unproject(np.array([[0.5 * (x1 + x2), y2]]), np.array([g.z]))[0]
-        gz = float(self.site.ground.height(np.array([base[0]]), np.array([base[1]]))[0])
-        if math.isfinite(gz):
-            base[2] = gz
-        pivot = base + np.array([0.0, 0.0, prior.pivot_height_m])
-        m = measure(self.site.distances, pivot[None, :], self.camera.pose.centre, g.z, g.sigma,
-                    self.settings.k_sigma)
-        wires = [e for e in m.elements if e.kind == "conductor" and np.isfinite(e.d_low_m)]
-        if not wires:
-            return None
-        return float(min(e.d_low_m for e in wires) - prior.reach_m)
+        k = self.settings.k_sigma
+        zs = np.array([max(g.z - k * g.sigma, 0.1 * g.z), g.z, g.z + k * g.sigma])
+        base = self.camera.unproject(np.repeat([[0.5 * (x1 + x2), y2]], 3, axis=0), zs)
+        gz = self.site.ground.height(base[:, 0], base[:, 1])
+        base[:, 2] = np.where(np.isfinite(gz), gz, base[:, 2]) + prior.pivot_height_m
+        d = [e.distance for e in self._wires.query(base).elements if np.isfinite(e.distance)]
+        return float(min(d) - prior.reach_m) if d else None
 
     def _back_extent(self, det: DetectionInput) -> float:
         known = self.classes.get(det.class_name)
