@@ -101,7 +101,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"  frames/s {result['fps']:.1f}; outside inference {100 * result['outside_inference_share']:.0f} % "
               f"of frame time")
         b = result["baseline"]
-        print(f"  baseline {b['name']}: {b['fps']:.1f} frames/s; speed-up {result['speedup_vs_baseline']:.1f}x")
+        if b["fps"]:
+            print(f"  baseline {b['name']} ({b['depth_input']}): {b['fps']:.1f} frames/s with its depth stages, "
+                  f"{b['geometry_only_fps']:.1f} geometry only; speed-up {result['speedup_vs_baseline']:.1f}x "
+                  f"({result['speedup_vs_baseline_geometry_only']:.1f}x geometry only)")
+        else:
+            print(f"  baseline {b['name']}: no usable depth, not measured")
+        lat = result.get("latency_ms")
+        if lat and lat["n"]:
+            print(f"  capture -> bus: p50 {lat['p50']:.0f} ms, p99 {lat['p99']:.0f} ms over {lat['n']} frames "
+                  f"({lat['dropped']} dropped; {lat['clock']})")
     if "soak" in result:
         sk = result["soak"]
         print(f"soak: {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "
