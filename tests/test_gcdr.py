@@ -269,3 +269,30 @@ def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
     edge = CAM.unproject(uv[:1], np.array([z + FAR_TAIL_SPAN * side + 2.9]))
     assert gate_far_tail(edge, z, 1.0, box, CAM)[1] == 0
     assert gate_far_tail(pts, math.nan, 1.0, box, CAM)[1] == 0
+
+
+# -- issue 13: truncated boxes and cues that disagree beyond reason ------------------------------
+def test_truncated_box_is_flagged_uses_only_valid_cues_and_grows_sigma():
+    depth = 12.0
+    x1, y1, x2, y2 = standing_box(depth)
+    fg = np.full(200, depth)
+    whole = refine((x1, y1, x2, y2), CAM, prior=PRIOR, ground=GROUND, fg_depth=fg)
+    assert whole.truncated == () and sorted(whole.used) == ["ground", "height", "network"]
+    left = refine((0.0, y1, x2, y2), CAM, prior=PRIOR, ground=GROUND, fg_depth=fg)
+    assert left.truncated == ("left",) and left.ok
+    assert left.sigma >= math.hypot(whole.sigma, 0.05 * left.z) * 0.999   # grown by 5 % of z
+    bottom = refine((x1, y1, x2, 719.5), CAM, prior=PRIOR, ground=GROUND, fg_depth=fg)
+    assert bottom.truncated == ("bottom",) and bottom.used == ["network"]
+    assert "ground" in bottom.dropped and "height" in bottom.dropped
+    gone = refine((x1, 0.0, x2, 719.5), CAM, prior=ClassPrior(height_prior=False), ground=GROUND)
+    assert not gone.ok and gone.truncated == ("top", "bottom") and "image border" in gone.reason
+    assert bottom.as_dict()["truncated"] == ["bottom"]
+
+
+def test_cues_that_disagree_beyond_reason_are_a_conflict_with_a_wide_sigma():
+    box = standing_box(10.0)
+    agree = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(200, 10.3))
+    assert agree.conflict == ""
+    res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(200, 35.0))
+    assert "disagree beyond reason" in res.conflict and res.ok
+    assert res.sigma >= 0.5 * (35.0 - 10.0) - 1e-6       # whichever cue is right lies within ~1σ

@@ -218,3 +218,68 @@ def test_tracker_into_policy_a_hidden_crane_keeps_the_unit_in_alarm() -> None:
     assert len(ids) == 2                                        # the tracker did lose it
     assert [(e.scope, e.level) for e in events if e.scope == "unit"] == [("unit", Level.ALARM)]
     assert policy.unit_level == Level.ALARM
+
+
+# -- issue 13 ------------------------------------------------------------------------------------
+def test_a_hazard_seen_one_frame_in_three_confirms_within_a_second() -> None:
+    rng = np.random.default_rng(20)
+    tracker = Tracker()
+    confirmed_at, ids = None, set()
+    for k in range(3 * FPS):
+        dets = [detect((0.0, 50.0, 4.0), 8.0, 0.3, rng)] if k % 3 == 0 else []
+        states = tracker.update(T0 + k * DT, dets)
+        ids |= {s.track_id for s in states}
+        if confirmed_at is None and any(s.confirmed for s in states):
+            confirmed_at = k * DT
+    assert len(ids) == 1 and confirmed_at is not None and confirmed_at <= 7 * DT   # the 3rd hit
+    # under the old rule (3 hits, a tentative track dropped after 0.2 s of misses) it never did
+    old = Tracker(TrackerParams(confirm_k=3, confirm_n=3, confirm_window_s=0.2))
+    seen = [s.confirmed for k in range(3 * FPS)
+            for s in old.update(T0 + k * DT, [detect((0.0, 50.0, 4.0), 8.0, 0.3, rng)] if k % 3 == 0 else [])]
+    assert not any(seen)
+
+
+def test_votes_drifting_to_bird_do_not_make_a_crane_unalarmable() -> None:
+    rng = np.random.default_rng(21)
+    tracker = Tracker()
+    states = []
+    for k in range(20 * FPS):
+        bird = k >= FPS                                    # 1 s as a crane, then 19 s of 'bird'
+        d = detect((0.0, 50.0, 4.0), 8.0, 0.3, rng, cls="bird" if bird else "mobile_crane",
+                   distance=3.0, distance_sigma=0.2)
+        (s,) = tracker.update(T0 + k * DT, [TrackInput(**{**d.__dict__, "alarmable": not bird})])
+        states.append(s)
+    assert states[FPS + 2 * FPS].hazard_class == "mobile_crane"   # 2 s of bird: not yet switched
+    assert states[-1].hazard_class == "bird"                       # sustained: the label follows
+    assert all(s.alarmable for s in states[3:]) and states[-1].alarm_class == "mobile_crane"
+    m = states[-1].to_measurement()
+    assert m is not None and m.hazard_class == "mobile_crane" and m.distance_m == 3.0
+
+
+def test_a_bird_track_is_not_alarmable_and_one_kite_frame_does_not_make_it_so() -> None:
+    rng = np.random.default_rng(22)
+    tracker = Tracker()
+    for k in range(3 * FPS):
+        kite = k == 20
+        d = detect((0.0, 50.0, 20.0), 2.0, 0.3, rng, cls="kite" if kite else "bird", distance=3.0,
+                   distance_sigma=0.2)
+        (s,) = tracker.update(T0 + k * DT, [TrackInput(**{**d.__dict__, "alarmable": kite})])
+        assert s.to_measurement() is None
+    assert not s.alarmable
+
+
+def test_an_unranged_detection_continues_its_track_as_unmeasured() -> None:
+    rng = np.random.default_rng(23)
+    tracker = Tracker()
+    for k in range(10):
+        (s,) = tracker.update(T0 + k * DT, [detect((0.0, 50.0, 4.0), 8.0, 0.3, rng, distance=4.0,
+                                                   distance_sigma=0.2)])
+    tid = s.track_id
+    d = detect((0.0, 50.0, 4.0), 8.0, 0.3, rng, distance=4.0, distance_sigma=math.nan)
+    (s,) = tracker.update(T0 + 10 * DT, [d])
+    assert s.track_id == tid and s.measured and "σ" in s.unmeasured
+    m = s.to_measurement()
+    assert m.distance_m is None and "hazard_unmeasured" in m.causes and m.floor >= 2
+    blind = TrackInput(d.box2d, None, math.nan, "mobile_crane", 0.9, unmeasured="no depth cue")
+    (s,) = tracker.update(T0 + 11 * DT, [blind])
+    assert s.track_id == tid and s.unmeasured == "no depth cue"
