@@ -65,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"config": store.config.as_dict(), "origin": store.origin,
                           "site": {"site_id": site.site_id, "unit_id": site.unit_id,
-                                   "voltage_kv": site.voltage_kv, "source": site.source},
+                                   "voltage_kv": site.voltage_kv, "source": site.source,
+                                   "keepouts": {k.name: {"on_enter": site.on_enter(k.name)}
+                                                for k in site.keepouts}},
                           "thresholds": {c: {"alarm_m": t.alarm_m, "warning_m": t.warning_m,
                                              "notice_m": t.notice_m, "rule": t.rule_id,
                                              "verified": t.verified, "text": t.text}
@@ -81,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"config OK: {store.config_path}")
     print(f"site OK:   {site.source} ({site.site_id}/{site.unit_id}, {site.voltage_kv:g} kV, "
           f"{len(site.towers)} towers, {len(site.conductors)} conductors)")
+    for k in site.keepouts:  # keep-outs alarm through the same policy (docs/site.md, docs/alarms.md)
+        print(f"keep-out [{k.name}]: a hazard inside raises {site.on_enter(k.name).upper()}")
     for line in models_found:
         print(f"model OK:  {line}")
     for cls, t in thresholds.items():

@@ -162,6 +162,7 @@ class Daemon:
             "faults": sorted(faults), "unit_level": int(self._last["unit_level"]),
             "unit_level_name": Level(self._last["unit_level"]).name,
             "nearest": self._last["nearest"], "track_count": self._last["track_count"],
+            "hazard_unmeasured": self._last.get("hazard_unmeasured", []),
             "last_event_seq": seq, "last_event_time": t, "fps": snap.get("fps"),
             "latency_ms": snap.get("latency_ms"), "temperatures": {"cpu_c": snap.get("cpu_temp_c"),
                                                                    "camera_c": st.temperature_c},
@@ -227,6 +228,7 @@ class Daemon:
             self.health.stage(name, ms / 1000.0)
         d, s, near = nearest_distance(r)
         self._last = {"unit_level": step.unit_level, "track_count": sum(1 for t in r.tracks if t.confirmed),
+                      "hazard_unmeasured": list(step.hazard_unmeasured),
                       "nearest": None if near is None else {
                           "distance_m": d, "sigma_m": s, "d_low_m": near.clearance.nearest.d_low_m,
                           "hazard_class": near.detection.class_name, "track_id": near.track_id,

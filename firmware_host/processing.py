@@ -49,6 +49,8 @@ class StepOutput:
     events: list[AlarmEvent]
     levels: dict[int, Level] = field(default_factory=dict)
     unit_level: Level = Level.NONE
+    hazard_unmeasured: list[int] = field(default_factory=list)
+    """Tracks the policy holds as HAZARD_UNMEASURED (in view, not ranged): Zenoh state field."""
 
 
 class UnitProcessor:
@@ -93,7 +95,10 @@ class UnitProcessor:
         # Alarmability is the tracker's: a track once measured as an alarmable hazard stays so
         # until it leaves the view, whatever its votes drift to (issue 13).
         events = self.policy.update(frame.t_capture, alarm_inputs(result))
-        return StepOutput(result, events, self.policy.track_levels(), self.policy.unit_level)
+        unmeasured = self.policy.tracks_with("hazard_unmeasured")
+        if unmeasured and "HAZARD_UNMEASURED" not in result.faults:
+            result.faults.append("HAZARD_UNMEASURED")  # the fault bit follows the level it raised
+        return StepOutput(result, events, self.policy.track_levels(), self.policy.unit_level, unmeasured)
 
 
 def nearest_distance(result: FrameResult) -> tuple[float, float, Any]:

@@ -175,3 +175,25 @@ def test_an_unmeasured_hazard_drives_the_unit_and_io_board_to_warning():
     # the daemon hands step.unit_level to IoBoard.set_level: WARNING is the strobe pattern
     assert io.outputs_for_level(steps[-1].unit_level) == io.STROBE
     assert up.policy.tracks_with("hazard_unmeasured") == [steps[-1].result.tracks[0].track_id]
+    assert steps[-1].hazard_unmeasured == up.policy.tracks_with("hazard_unmeasured")  # state field
+    assert "HAZARD_UNMEASURED" in steps[-1].result.faults
+
+
+def test_config_check_shows_each_keepout_rule(tmp_path, capsys):
+    from firmware_host import cli
+    from conftest import CONFIG_DIR
+
+    site_text = (SITES_DIR / "span_110kv.toml").read_text().replace(
+        'name = "T1 foundation zone"', 'name = "T1 foundation zone"\non_enter = "warning"')
+    (tmp_path / "site.toml").write_text(site_text)
+    text = (CONFIG_DIR / "default.toml").read_text()
+    text = text.replace('site = "sites/span_110kv.toml"', f'site = "{tmp_path / "site.toml"}"')
+    text = text.replace('state_dir = "/var/lib/towerwatch"', f'state_dir = "{tmp_path / "state"}"')
+    text = text.replace('"../models/', f'"{CONFIG_DIR.parent / "models"}/')
+    (tmp_path / "unit.toml").write_text(text)
+    assert cli.main(["config", "check", "--config", str(tmp_path / "unit.toml")]) == 0
+    assert "keep-out [T1 foundation zone]: a hazard inside raises WARNING" in capsys.readouterr().out
+    assert cli.main(["config", "check", "--json", "--config", str(tmp_path / "unit.toml")]) == 0
+    import json
+    data = json.loads(capsys.readouterr().out)
+    assert data["site"]["keepouts"] == {"T1 foundation zone": {"on_enter": "warning"}}
