@@ -3,6 +3,14 @@
 Conductors are sampled polylines (several per phase for a sag envelope); the point-to-segment
 search is exact and vectorised, pruned by a tree of bounding boxes over spatially sorted
 segments so that large point clouds against thousands of segments stay fast and memory-bounded.
+
+``SiteDistances.query`` does not run that search over every point. The site is static, so at
+start-up each element gets a cheap bound: a conductor whose curves hang in one vertical plane
+(every catenary does) is kept as graphs z(s) over the span, which give, per point, a lower bound
+(the offset from the plane and the vertical gap over the curves' steepest slope) and an upper
+bound (the curve point straight above or below); towers and keep-outs are packed into one array
+of prism edges. Only the points whose lower bound does not exceed the best upper bound are
+measured exactly, so the result is the exact query's (``query_exact``, kept as the reference).
 """
 from __future__ import annotations
 
@@ -293,6 +301,186 @@ def _nearest_solid(element, q: np.ndarray) -> tuple[int, float, np.ndarray]:
     return int(cand[j]), float(d[j]), closest[j].copy()
 
 
+_PLANE_TOL = 1e-4      # m: how far off its vertical plane a conductor vertex may lie for the bound
+_SOLID_CHUNK = 1 << 18
+
+
+class _PlanarConductor:
+    """Bounds on the distance to a conductor's polylines when all of them lie in one vertical
+    plane as graphs z(s) over the horizontal coordinate s along the span.
+
+    For a point at offset w from the plane and (s, z) in it, and a graph f of steepest slope m
+    over [a, b]: the graph lies inside the double cone |z' − f(s)| ≤ m·|s' − s|, so its in-plane
+    distance is at least |z − f(s)| / √(1 + m²) (and at least the distance to its bounding
+    box); the point (s, f(s)) lies on it, so the distance is at most |z − f(s)|. With w in
+    quadrature both hold in 3-D. ``None`` from ``build`` when the polylines are not such graphs.
+    """
+
+    def __init__(self, origin, u, curves, slack):
+        self.origin, self.u, self.curves, self.slack = origin, u, curves, slack
+
+    @classmethod
+    def build(cls, polylines) -> "_PlanarConductor | None":
+        polys = [np.asarray(p, dtype=float).reshape(-1, 3) for p in polylines]
+        if not polys or any(len(p) < 2 for p in polys):
+            return None
+        allv = np.concatenate(polys)
+        first = polys[0]
+        horiz = (first[-1] - first[0])[:2]
+        span = float(np.hypot(*horiz))
+        if span < 1e-3:
+            return None
+        u = horiz / span
+        origin = first[0, :2].copy()
+        rel = allv[:, :2] - origin
+        off = np.abs(rel[:, 0] * -u[1] + rel[:, 1] * u[0])
+        if not np.all(np.isfinite(off)) or off.max() > _PLANE_TOL:
+            return None
+        curves = []
+        for p in polys:
+            sp = (p[:, :2] - origin) @ u
+            if sp[-1] < sp[0]:
+                p, sp = p[::-1], sp[::-1]
+            ds = np.diff(sp)
+            if np.any(ds <= 1e-9):
+                return None          # not a graph over s (vertical or doubling back)
+            z = p[:, 2].copy()
+            m = float(np.max(np.abs(np.diff(z)) / ds))
+            curves.append((sp, z, 1.0 / math.sqrt(1.0 + m * m), float(z.min()), float(z.max())))
+        # off-plane vertices make the planar figures wrong by at most their offset (twice:
+        # once in each bound); a little more for rounding
+        return cls(origin, u, curves, 2.0 * float(off.max()) + 1e-6)
+
+    def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) bounds (N,) of each point's distance to the polylines."""
+        rel = q[:, :2] - self.origin
+        s = rel @ self.u
+        w2 = (rel[:, 0] * -self.u[1] + rel[:, 1] * self.u[0]) ** 2
+        z = q[:, 2]
+        lo2 = np.full(len(q), np.inf)
+        up2 = np.full(len(q), np.inf)
+        for sp, zc, k, zmin, zmax in self.curves:
+            a, b = sp[0], sp[-1]
+            inside = (s >= a) & (s <= b)
+            gap = np.abs(z - np.interp(s, sp, zc))
+            box = np.hypot(np.maximum(np.maximum(a - s, s - b), 0.0),
+                           np.maximum(np.maximum(zmin - z, z - zmax), 0.0))
+            lb = np.where(inside, np.maximum(gap * k, box), box)
+            np.minimum(lo2, lb * lb, out=lo2)
+            np.minimum(up2, np.where(inside, gap * gap, np.inf), out=up2)
+        return np.sqrt(w2 + lo2) - self.slack, np.sqrt(w2 + up2) + self.slack
+
+
+class _PackedSolid:
+    """A tower's or keep-out's prisms as one array of footprint edges, for a vectorised distance
+    over all prisms at once: the same formula as ``Prism.distance`` (the same operations, so the
+    same figures), the nearest prism winning ties by its order as ``Tower.distance`` does."""
+
+    def __init__(self, element) -> None:
+        prisms = element.body if hasattr(element, "body") else [element.prism]
+        self.element = element
+        a, e, starts, n = [], [], [], 0
+        for pr in prisms:
+            fp = np.asarray(pr.footprint, dtype=float)
+            a.append(fp)
+            e.append(np.roll(fp, -1, axis=0) - fp)
+            starts.append(n)
+            n += len(fp)
+        self.a = np.concatenate(a)
+        self.e = np.concatenate(e)
+        self.e2 = np.maximum(np.einsum("ij,ij->i", self.e, self.e), 1e-300)
+        self.starts = np.asarray(starts, dtype=np.intp)
+        self.z_lo = np.array([pr.z_min for pr in prisms])
+        self.z_hi = np.array([pr.z_max for pr in prisms])
+        self.lo = np.array([self.a[:, 0].min(), self.a[:, 1].min(), self.z_lo.min()])
+        self.hi = np.array([self.a[:, 0].max(), self.a[:, 1].max(), self.z_hi.max()])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.inv_slope = self.e[:, 0] / self.e[:, 1]
+
+    def _edges(self, q: np.ndarray):
+        a, e = self.a, self.e
+        rx = q[:, None, 0] - a[:, 0]
+        ry = q[:, None, 1] - a[:, 1]
+        t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / self.e2, 0.0, 1.0)
+        dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
+        d2 = dx * dx + dy * dy
+        straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
+        with np.errstate(invalid="ignore"):
+            x_cross = a[:, 0] + ry * self.inv_slope
+        crossing = straddle & (q[:, None, 0] < x_cross)
+        inside = (np.add.reduceat(crossing.astype(np.int32), self.starts, axis=1) % 2) == 1
+        return t, d2, inside
+
+    def _per_prism(self, q: np.ndarray):
+        t, d2, inside = self._edges(q)
+        dh = np.where(inside, 0.0, np.sqrt(np.minimum.reduceat(d2, self.starts, axis=1)))
+        z = q[:, 2:3]
+        dz = np.maximum(np.maximum(self.z_lo - z, z - self.z_hi), 0.0)
+        return np.hypot(dh, dz), t, d2, inside
+
+    def _distance(self, p: np.ndarray) -> np.ndarray:
+        """Distance (N,) to the nearest prism (0 inside)."""
+        out = np.empty(len(p))
+        chunk = max(1, _SOLID_CHUNK // len(self.a))
+        for c in range(0, len(p), chunk):
+            out[c:c + chunk] = self._per_prism(p[c:c + chunk])[0].min(axis=1)
+        return out
+
+    def _closest(self, p: np.ndarray) -> tuple[float, np.ndarray]:
+        """Distance and closest solid point for one point (1, 3), as ``Prism.distance``."""
+        d, t, d2, inside = self._per_prism(p)
+        j = int(np.argmin(d[0]))
+        z = float(p[0, 2])
+        cz = min(max(z, self.z_lo[j]), self.z_hi[j])
+        if inside[0, j]:
+            cxy = p[0, :2]
+        else:
+            lo = self.starts[j]
+            hi = self.starts[j + 1] if j + 1 < len(self.starts) else len(self.a)
+            k = lo + int(np.argmin(d2[0, lo:hi]))
+            cxy = self.a[k] + t[0, k] * self.e[k]
+        return float(d[0, j]), np.array([cxy[0], cxy[1], cz])
+
+    def nearest(self, q: np.ndarray) -> tuple[int, float, np.ndarray]:
+        """(row of q, distance, closest element point) of the point of q nearest the solid."""
+        cand = np.arange(len(q))
+        if len(q) > 64:
+            lb = _aabb_distance(q, self.lo, self.hi)
+            i0 = int(np.argmin(lb))
+            d0 = float(self._distance(q[i0:i0 + 1])[0])
+            cand = np.flatnonzero(lb <= d0 + 1e-9)
+        d = self._distance(q[cand])
+        k = int(cand[int(np.argmin(d))])
+        dist, closest = self._closest(q[k:k + 1])
+        return k, dist, closest
+
+
+def _packable(element) -> bool:
+    """Towers and keep-outs made of ``Prism``s (what ``_PackedSolid`` reproduces)."""
+    from pipeline.structures import Prism
+
+    prisms = getattr(element, "body", None)
+    if prisms is None:
+        prisms = [getattr(element, "prism", None)]
+    return bool(prisms) and all(type(pr) is Prism for pr in prisms)
+
+
+def _culled_closest_pair(sset: _SegmentSet, bound: _PlanarConductor, q: np.ndarray,
+                         d_band: np.ndarray | None) -> tuple[int, float, np.ndarray]:
+    """``sset.closest_pair(q)`` measured only over the points whose lower bound does not exceed
+    the best upper bound (over the polylines and, exactly, the envelope's sheet): the nearest
+    point is always among them. (−1, inf, NaN) when the sheet is nearer than any polyline can be."""
+    lo, up = bound.bounds(q)
+    best = float(up.min())
+    if d_band is not None:
+        best = min(best, float(d_band.min()))
+    keep = np.flatnonzero(lo <= best)
+    if keep.size == 0:
+        return -1, math.inf, np.full(3, np.nan)
+    k, dist, elem = sset.closest_pair(q[keep])
+    return int(keep[k]), dist, elem
+
+
 class SiteDistances:
     """Distance queries against a site's conductors (the worst case over each phase's sag
     envelope), towers and keep-out volumes. Element ids must be unique.
@@ -302,9 +490,10 @@ class SiteDistances:
     measured exactly rather than to the nearest sampled curve.
     """
 
-    def __init__(self, conductors=(), towers=(), keepouts=()) -> None:
+    def __init__(self, conductors=(), towers=(), keepouts=(), *, fast: bool = True) -> None:
         self._elements: list[tuple[str, ElementKind, object]] = []
         self._bands: dict[str, tuple[Catenary, Catenary]] = {}
+        self._fast: dict[str, object] = {}     # element id -> its start-up bound (see query)
         for entry in conductors:
             cid, polylines = entry[0], entry[1]
             if len(entry) > 2 and entry[2] is not None:
@@ -317,10 +506,17 @@ class SiteDistances:
             sset = _SegmentSet(np.concatenate([s[0] for s in segs]),
                                np.concatenate([s[1] for s in segs]))
             self._elements.append((str(cid), "conductor", sset))
+            planar = _PlanarConductor.build(polylines) if fast else None
+            if planar is not None:
+                self._fast[str(cid)] = planar
         for tower in towers:
             self._elements.append((tower.id, "tower", tower))
         for keepout in keepouts:
             self._elements.append((keepout.name, "keepout", keepout))
+        if fast:
+            for eid, kind, element in self._elements:
+                if kind != "conductor" and _packable(element):
+                    self._fast[eid] = _PackedSolid(element)
         ids = [e[0] for e in self._elements]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
@@ -331,7 +527,17 @@ class SiteDistances:
         return [e[0] for e in self._elements]
 
     def query(self, points) -> DistanceReport:
-        """Nearest approach of the points (N, 3) to every element; non-finite points are ignored."""
+        """Nearest approach of the points (N, 3) to every element; non-finite points are ignored.
+
+        The same figures as ``query_exact`` (up to which of two equally near points is named),
+        found by measuring exactly only the points the start-up bounds cannot rule out."""
+        return self._query(points, fast=True)
+
+    def query_exact(self, points) -> DistanceReport:
+        """The reference: every point through the exact per-element search."""
+        return self._query(points, fast=False)
+
+    def _query(self, points, fast: bool) -> DistanceReport:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
         q = p[idx]
@@ -342,13 +548,21 @@ class SiteDistances:
                 report.elements.append(ElementDistance(eid, kind, math.inf, -1, nan3, nan3.copy(),
                                                        math.inf, math.nan))
                 continue
+            bound = self._fast.get(eid) if fast else None
             if kind == "conductor":
-                k, dist, elem = element.closest_pair(q)
+                d_band = closest = None
                 if eid in self._bands:
                     d_band, closest = band_distance(q, *self._bands[eid])
+                if bound is None:
+                    k, dist, elem = element.closest_pair(q)
+                else:
+                    k, dist, elem = _culled_closest_pair(element, bound, q, d_band)
+                if d_band is not None:
                     j = int(np.argmin(d_band))
                     if d_band[j] < dist:
                         k, dist, elem = j, float(d_band[j]), closest[j].copy()
+            elif bound is not None:
+                k, dist, elem = bound.nearest(q)
             else:
                 k, dist, elem = _nearest_solid(element, q)
             obj = q[k].copy()

@@ -331,3 +331,111 @@ def test_query_of_100k_points():
     sub_report = site.query(sub)
     for e, f in zip(report.elements, sub_report.elements):
         assert e.distance <= f.distance
+
+
+# -- the culled query against the exact one (issue 14) -----------------------------------------
+from pathlib import Path  # noqa: E402
+
+from pipeline.site import load_site_text  # noqa: E402
+
+SITES = Path(__file__).resolve().parents[1] / "config" / "sites"
+
+
+def _assert_same(fast: DistanceReport, exact: DistanceReport, near_m: float = 5.0) -> None:
+    """Every element's distance within 1 cm (near the wire) of the exact query's, and the named
+    point pair consistent with that distance."""
+    assert [e.element_id for e in fast.elements] == [e.element_id for e in exact.elements]
+    for f, x in zip(fast.elements, exact.elements):
+        if not math.isfinite(x.distance):
+            assert not math.isfinite(f.distance)
+            continue
+        tol = 0.01 if x.distance < near_m else 0.01 + 1e-6 * x.distance
+        assert abs(f.distance - x.distance) <= tol, (f.element_id, f.distance, x.distance)
+        assert np.linalg.norm(f.point_object - f.point_element) == pytest.approx(f.distance, abs=1e-6)
+
+
+def _site_clouds(site, rng):
+    """Random clouds over the span, clouds hugging each conductor's envelope (within cm to
+    metres, inside the sag sheet too) and around and inside the towers."""
+    curves = np.concatenate([np.concatenate(c.envelope_polylines()) for c in site.conductors])
+    lo, hi = curves.min(axis=0) - [60, 60, 30], curves.max(axis=0) + [60, 60, 20]
+    for n in (1, 7, 300, 2000):
+        yield rng.uniform(lo, hi, (n, 3))
+    for c in site.conductors:
+        polys = c.envelope_polylines()
+        loose, tight = polys[0], polys[-1]
+        for spread in (0.005, 0.05, 0.5, 3.0, 15.0):
+            v = loose[rng.integers(len(loose), size=400)]
+            yield v + rng.normal(0.0, spread, (400, 3))
+        # inside the sheet: between the extreme curves, off the plane by a few cm
+        k = rng.integers(len(loose), size=200)
+        f = rng.uniform(0, 1, (200, 1))
+        sheet = loose[k] + f * (tight[np.minimum(k, len(tight) - 1)] - loose[k])
+        yield sheet + rng.normal(0.0, 0.03, (200, 3))
+    for t in site.towers:
+        x, y, z = t.position
+        yield np.column_stack([rng.normal(x, 6, 500), rng.normal(y, 6, 500), rng.uniform(z - 2, t.top + 5, 500)])
+
+
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_culled_query_agrees_with_exact_on_example_sites(site_file):
+    site = load_site_text((SITES / site_file).read_text(), site_file)
+    rng = np.random.default_rng(14)
+    for distances in (site.distances, site.nominal_distances):
+        # the start-up bounds are in use for every element of these sites
+        assert set(distances._fast) == set(distances.element_ids)
+        n = 0
+        for cloud in _site_clouds(site, rng):
+            fast, exact = distances.query(cloud), distances.query_exact(cloud)
+            _assert_same(fast, exact)
+            n += 1
+        assert n > 20
+
+
+def test_culled_query_keeps_the_sag_envelope_worst_case():
+    """A point inside the sag sheet, off the sampled curves: the envelope's worst case (its
+    horizontal offset from the sheet) in both queries, not the distance to the nearest curve."""
+    loose, tight = Catenary(P1, P2, 500.0), Catenary(P1, P2, 900.0)
+    polys = conductor_envelope_polylines(P1, P2, 500.0, 900.0, n_curves=3)
+    sd = SiteDistances(conductors=[("A", polys, (loose, tight))])
+    s = 0.5 * loose.span
+    u = (P2 - P1)[:2] / np.linalg.norm((P2 - P1)[:2])
+    mid_z = 0.5 * (loose.z_at(np.array([s]))[0] + tight.z_at(np.array([s]))[0])
+    on_sheet = np.array([P1[0] + s * u[0], P1[1] + s * u[1], mid_z])
+    normal = np.array([-u[1], u[0], 0.0])
+    pts = np.vstack([on_sheet + 0.3 * normal, on_sheet + [0, 0, 40.0]])
+    fast, exact = sd.query(pts), sd.query_exact(pts)
+    assert fast.elements[0].distance == pytest.approx(0.3, abs=1e-9)
+    _assert_same(fast, exact)
+
+
+def test_culled_query_on_random_sites_and_non_planar_fallback():
+    rng = np.random.default_rng(3)
+    for trial in range(12):
+        p1 = rng.uniform([-50, -50, 20], [50, 50, 60])
+        p2 = p1 + np.r_[rng.uniform(-300, 300, 2), rng.uniform(-15, 15)]
+        c1, c2 = sorted(rng.uniform(300, 3000, 2))
+        polys = conductor_envelope_polylines(p1, p2, c1, c2, n_curves=int(rng.integers(1, 6)))
+        band = (Catenary(p1, p2, c1), Catenary(p1, p2, c2)) if c1 < c2 and len(polys) > 1 else None
+        tower = Tower.default_body("T", p1 - [0, 0, p1[2]], p1[2] + 2.0, heading_deg=float(rng.uniform(0, 90)))
+        keep = KeepOut("K", Prism(np.array([[0, 0], [12, 1], [14, 9], [5, 14], [-2, 8]]) + p2[:2], 0.0, 8.0))
+        wiggly = np.column_stack([np.linspace(0, 50, 40), 5 * np.sin(np.linspace(0, 6, 40)),
+                                  np.full(40, 30.0)]) + p1 * [1, 1, 0]
+        sd = SiteDistances(conductors=[("A", polys, band), ("W", wiggly)], towers=[tower], keepouts=[keep])
+        assert "W" not in sd._fast        # not in one vertical plane: the exact search as before
+        assert {"A", "T", "K"} <= set(sd._fast)
+        lo = np.minimum(p1, p2) - [40, 40, 30]
+        hi = np.maximum(p1, p2) + [40, 40, 20]
+        for n in (1, 50, 1500):
+            pts = rng.uniform(lo, hi, (n, 3))
+            _assert_same(sd.query(pts), sd.query_exact(pts))
+        near = polys[0][rng.integers(len(polys[0]), size=300)] + rng.normal(0, 0.2, (300, 3))
+        _assert_same(sd.query(near), sd.query_exact(near))
+
+
+def test_culled_query_ignores_non_finite_points_like_exact():
+    site = load_site_text((SITES / "span_110kv.toml").read_text())
+    pts = np.array([[np.nan, 0, 0], [0.0, 50.0, 20.0], [np.inf, 1, 1]])
+    fast, exact = site.distances.query(pts), site.distances.query_exact(pts)
+    _assert_same(fast, exact)
+    assert all(e.point_index == 1 for e in fast.elements)
