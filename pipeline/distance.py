@@ -11,6 +11,10 @@ start-up each element gets a cheap bound: a conductor whose curves hang in one v
 bound (the curve point straight above or below); towers and keep-outs are packed into one array
 of prism edges. Only the points whose lower bound does not exceed the best upper bound are
 measured exactly, so the result is the exact query's (``query_exact``, kept as the reference).
+All conductors, and all solids, are bounded and refined together (``_ConductorIndex``,
+``_SolidIndex``): an object's cloud is small, so per-element call overhead, not arithmetic, was
+the cost. An element the bounds do not fit (a polyline off any vertical plane, a solid of other
+shapes) keeps the exact search.
 """
 from __future__ import annotations
 
@@ -346,7 +350,7 @@ class _PlanarConductor:
                 return None          # not a graph over s (vertical or doubling back)
             z = p[:, 2].copy()
             m = float(np.max(np.abs(np.diff(z)) / ds))
-            curves.append((sp, z, 1.0 / math.sqrt(1.0 + m * m), float(z.min()), float(z.max())))
+            curves.append((sp, z, 1.0 / math.sqrt(1.0 + m * m), float(z.min()), float(z.max()), p))
         # off-plane vertices make the planar figures wrong by at most their offset (twice:
         # once in each bound); a little more for rounding
         return cls(origin, u, curves, 2.0 * float(off.max()) + 1e-6)
@@ -359,7 +363,7 @@ class _PlanarConductor:
         z = q[:, 2]
         lo2 = np.full(len(q), np.inf)
         up2 = np.full(len(q), np.inf)
-        for sp, zc, k, zmin, zmax in self.curves:
+        for sp, zc, k, zmin, zmax, _ in self.curves:
             a, b = sp[0], sp[-1]
             inside = (s >= a) & (s <= b)
             gap = np.abs(z - np.interp(s, sp, zc))
@@ -455,6 +459,264 @@ class _PackedSolid:
         return k, dist, closest
 
 
+_GRID = 256            # uniform nodes per conductor for the vectorised bounds
+_KEY_STRIDE = 1.0e7    # m: spacing of the curves' keys in one sorted array (spans are km)
+_REFINE_PAIRS = 1 << 17
+_INDEX_CHUNK = 4096
+_UPPER_ROWS = 8        # points per conductor, lowest bound first, whose upper bound is taken
+
+
+class _ConductorIndex:
+    """Every planar conductor of a site at once, so that one query costs a few dozen array
+    operations whatever the number of elements.
+
+    Each curve is also tabulated on a uniform grid of ``_GRID`` nodes over the span, with the
+    largest gap between that table and the polyline (found exactly at the polyline's vertices
+    and the nodes, where two piecewise-linear functions differ most) added to the bounds. The
+    bounds are those of ``_PlanarConductor``; the survivors are then measured exactly, against
+    only the segments that lie within the best distance along the span."""
+
+    def __init__(self, planars: list[_PlanarConductor], bands: list) -> None:
+        C = len(planars)
+        K = max(len(pc.curves) for pc in planars)
+        self.C, self.K = C, K
+        self.origin = np.array([pc.origin for pc in planars])
+        self.u = np.array([pc.u for pc in planars])
+        self.slack = np.array([pc.slack for pc in planars])
+        self.a = np.empty(C)
+        self.b = np.empty(C)
+        self.step = np.empty(C)
+        F = np.empty((C, _GRID, K))
+        self.dev = np.zeros((C, K))
+        self.k = np.empty((C, K))
+        self.zmin = np.empty((C, K))
+        self.zmax = np.empty((C, K))
+        keys, seg_a, seg_ab = [], [], []
+        self.curve_of = np.full((C, K), -1, dtype=np.intp)
+        vstart, vend, n_v, gid = [], [], 0, 0
+        for c, pc in enumerate(planars):
+            a = max(cv[0][0] for cv in pc.curves)
+            b = min(cv[0][-1] for cv in pc.curves)
+            self.a[c], self.b[c] = a, b
+            grid = np.linspace(a, b, _GRID)
+            self.step[c] = (b - a) / (_GRID - 1)
+            for j in range(K):
+                sp, z, kk, zmin, zmax, poly = pc.curves[min(j, len(pc.curves) - 1)]
+                F[c, :, j] = np.interp(grid, sp, z)
+                at = sp[(sp >= a) & (sp <= b)]
+                self.dev[c, j] = float(np.max(np.abs(np.interp(at, grid, F[c, :, j]) - np.interp(at, sp, z)),
+                                              initial=0.0)) + 1e-9
+                self.k[c, j], self.zmin[c, j], self.zmax[c, j] = kk, zmin, zmax
+                if j < len(pc.curves):
+                    self.curve_of[c, j] = gid
+                    keys.append(sp + gid * _KEY_STRIDE)
+                    seg_a.append(poly)
+                    seg_ab.append(np.vstack([np.diff(poly, axis=0), np.zeros((1, 3))]))
+                    vstart.append(n_v)
+                    vend.append(n_v + len(sp) - 1)
+                    n_v += len(sp)
+                    gid += 1
+        self.F = F
+        # the curves' lower and upper envelopes on the same grid (a cheaper first bound): the
+        # table of a minimum lies below the minimum of the tables, that of a maximum above
+        self.F_lo, self.F_hi = F.min(axis=2), F.max(axis=2)
+        self.dev_env = self.dev.max(axis=1)
+        self.k_env = self.k.min(axis=1)
+        self.zmin_env, self.zmax_env = self.zmin.min(axis=1), self.zmax.max(axis=1)
+        self.keys = np.concatenate(keys)
+        self.seg_a = np.concatenate(seg_a)
+        self.seg_ab = np.concatenate(seg_ab)
+        self.seg_ab2 = np.maximum(np.einsum("ij,ij->i", self.seg_ab, self.seg_ab), 1e-300)
+        self.vstart = np.asarray(vstart, dtype=np.intp)
+        self.vend = np.asarray(vend, dtype=np.intp)
+        self.cidx = np.arange(C)[None, :]
+        # the envelope's sheet, exactly as band_distance measures it
+        self.has_band = np.array([bd is not None for bd in bands])
+        ref = [bd if bd is not None else (None, None) for bd in bands]
+        self.b_p1 = np.array([np.asarray(l.p1, float) if l is not None else np.zeros(3) for l, _ in ref])
+        bu = []
+        for l, _ in ref:
+            if l is None:
+                bu.append(np.array([1.0, 0.0]))
+                continue
+            v = (np.asarray(l.p2, dtype=float) - np.asarray(l.p1, dtype=float))[:2]
+            bu.append(v / np.linalg.norm(v))
+        self.b_u = np.array(bu)
+        self.b_span = np.array([l.span if l is not None else 0.0 for l, _ in ref])
+        self.b_C = np.array([[l.C, t.C] if l is not None else [1.0, 1.0] for l, t in ref])
+        self.b_s0 = np.array([[l.s0, t.s0] if l is not None else [0.0, 0.0] for l, t in ref])
+
+    def _z_at(self, s: np.ndarray, which: int) -> np.ndarray:
+        C, s0 = self.b_C[:, which], self.b_s0[:, which]
+        return self.b_p1[:, 2] + 2.0 * C * np.sinh((s / 2.0 - s0) / C) * np.sinh(s / (2.0 * C))
+
+    def _bounds(self, q: np.ndarray):
+        """Per (point, conductor): a lower bound on the polyline distance (from the curves'
+        envelopes), the exact sheet distance (inf outside it), the sheet's closest s, s along
+        the span and the squared offset from the plane."""
+        rel = q[:, None, :2] - self.origin
+        s = rel[..., 0] * self.u[:, 0] + rel[..., 1] * self.u[:, 1]
+        w2 = (rel[..., 0] * -self.u[:, 1] + rel[..., 1] * self.u[:, 0]) ** 2
+        z = q[:, 2:3]
+        inside = (s >= self.a) & (s <= self.b)
+        t = np.clip((s - self.a) / self.step, 0.0, _GRID - 1.000001)
+        i = t.astype(np.intp)
+        fr = t - i
+        lo0 = self.F_lo[self.cidx, i]
+        hi0 = self.F_hi[self.cidx, i]
+        lo_z = lo0 + fr * (self.F_lo[self.cidx, i + 1] - lo0) - self.dev_env
+        hi_z = hi0 + fr * (self.F_hi[self.cidx, i + 1] - hi0) + self.dev_env
+        gap = np.maximum(np.maximum(lo_z - z, z - hi_z), 0.0)
+        box = np.hypot(np.maximum(np.maximum(self.a - s, s - self.b), 0.0),
+                       np.maximum(np.maximum(self.zmin_env - z, z - self.zmax_env), 0.0))
+        lb = np.where(inside, np.maximum(gap * self.k_env, box), box)
+        lo = np.sqrt(w2 + lb * lb) - self.slack
+        rb = q[:, None, :2] - self.b_p1[:, :2]
+        sb = rb[..., 0] * self.b_u[:, 0] + rb[..., 1] * self.b_u[:, 1]
+        off = rb[..., 0] * -self.b_u[:, 1] + rb[..., 1] * self.b_u[:, 0]
+        in_b = (sb >= 0) & (sb <= self.b_span) & self.has_band
+        sc = np.clip(sb, 0.0, self.b_span)
+        in_b &= (z >= self._z_at(sc, 0)) & (z <= self._z_at(sc, 1))
+        d_band = np.where(in_b, np.abs(off), np.inf)
+        return lo, d_band, sc, s, w2
+
+    def _upper(self, q: np.ndarray, rows: np.ndarray, s: np.ndarray, w2: np.ndarray) -> np.ndarray:
+        """Per conductor, an upper bound on the polyline distance of the points rows (m, C):
+        the curve points straight above or below them."""
+        c = np.broadcast_to(self.cidx, rows.shape)
+        ss, ww = s[rows, c], w2[rows, c]
+        inside = (ss >= self.a) & (ss <= self.b)
+        t = np.clip((ss - self.a) / self.step, 0.0, _GRID - 1.000001)
+        i = t.astype(np.intp)
+        fr = (t - i)[..., None]
+        f0 = self.F[c, i]
+        f = f0 + fr * (self.F[c, i + 1] - f0)
+        gap = (np.abs(q[rows, 2][..., None] - f) + self.dev).min(axis=2)
+        up = np.where(inside, np.sqrt(ww + gap * gap), np.inf) + self.slack
+        return up.min(axis=0)
+
+    def query(self, q: np.ndarray):
+        """Per conductor: (row, distance, closest point) — the exact query's figures — or None
+        for every conductor when the refinement would be too large (the caller's tree search)."""
+        n = len(q)
+        parts = [self._bounds(q[c0:c0 + _INDEX_CHUNK]) for c0 in range(0, n, _INDEX_CHUNK)]
+        lo, d_band, sc, s, w2 = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
+                                 for i in range(5))
+        m = min(_UPPER_ROWS, n)
+        rows = np.argpartition(lo, m - 1, axis=0)[:m] if m < n else np.broadcast_to(np.arange(n)[:, None], lo.shape)
+        best = np.minimum(self._upper(q, rows, s, w2), d_band.min(axis=0))
+        rows, cs = np.nonzero(lo <= best)
+        # windows along the span: within reach r of the point (less its offset from the plane)
+        r = best[cs] + self.slack[cs]
+        half = np.sqrt(np.maximum(r * r - w2[rows, cs], 0.0)) + self.slack[cs]
+        gids = self.curve_of[cs]                                   # (m, K), −1 for padding
+        real = gids >= 0
+        pr, pj = np.nonzero(real)
+        g = gids[pr, pj]
+        sp = s[rows[pr], cs[pr]]
+        first = np.searchsorted(self.keys, sp - half[pr] + g * _KEY_STRIDE, side="right") - 1
+        last = np.searchsorted(self.keys, sp + half[pr] + g * _KEY_STRIDE, side="right") - 1
+        first = np.clip(first, self.vstart[g], self.vend[g] - 1)
+        last = np.clip(last, self.vstart[g], self.vend[g] - 1)
+        counts = np.maximum(last - first + 1, 0)
+        total = int(counts.sum())
+        if total > _REFINE_PAIRS:
+            return None
+        owner = np.repeat(np.arange(len(pr)), counts)
+        seg = first[owner] + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+        prow = rows[pr][owner]
+        pc = cs[pr][owner]
+        rel = q[prow] - self.seg_a[seg]
+        ab = self.seg_ab[seg]
+        t = np.clip(np.einsum("ij,ij->i", rel, ab) / self.seg_ab2[seg], 0.0, 1.0)
+        rel -= t[:, None] * ab
+        d2 = np.einsum("ij,ij->i", rel, rel)
+        order = np.lexsort((d2, pc))
+        cc, at = np.unique(pc[order], return_index=True)
+        out: list = [None] * self.C
+        for c, k in zip(cc.tolist(), order[at].tolist()):
+            out[c] = (int(prow[k]), math.sqrt(float(d2[k])), self.seg_a[seg[k]] + t[k] * ab[k])
+        jb = np.argmin(d_band, axis=0)
+        for c in range(self.C):
+            j = int(jb[c])
+            db = float(d_band[j, c])
+            if out[c] is None or db < out[c][1]:
+                if not math.isfinite(db):
+                    return None        # nothing measured (cannot happen with finite bounds)
+                u = self.b_u[c]
+                p1 = self.b_p1[c]
+                out[c] = (j, db, np.array([p1[0] + sc[j, c] * u[0], p1[1] + sc[j, c] * u[1], q[j, 2]]))
+        return out
+
+
+class _SolidIndex:
+    """Every packable tower and keep-out at once: one array of footprint edges, reduced to
+    prisms and then to elements."""
+
+    def __init__(self, packed: list[_PackedSolid]) -> None:
+        self.packed = packed
+        self.a = np.concatenate([p.a for p in packed])
+        self.e = np.concatenate([p.e for p in packed])
+        self.e2 = np.concatenate([p.e2 for p in packed])
+        self.inv_slope = np.concatenate([p.inv_slope for p in packed])
+        starts, elem_starts, n_e, n_p = [], [], 0, 0
+        for p in packed:
+            elem_starts.append(n_p)
+            starts.extend((p.starts + n_e).tolist())
+            n_e += len(p.a)
+            n_p += len(p.starts)
+        self.starts = np.asarray(starts, dtype=np.intp)
+        self.elem_starts = np.asarray(elem_starts, dtype=np.intp)
+        self.z_lo = np.concatenate([p.z_lo for p in packed])
+        self.z_hi = np.concatenate([p.z_hi for p in packed])
+        self.lo = np.array([p.lo for p in packed])
+        self.hi = np.array([p.hi for p in packed])
+
+    def _distance(self, q: np.ndarray) -> np.ndarray:
+        a, e = self.a, self.e
+        rx = q[:, None, 0] - a[:, 0]
+        ry = q[:, None, 1] - a[:, 1]
+        t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / self.e2, 0.0, 1.0)
+        dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
+        d2 = np.minimum.reduceat(dx * dx + dy * dy, self.starts, axis=1)
+        straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
+        with np.errstate(invalid="ignore"):
+            x_cross = a[:, 0] + ry * self.inv_slope
+        crossing = straddle & (q[:, None, 0] < x_cross)
+        inside = (np.add.reduceat(crossing.astype(np.int32), self.starts, axis=1) % 2) == 1
+        dh = np.where(inside, 0.0, np.sqrt(d2))
+        z = q[:, 2:3]
+        dz = np.maximum(np.maximum(self.z_lo - z, z - self.z_hi), 0.0)
+        return np.minimum.reduceat(np.hypot(dh, dz), self.elem_starts, axis=1)
+
+    def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+        # a point farther from an element's bounding box than the best point found near it
+        # cannot be nearest to that element
+        gap = np.maximum(np.maximum(self.lo - q[:, None, :], q[:, None, :] - self.hi), 0.0)
+        lb = np.sqrt(np.einsum("nej,nej->ne", gap, gap))
+        first = np.unique(np.argmin(lb, axis=0))
+        ub = self._distance(q[first]).min(axis=0)
+        cand = np.flatnonzero(np.any(lb <= ub + 1e-9, axis=1))
+        return self._query(q, cand)
+
+    def _query(self, q: np.ndarray, cand: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+        chunk = max(1, _SOLID_CHUNK // len(self.a))
+        best = np.full(len(self.packed), np.inf)
+        arg = np.zeros(len(self.packed), dtype=np.intp)
+        for c0 in range(0, len(cand), chunk):
+            rows = cand[c0:c0 + chunk]
+            d = self._distance(q[rows])
+            k = np.argmin(d, axis=0)
+            v = d[k, np.arange(d.shape[1])]
+            better = v < best
+            best[better], arg[better] = v[better], rows[k[better]]
+        out = []
+        for p, k in zip(self.packed, arg.tolist()):
+            dist, closest = p._closest(q[k:k + 1])
+            out.append((k, dist, closest))
+        return out
+
+
 def _packable(element) -> bool:
     """Towers and keep-outs made of ``Prism``s (what ``_PackedSolid`` reproduces)."""
     from pipeline.structures import Prism
@@ -513,14 +775,20 @@ class SiteDistances:
             self._elements.append((tower.id, "tower", tower))
         for keepout in keepouts:
             self._elements.append((keepout.name, "keepout", keepout))
-        if fast:
-            for eid, kind, element in self._elements:
-                if kind != "conductor" and _packable(element):
-                    self._fast[eid] = _PackedSolid(element)
         ids = [e[0] for e in self._elements]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
             raise ValueError(f"duplicate site element ids: {dupes}")
+        if fast:
+            for eid, kind, element in self._elements:
+                if kind != "conductor" and _packable(element):
+                    self._fast[eid] = _PackedSolid(element)
+        # all elements with a start-up bound, measured together (see _ConductorIndex, _SolidIndex)
+        wires = [eid for eid, kind, _ in self._elements if kind == "conductor" and eid in self._fast]
+        solids = [eid for eid, kind, _ in self._elements if kind != "conductor" and eid in self._fast]
+        self._wire_index = (wires, _ConductorIndex([self._fast[e] for e in wires],
+                                                   [self._bands.get(e) for e in wires])) if wires else None
+        self._solid_index = (solids, _SolidIndex([self._fast[e] for e in solids])) if solids else None
 
     @property
     def element_ids(self) -> list[str]:
@@ -542,6 +810,13 @@ class SiteDistances:
         idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
         q = p[idx]
         report = DistanceReport()
+        done: dict[str, tuple[int, float, np.ndarray]] = {}
+        if fast and idx.size:
+            for index in (self._wire_index, self._solid_index):
+                if index is not None:
+                    found = index[1].query(q)
+                    if found is not None:
+                        done.update(zip(index[0], found))
         for eid, kind, element in self._elements:
             if idx.size == 0:
                 nan3 = np.full(3, np.nan)
@@ -549,7 +824,9 @@ class SiteDistances:
                                                        math.inf, math.nan))
                 continue
             bound = self._fast.get(eid) if fast else None
-            if kind == "conductor":
+            if eid in done:
+                k, dist, elem = done[eid]
+            elif kind == "conductor":
                 d_band = closest = None
                 if eid in self._bands:
                     d_band, closest = band_distance(q, *self._bands[eid])

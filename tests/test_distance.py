@@ -384,12 +384,15 @@ def test_culled_query_agrees_with_exact_on_example_sites(site_file):
     for distances in (site.distances, site.nominal_distances):
         # the start-up bounds are in use for every element of these sites
         assert set(distances._fast) == set(distances.element_ids)
-        n = 0
+        wires, index = distances._wire_index
+        assert wires == [c.id for c in site.conductors]
+        n = indexed = 0
         for cloud in _site_clouds(site, rng):
             fast, exact = distances.query(cloud), distances.query_exact(cloud)
             _assert_same(fast, exact)
             n += 1
-        assert n > 20
+            indexed += index.query(cloud) is not None    # not the per-element fallback
+        assert n > 20 and indexed >= 0.8 * n
 
 
 def test_culled_query_keeps_the_sag_envelope_worst_case():
