@@ -39,8 +39,11 @@ its visible part stand for the object less well. An engineering assumption (5 % 
 fitted figure; it only ever widens σ."""
 CONFLICT_RATIO = 2.0
 """Cues that disagree "beyond reason": the largest valid cue over the smallest above this ratio.
-Then one of them is grossly wrong and which is unknown, so the result carries ``conflict`` (the
-unit raises HAZARD_UNMEASURED) and σ is grown to span every valid cue."""
+Then one of them is grossly wrong and which is unknown, so the result carries ``conflict`` and
+the unit raises HAZARD_UNMEASURED (at least WARNING). σ is not grown to span the cues: on the
+product path a false detection cut by the border then read d_low ≈ 0 and raised ALARM on
+traffic_far (a negative scenario) for 204 of 250 frames; the fused range, with its 3σ rejection,
+stays what the distance alarm is judged on."""
 
 
 @dataclass(frozen=True)
@@ -436,12 +439,11 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
 
 
 def _guard(result: GcdrResult, sides: tuple[str, ...]) -> GcdrResult:
-    """Truncation and gross cue conflict on a fused result: both only ever widen σ.
+    """Truncation and gross cue conflict on a fused result.
 
     A truncated box has already lost the cues it cannot use (height when the top or bottom is
     cut, ground contact when the bottom is); what is left is widened by TRUNCATION_REL_SIGMA per
-    cut side. Valid cues more than CONFLICT_RATIO apart mark the result ``conflict`` and widen σ
-    to half their span, so whichever cue is right lies within about 1σ."""
+    cut side. Valid cues more than CONFLICT_RATIO apart mark the result ``conflict``."""
     from dataclasses import replace
 
     valid = [c for c in result.cues.values() if c.valid and math.isfinite(c.z) and c.z > 0]
@@ -457,8 +459,6 @@ def _guard(result: GcdrResult, sides: tuple[str, ...]) -> GcdrResult:
     sigma = result.sigma
     if sides:
         sigma = math.hypot(sigma, TRUNCATION_REL_SIGMA * len(sides) * result.z)
-    if conflict:
-        sigma = max(sigma, 0.5 * (hi.z - lo.z))
     return replace(result, sigma=sigma, truncated=sides, conflict=conflict)
 
 

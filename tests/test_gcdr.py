@@ -289,10 +289,11 @@ def test_truncated_box_is_flagged_uses_only_valid_cues_and_grows_sigma():
     assert bottom.as_dict()["truncated"] == ["bottom"]
 
 
-def test_cues_that_disagree_beyond_reason_are_a_conflict_with_a_wide_sigma():
+def test_cues_that_disagree_beyond_reason_are_a_conflict():
     box = standing_box(10.0)
     agree = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(200, 10.3))
     assert agree.conflict == ""
     res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(200, 35.0))
     assert "disagree beyond reason" in res.conflict and res.ok
-    assert res.sigma >= 0.5 * (35.0 - 10.0) - 1e-6       # whichever cue is right lies within ~1σ
+    assert "network" in res.dropped and res.z == pytest.approx(10.0, rel=0.05)  # 3σ rule still fuses
+    assert res.as_dict()["conflict"] == res.conflict
