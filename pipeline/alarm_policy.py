@@ -144,9 +144,10 @@ class AlarmPolicy:
         return {tid: tr.level for tid, tr in self._tracks.items()}
 
     def tracks_with(self, cause: str) -> list[int]:
-        """Ids of the tracks whose latest measurement carried ``cause`` (e.g. the tracks now
-        ``hazard_unmeasured``), for the unit's state."""
-        return sorted(tid for tid, tr in self._tracks.items() if cause in tr.causes)
+        """Ids of the tracks measured in the latest frame with ``cause`` (e.g. the tracks in view
+        now that are ``hazard_unmeasured``), for the unit's state."""
+        return sorted(tid for tid, tr in self._tracks.items()
+                      if cause in tr.causes and tr.last_seen == self._clock)
 
     def thresholds(self, hazard_class: str | None) -> Thresholds:
         if hazard_class not in self._cache:

@@ -279,6 +279,15 @@ def test_non_finite_distance_never_clears_and_is_itself_a_warning() -> None:
     assert ev.level == Level.WARNING and ev.distance_m is None and "hazard_unmeasured" in ev.causes
 
 
+def test_unmeasured_tracks_are_listed_while_in_view_only() -> None:
+    feed = Feed(make_policy())
+    feed.hold(1.0, {1: math.nan, 2: 30.0})
+    assert feed.policy.tracks_with("hazard_unmeasured") == [1]
+    feed.hold(0.2, {2: 30.0})                                  # track 1 out of view
+    assert feed.policy.tracks_with("hazard_unmeasured") == []
+    assert feed.policy.unit_level == Level.WARNING             # its WARNING is held meanwhile
+
+
 @pytest.mark.parametrize("sigma", [math.nan, math.inf, -1.0])
 def test_bad_sigma_is_unmeasured_not_zero(sigma) -> None:
     # Issue 13: a non-finite σ used to be taken as 0 (d_low = d), the unsafe direction. Now it is
