@@ -86,6 +86,8 @@ def test_the_heldout_suite_has_every_scenario_and_shares_no_seed_with_tuning():
     from sim.scenario import SCENARIO_DIR
     _, held = load_suite(REPO / "config" / "eval" / "heldout.toml")
     _, tune = load_suite(REPO / "config" / "eval" / "tuning.toml")
+    _, quick = load_suite(REPO / "config" / "eval" / "tuning_quick.toml")
+    tune = tune + quick
     assert {r.scenario for r in held} == {p.stem for p in SCENARIO_DIR.glob("*.toml")}
     assert not {(r.scenario, r.seed) for r in held} & {(r.scenario, r.seed) for r in tune}
     # seeds spoken for by training, tests, the demo and earlier tuning (docs/evaluation.md)
