@@ -31,7 +31,11 @@ from .tracking import Tracker, TrackInput, TrackState
 
 # Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
 ALARM_HAZARDS = frozenset({"machine", "vehicle", "person", "foreign_object"})
-UNMEASURED_MIN_PX = 8  # a skipped hazard box at least this wide and high is a fault, not noise
+UNMEASURED_MIN_PX = 0.0
+"""A skipped hazard box at least this wide and high is HAZARD_UNMEASURED. It was 8 px, and a
+kite at the line on kite_on_line (640x360) is a 2x3 px box: even given the truth box it was
+dropped without a word. Any detected hazard that cannot be ranged is now loud; spurious blobs
+are the detector's score threshold's and the tracker's k-of-n confirmation's to reject."""
 FALLBACK_GRID = 8  # points per box side when there is no depth map to lift from
 ORACLE_DEPTH_RESIDUAL = 0.002  # truth depth: only the 1 cm quantisation of the recording
 ORACLE_DSF = DistanceSensitivity(edges=(), factors=(1.0,))
@@ -371,7 +375,7 @@ class Perception:
                 oracle_depth: bool = False) -> ObjectResult:
         res = self._measure_object(det, metric, residual, oracle_depth)
         if not res.ok:
-            if _box_size(det.box) >= UNMEASURED_MIN_PX:
+            if _box_size(det.box) > 0 and _box_size(det.box) >= UNMEASURED_MIN_PX:
                 res.unmeasured = res.skipped or "not ranged"
         elif not res.ranged:
             res.unmeasured = "distance σ is not finite"

@@ -197,3 +197,16 @@ def test_config_check_shows_each_keepout_rule(tmp_path, capsys):
     import json
     data = json.loads(capsys.readouterr().out)
     assert data["site"]["keepouts"] == {"T1 foundation zone": {"on_enter": "warning"}}
+
+
+def test_a_tiny_hazard_box_that_cannot_be_ranged_is_loud_not_dropped(perception_for):
+    """kite_on_line at 640x360: the kite at the line is a 2x3 px box. Before, any skipped box under
+    8 px was dropped without a fault, even a truth box; now it is HAZARD_UNMEASURED (WARNING)."""
+    p = perception_for()
+    kite = (345.0, 146.0, 347.0, 149.0)
+    policy, events, result = run(p, lambda k: [DetectionInput(kite, "kite", "foreign_object", 0.9)])
+    assert not result.objects[0].ok and "below the 4 px minimum" in result.objects[0].unmeasured
+    assert "HAZARD_UNMEASURED" in result.faults and policy.unit_level == Level.WARNING
+    bird = (345.0, 146.0, 347.0, 149.0)
+    policy, events, result = run(p, lambda k: [DetectionInput(bird, "bird", "animal", 0.9)])
+    assert "HAZARD_UNMEASURED" not in result.faults and policy.unit_level == Level.NONE
