@@ -291,3 +291,31 @@ def test_reconnect_cycles_leak_no_file_descriptors(board, host):
         assert wait_for(lambda: host.status().connected, 2)
         assert host.status().reconnects == cycle
     assert wait_for(lambda: fds() == baseline, 1), (fds(), baseline)
+
+
+def test_an_unmeasured_hazard_shows_the_warning_pattern_on_the_board(board, host):
+    """Issue 13: HAZARD_UNMEASURED is a level. A crane cut by the bottom border (no cue) drives the
+    unit to WARNING, and the board, which follows the unit level as the daemon hands it on, shows
+    the WARNING pattern (strobe)."""
+    import copy
+    import tomllib
+
+    import numpy as np
+
+    from conftest import SITES_DIR
+    from firmware_host.models_loader import Models
+    from firmware_host.processing import UnitProcessor
+    from pipeline.frame import Frame
+    from pipeline.site import site_from_dict
+    from pipeline.unit_config import AlarmSection
+
+    site = site_from_dict(copy.deepcopy(tomllib.loads((SITES_DIR / "span_110kv.toml").read_text())))
+    up = UnitProcessor(site, (640, 360), AlarmSection(), Models(), oracle_boxes=True)
+    truth = {"objects": [{"id": 1, "class": "mobile_crane", "box2d": [200.0, 100.0, 260.0, 359.5]}]}
+    image = np.zeros((360, 640, 3), np.uint8)
+    assert wait_for(lambda: host.status().connected, 3)
+    for k in range(20):
+        step = up.step(Frame(k + 1, 1.75e9 + k / 10, image, truth=truth))
+        host.set_level(step.unit_level)
+    assert step.unit_level == Level.WARNING and "HAZARD_UNMEASURED" in step.result.faults
+    assert wait_for(lambda: board.outputs == STROBE, 1)
