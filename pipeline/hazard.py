@@ -41,9 +41,11 @@ class ElementClearance:
 class HazardMeasurement:
     """Per-element clearances; ``nearest`` is the conductor or tower with the smallest d_low.
 
-    Keep-out volumes are measured and reported but do not drive the alarm level: the clearance
-    rules are for energised lines, and a keep-out's own rule (often: do not enter) is not
-    modelled yet. ``nearest_keepout`` gives their closest approach."""
+    Keep-out volumes are measured and reported but are not clearance elements: the clearance
+    rules are for energised lines. A keep-out's own rule is its ``on_enter`` level (site file),
+    which perception applies when an object's d_low to the volume is 0 (inside, or possibly
+    inside given σ) and the alarm policy raises as a floor (docs/alarms.md §2.11).
+    ``nearest_keepout`` gives their closest approach."""
 
     elements: tuple[ElementClearance, ...] = field(default=())
 
