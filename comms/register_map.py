@@ -99,8 +99,8 @@ STATUS2_BIT_TEXT = {
     StatusBit2.CONFIG_NOT_APPLIED: "an accepted and saved config change could not be applied live:"
                                    " the unit runs on the previous values until a later change"
                                    " applies or it restarts",
-    StatusBit2.HAZARD_UNMEASURED: "a hazard is in view that cannot be ranged: it raises no"
-                                  " distance alarm, and it is not reported as safe",
+    StatusBit2.HAZARD_UNMEASURED: "a hazard is in view that cannot be ranged: the unit holds at"
+                                  " least WARNING for it (never a silent 'safe'; docs/alarms.md)",
     StatusBit2.DETECTIONS_CAPPED: "a frame reached the per-frame detection cap: objects beyond it"
                                   " were not tracked or ranged",
 }
