@@ -530,6 +530,9 @@ class _ConductorIndex:
         self.vstart = np.asarray(vstart, dtype=np.intp)
         self.vend = np.asarray(vend, dtype=np.intp)
         self.cidx = np.arange(C)[None, :]
+        self.perp = np.column_stack([-self.u[:, 1], self.u[:, 0]])
+        self.ou = np.einsum("cj,cj->c", self.origin, self.u)
+        self.operp = np.einsum("cj,cj->c", self.origin, self.perp)
         # the envelope's sheet, exactly as band_distance measures it
         self.has_band = np.array([bd is not None for bd in bands])
         ref = [bd if bd is not None else (None, None) for bd in bands]
@@ -545,6 +548,11 @@ class _ConductorIndex:
         self.b_span = np.array([l.span if l is not None else 0.0 for l, _ in ref])
         self.b_C = np.array([[l.C, t.C] if l is not None else [1.0, 1.0] for l, t in ref])
         self.b_s0 = np.array([[l.s0, t.s0] if l is not None else [0.0, 0.0] for l, t in ref])
+        # the sheet's height range (inf/−inf without one): the loose curve's lowest point to the
+        # higher attachment (both curves are convex, so neither rises above its ends)
+        self.b_zlo = np.array([min(l.z_at(min(max(l.s0, 0.0), l.span)), l.p1[2], l.p2[2]) if l is not None
+                               else np.inf for l, _ in ref])
+        self.b_zhi = np.array([max(l.p1[2], l.p2[2]) if l is not None else -np.inf for l, _ in ref])
 
     def _z_at(self, s: np.ndarray, which: int) -> np.ndarray:
         C, s0 = self.b_C[:, which], self.b_s0[:, which]
@@ -552,33 +560,40 @@ class _ConductorIndex:
 
     def _bounds(self, q: np.ndarray):
         """Per (point, conductor): a lower bound on the polyline distance (from the curves'
-        envelopes), the exact sheet distance (inf outside it), the sheet's closest s, s along
-        the span and the squared offset from the plane."""
-        rel = q[:, None, :2] - self.origin
-        s = rel[..., 0] * self.u[:, 0] + rel[..., 1] * self.u[:, 1]
-        w2 = (rel[..., 0] * -self.u[:, 1] + rel[..., 1] * self.u[:, 0]) ** 2
+        envelopes), s along the span, the offset w from the conductor's vertical plane and w²."""
+        s = q[:, :2] @ self.u.T - self.ou
+        w = q[:, :2] @ self.perp.T - self.operp
+        w2 = w * w
         z = q[:, 2:3]
-        inside = (s >= self.a) & (s <= self.b)
         t = np.clip((s - self.a) / self.step, 0.0, _GRID - 1.000001)
         i = t.astype(np.intp)
         fr = t - i
         lo0 = self.F_lo[self.cidx, i]
         hi0 = self.F_hi[self.cidx, i]
-        lo_z = lo0 + fr * (self.F_lo[self.cidx, i + 1] - lo0) - self.dev_env
-        hi_z = hi0 + fr * (self.F_hi[self.cidx, i + 1] - hi0) + self.dev_env
-        gap = np.maximum(np.maximum(lo_z - z, z - hi_z), 0.0)
-        box = np.hypot(np.maximum(np.maximum(self.a - s, s - self.b), 0.0),
-                       np.maximum(np.maximum(self.zmin_env - z, z - self.zmax_env), 0.0))
-        lb = np.where(inside, np.maximum(gap * self.k_env, box), box)
-        lo = np.sqrt(w2 + lb * lb) - self.slack
-        rb = q[:, None, :2] - self.b_p1[:, :2]
-        sb = rb[..., 0] * self.b_u[:, 0] + rb[..., 1] * self.b_u[:, 1]
-        off = rb[..., 0] * -self.b_u[:, 1] + rb[..., 1] * self.b_u[:, 0]
-        in_b = (sb >= 0) & (sb <= self.b_span) & self.has_band
-        sc = np.clip(sb, 0.0, self.b_span)
-        in_b &= (z >= self._z_at(sc, 0)) & (z <= self._z_at(sc, 1))
-        d_band = np.where(in_b, np.abs(off), np.inf)
-        return lo, d_band, sc, s, w2
+        gap = np.maximum(np.maximum(lo0 + fr * (self.F_lo[self.cidx, i + 1] - lo0) - self.dev_env - z,
+                                    z - hi0 - fr * (self.F_hi[self.cidx, i + 1] - hi0) - self.dev_env), 0.0)
+        out_s = np.maximum(np.maximum(self.a - s, s - self.b), 0.0)
+        box = np.hypot(out_s, np.maximum(np.maximum(self.zmin_env - z, z - self.zmax_env), 0.0))
+        lb = np.where(out_s > 0, box, np.maximum(gap * self.k_env, box))
+        return np.sqrt(w2 + lb * lb) - self.slack, s, w, w2
+
+    def _sheet(self, q: np.ndarray, s: np.ndarray, w: np.ndarray, reach: np.ndarray):
+        """The exact sheet distance (inf outside it, as band_distance measures it) for the
+        pairs whose offset from the sheet's plane, a lower bound, is within ``reach``; and the
+        sheet's closest s. The sheet hangs in the conductor's plane (checked at start-up)."""
+        d_band = np.full(s.shape, np.inf)
+        z = q[:, 2:3]
+        rows, cs = np.nonzero((np.abs(w) <= reach) & (z >= self.b_zlo) & (z <= self.b_zhi))
+        if rows.size:
+            b = s[rows, cs]
+            s_c = np.clip(b, 0.0, self.b_span[cs])
+            z = q[rows, 2]
+            C, s0, z1 = self.b_C[cs], self.b_s0[cs], self.b_p1[cs, 2]
+            z_lo = z1 + 2.0 * C[:, 0] * np.sinh((s_c / 2.0 - s0[:, 0]) / C[:, 0]) * np.sinh(s_c / (2.0 * C[:, 0]))
+            z_hi = z1 + 2.0 * C[:, 1] * np.sinh((s_c / 2.0 - s0[:, 1]) / C[:, 1]) * np.sinh(s_c / (2.0 * C[:, 1]))
+            inside = (b >= 0) & (b <= self.b_span[cs]) & (z >= z_lo) & (z <= z_hi)
+            d_band[rows[inside], cs[inside]] = np.abs(w[rows[inside], cs[inside]])
+        return d_band, np.clip(s, 0.0, self.b_span)
 
     def _upper(self, q: np.ndarray, rows: np.ndarray, s: np.ndarray, w2: np.ndarray) -> np.ndarray:
         """Per conductor, an upper bound on the polyline distance of the points rows (m, C):
@@ -600,11 +615,13 @@ class _ConductorIndex:
         for every conductor when the refinement would be too large (the caller's tree search)."""
         n = len(q)
         parts = [self._bounds(q[c0:c0 + _INDEX_CHUNK]) for c0 in range(0, n, _INDEX_CHUNK)]
-        lo, d_band, sc, s, w2 = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
-                                 for i in range(5))
+        lo, s, w, w2 = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
+                        for i in range(4))
         m = min(_UPPER_ROWS, n)
         rows = np.argpartition(lo, m - 1, axis=0)[:m] if m < n else np.broadcast_to(np.arange(n)[:, None], lo.shape)
-        best = np.minimum(self._upper(q, rows, s, w2), d_band.min(axis=0))
+        best = self._upper(q, rows, s, w2)
+        d_band, sc = self._sheet(q, s, w, best)
+        best = np.minimum(best, d_band.min(axis=0))
         rows, cs = np.nonzero(lo <= best)
         # windows along the span: within reach r of the point (less its offset from the plane)
         r = best[cs] + self.slack[cs]
@@ -717,6 +734,17 @@ class _SolidIndex:
         return out
 
 
+def _same_plane(band, origin: np.ndarray, u: np.ndarray) -> bool:
+    """Whether a sheet's extreme curves start at ``origin`` and run along ``u`` (to 1 µm over
+    the span), so the conductor's s and offset are the sheet's."""
+    p1, p2 = (np.asarray(c, dtype=float) for c in (band[0].p1, band[0].p2))
+    ok = all(np.allclose(np.asarray(t.p1, float)[:2], p1[:2], atol=1e-9)
+             and np.allclose(np.asarray(t.p2, float)[:2], p2[:2], atol=1e-9) for t in band)
+    v = (p2 - p1)[:2]
+    return ok and np.allclose(p1[:2], origin, atol=1e-9) and \
+        abs(float(v[0] * -u[1] + v[1] * u[0])) <= 1e-6 and float(v @ u) > 0
+
+
 def _packable(element) -> bool:
     """Towers and keep-outs made of ``Prism``s (what ``_PackedSolid`` reproduces)."""
     from pipeline.structures import Prism
@@ -784,7 +812,9 @@ class SiteDistances:
                 if kind != "conductor" and _packable(element):
                     self._fast[eid] = _PackedSolid(element)
         # all elements with a start-up bound, measured together (see _ConductorIndex, _SolidIndex)
-        wires = [eid for eid, kind, _ in self._elements if kind == "conductor" and eid in self._fast]
+        wires = [eid for eid, kind, _ in self._elements if kind == "conductor" and eid in self._fast
+                 and (eid not in self._bands or _same_plane(self._bands[eid], self._fast[eid].origin,
+                                                            self._fast[eid].u))]
         solids = [eid for eid, kind, _ in self._elements if kind != "conductor" and eid in self._fast]
         self._wire_index = (wires, _ConductorIndex([self._fast[e] for e in wires],
                                                    [self._bands.get(e) for e in wires])) if wires else None

@@ -436,6 +436,19 @@ def test_culled_query_on_random_sites_and_non_planar_fallback():
         _assert_same(sd.query(near), sd.query_exact(near))
 
 
+def test_sheet_off_its_conductors_plane_is_measured_exactly():
+    """A sag sheet given with curves that are not the conductor's own: that conductor keeps the
+    exact search, and the answer is still the exact one."""
+    polys = conductor_envelope_polylines(P1, P2, 500.0, 900.0, n_curves=3)
+    other = P2 + [0.0, 30.0, 0.0]
+    sd = SiteDistances(conductors=[("A", polys, (Catenary(P1, other, 500.0), Catenary(P1, other, 900.0))),
+                                   ("B", [p + [5.0, 0.0, 0.0] for p in polys])])
+    assert sd._wire_index[0] == ["B"]
+    rng = np.random.default_rng(9)
+    pts = polys[1][rng.integers(len(polys[1]), size=500)] + rng.normal(0, 2.0, (500, 3))
+    _assert_same(sd.query(pts), sd.query_exact(pts))
+
+
 def test_culled_query_ignores_non_finite_points_like_exact():
     site = load_site_text((SITES / "span_110kv.toml").read_text())
     pts = np.array([[np.nan, 0, 0], [0.0, 50.0, 20.0], [np.inf, 1, 1]])
