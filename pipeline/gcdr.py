@@ -490,8 +490,12 @@ from the wire (real boom points pulled in); at 3.0 none do, 7 % read 20-50 % too
 error 53 %; without the gate 3 % read more than 50 % too far and the median error is 73 %."""
 
 
+NEAR_TAIL_SPAN: float | None = None
+"""The same bound in front of the fused depth (None: the near side is not gated)."""
+
+
 def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,
-                  span: float = FAR_TAIL_SPAN) -> tuple[np.ndarray, int]:
+                  span: float = FAR_TAIL_SPAN, near_span: float | None = NEAR_TAIL_SPAN) -> tuple[np.ndarray, int]:
     """Site-frame ``points`` whose planar depth lies more than ``span`` × (the box's larger side
     in metres at ``fused_depth``) + 3 ``sigma`` behind ``fused_depth`` are moved along their rays
     to ``fused_depth``: their pixel is the object's, their depth is not. Only the far side is
@@ -508,6 +512,9 @@ def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,
     limit = z + span * side + 3.0 * (sigma if math.isfinite(sigma) else 0.0)
     depth = _planar_depth(camera, p)
     far = np.isfinite(depth) & (depth > limit)
+    if near_span is not None:
+        near_limit = z - near_span * side - 3.0 * (sigma if math.isfinite(sigma) else 0.0)
+        far |= np.isfinite(depth) & (depth > 0) & (depth < near_limit)
     if far.any():
         origin = camera.pose.centre
         p[far] = origin + (p[far] - origin) * (z / depth[far])[:, None]

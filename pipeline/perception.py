@@ -27,6 +27,7 @@ from .hazard import HazardMeasurement, measure
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
 from .site import Site
+from .site_silhouettes import SiteStructureFilter
 from .tracking import Tracker, TrackInput, TrackState
 
 # Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
@@ -172,6 +173,8 @@ class FrameResult:
     motion: MotionResult | None
     stage_ms: dict[str, float]
     faults: list[str] = field(default_factory=list)
+    suppressed: list[dict[str, Any]] = field(default_factory=list)
+    """Detections taken for the site's own towers (class, score, box, site_tower): not hazards."""
 
     @property
     def nearest(self) -> ObjectResult | None:
@@ -197,6 +200,7 @@ class FrameResult:
                                               "reason": m.reason or None},
             "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
             "faults": list(self.faults),
+            "suppressed": list(self.suppressed),
         }
 
 
@@ -260,6 +264,7 @@ class Perception:
         self._motion: CameraMotionDetector | None = None
         self._last_motion: MotionResult | None = None
         self._frames = 0
+        self.structures = SiteStructureFilter(self.site, cam)
 
     def set_motion_reference(self, image: np.ndarray) -> None:
         """The commissioning image the camera's pose was calibrated on."""
@@ -288,11 +293,13 @@ class Perception:
         image = frame.image
         t0 = self.clock()
 
+        suppressed: list[dict[str, Any]] = []
         if boxes is None:
             boxes = self._detect(image) if self.detector is not None else []
             stage["detect"] = (self.clock() - t0) * 1e3
             if getattr(self.detector, "capped", 0):   # more than models.max_objects this frame
                 faults.append("DETECTIONS_CAPPED")
+            boxes, suppressed = self._site_structures(boxes)
         t = self.clock()
 
         metric = None
@@ -347,7 +354,21 @@ class Perception:
         stage["track"] = (self.clock() - t) * 1e3
         stage["total"] = (self.clock() - t0) * 1e3
         self._frames += 1
-        return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults)
+        return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults,
+                           suppressed)
+
+    def _site_structures(self, boxes: list[DetectionInput]) -> tuple[list[DetectionInput], list[dict[str, Any]]]:
+        """Detections that are the site's own towers (pipeline/site_silhouettes.py) leave the
+        hazard list and are reported in ``FrameResult.suppressed``."""
+        keep, gone = [], []
+        for det in boxes:
+            tower = self.structures.tower_of(det.box, det.hazard)
+            if tower is None:
+                keep.append(det)
+            else:
+                gone.append({"class": det.class_name, "score": round(det.score, 4),
+                             "box2d": [round(float(v), 2) for v in det.box], "site_tower": tower})
+        return keep, gone
 
     def _track_input(self, o: ObjectResult) -> TrackInput | None:
         """The tracker's view of one object. Ranged objects carry their position and distance;

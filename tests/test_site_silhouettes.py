@@ -56,3 +56,29 @@ def test_a_towerless_view_suppresses_nothing():
     f = SiteStructureFilter(site, cam)
     f.silhouettes = []
     assert f.tower_of((0.0, 30.0, 100.0, 355.0), "machine") is None
+
+
+def test_perception_reports_a_site_tower_detection_instead_of_measuring_it(tmp_path):
+    """A detector that calls the camera's own tower a tower crane: the unit reports the
+    suppression and raises nothing; a real crane beside it is still measured."""
+    from firmware_host.models_loader import load_hazard_classes
+    from pipeline.frame import Frame
+    from pipeline.perception import Perception
+
+    class Fake:
+        capped = 0
+
+        def detect(self, image):
+            from types import SimpleNamespace as D
+            return [D(box=(0.0, 30.0, 100.0, 355.0), class_name="tower_crane", hazard="machine", score=0.4,
+                      height_m=None, height_log_sigma=None),
+                    D(box=(300.0, 200.0, 340.0, 230.0), class_name="mobile_crane", hazard="machine", score=0.8,
+                      height_m=None, height_log_sigma=None)]
+
+    path = CONFIG_DIR / "sites" / "span_220kv.toml"
+    site = load_site_text(path.read_text(), str(path))
+    p = Perception(site, (640, 360), load_hazard_classes(), detector=Fake())
+    r = p.process(Frame(seq=1, t_capture=0.0, image=np.zeros((360, 640, 3), np.uint8)))
+    assert [s["site_tower"] for s in r.suppressed] == ["T7"]
+    assert [o.detection.class_name for o in r.objects] == ["mobile_crane"]
+    assert r.as_dict()["suppressed"][0]["class"] == "tower_crane"
