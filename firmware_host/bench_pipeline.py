@@ -3,6 +3,7 @@ outside model inference, the naive full-frame pseudo-LiDAR baseline for the spee
 capture-to-alarm latency through a real comms Bus."""
 from __future__ import annotations
 
+import gc
 import statistics
 import subprocess
 import sys
@@ -143,6 +144,8 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
                                                   if base["geometry_only_fps"] else None),
         }
         if latency:
+            del proc, baseline          # the latency run gets a fresh unit; free the timed one's state
+            gc.collect()
             result["latency_ms"] = capture_to_bus_latency(rec, procs.make(), picked, Path(tmp) / "latency")
         return result
 
