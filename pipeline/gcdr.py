@@ -521,6 +521,32 @@ def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,
     return p, int(far.sum())
 
 
+RIGID_EXTENT_FACTOR = 1.5
+"""A rigid object of known height H (a class with a height prior: car, person) reaches at most
+this many H in depth either side of its fused depth: a car is about three times as long as it is
+high (1.5 m high, 4.5 m long: ±2.25 m), and a person (±2.6 m) is far thinner than that. Set from
+the objects' proportions, not fitted on recordings."""
+
+
+def bound_rigid_depth(points, fused_depth: float, half_extent_m: float, camera: Camera
+                      ) -> tuple[np.ndarray, int]:
+    """Clamp site-frame ``points`` along their rays to planar depths within ``half_extent_m`` of
+    ``fused_depth``: the network's per-pixel scatter on a small rigid object (tens of metres at
+    80 m) cannot make it longer than it is. Returns the points and how many were moved."""
+    p = np.array(points, dtype=float).reshape(-1, 3)
+    z, e = float(fused_depth), float(half_extent_m)
+    if len(p) == 0 or not (math.isfinite(z) and z > 0 and math.isfinite(e) and e > 0):
+        return p, 0
+    depth = _planar_depth(camera, p)
+    ok = np.isfinite(depth) & (depth > 0)
+    target = np.clip(depth, max(z - e, 0.1 * z), z + e)
+    move = ok & (target != depth)
+    if move.any():
+        origin = camera.pose.centre
+        p[move] = origin + (p[move] - origin) * (target[move] / depth[move])[:, None]
+    return p, int(move.sum())
+
+
 def rescale_depth(depth, fused_depth: float) -> tuple[np.ndarray, float]:
     """The same for pixels with depths (uv stay): depths scaled so their median is fused_depth."""
     d = np.array(depth, dtype=float)

@@ -78,6 +78,34 @@ def farthest_point_sampling(points, n: int) -> np.ndarray:
     return finite[chosen]
 
 
+MIN_OWN_FRACTION = 0.2
+
+
+def nearer_to_object(depth: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Mask of the pixels whose depth lies nearer the object's own (median) depth than the site's
+    known background depth at that pixel (sky: NaN background, always the object's).
+
+    A car passing in front of a tower's foot has tower pixels in its box; the network reads them
+    somewhere between the car and the tower, just "in front of the background" enough to pass the
+    foreground margin, and lifted they smear the car 15-20 m towards the tower it is 12 m from.
+    With the background known per pixel, each pixel goes to whichever of the two depths it is
+    nearer; the object's median is taken on the pixels that pass the first split. Used for
+    compact rigid classes only (``lift(split_background=True)``): on machines it cut real boom
+    and arm pixels and made the unit read farther than the truth more often (tuning_quick,
+    seed 8: unsafe share 5 % -> 11 %), the unsafe direction."""
+    d = np.asarray(depth, float)
+    b = np.asarray(background, float)
+    sky = ~np.isfinite(b)
+    own = np.ones(len(d), bool)
+    for _ in range(2):
+        if not own.any():
+            break
+        med = float(np.median(d[own]))
+        with np.errstate(invalid="ignore"):
+            own = sky | (np.abs(d - med) <= np.abs(d - b))
+    return own
+
+
 def dominant_mode(depth: np.ndarray, bin_rel: float = 0.02, keep_frac: float = 0.05,
                   gap_bins: int = 1) -> np.ndarray:
     """Mask of the depths (1-D, positive finite) in the dominant mode: log-depth bins of relative
@@ -112,7 +140,7 @@ def dominant_mode(depth: np.ndarray, bin_rel: float = 0.02, keep_frac: float = 0
 
 def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 512,
          margin_rel: float = 0.05, margin_abs: float = 0.3, bin_rel: float = 0.02,
-         keep_frac: float = 0.05) -> LiftResult:
+         keep_frac: float = 0.05, split_background: bool = False) -> LiftResult:
     """Foreground pseudo points of the detection ``box`` (x1, y1, x2, y2; pixel centres inside
     it) from the frame's ``metric_depth`` (H, W; planar, m). ``background`` (H, W) is the site's
     background depth (NaN = sky: anything finite there is in front); without it only the depth
@@ -149,6 +177,10 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     z = crop[rows, cols]
     mode = dominant_mode(z, bin_rel, keep_frac)
     rows, cols, z = rows[mode], cols[mode], z[mode]
+    if bg is not None and split_background:
+        own = nearer_to_object(z, bg[r0:r1 + 1, c0:c1 + 1][rows, cols])
+        if own.sum() >= max(3, MIN_OWN_FRACTION * len(z)):
+            rows, cols, z = rows[own], cols[own], z[own]
     mask = np.zeros_like(fg)
     mask[rows, cols] = True
     uv = np.stack([cols + c0, rows + r0], axis=1).astype(float)

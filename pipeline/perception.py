@@ -21,7 +21,8 @@ from .camera import Camera
 from .frame import Frame
 from .distance import SiteDistances
 from .events import Level
-from .gcdr import (DEFAULT_DSF, ClassPrior, DistanceSensitivity, GcdrResult, gate_far_tail, refine,
+from .gcdr import (DEFAULT_DSF, RIGID_EXTENT_FACTOR, ClassPrior, DistanceSensitivity, GcdrResult,
+                   bound_rigid_depth, gate_far_tail, refine,
                    rescale_points)
 from .hazard import HazardMeasurement, measure
 from .lifting import farthest_point_sampling, lift
@@ -409,7 +410,9 @@ class Perception:
         res = ObjectResult(det)
         lifted = None
         if metric is not None:
-            lifted = lift(det.box, metric, self.camera, self.background_solid, n_points=self.settings.max_points)
+            prior = self._prior(det)
+            lifted = lift(det.box, metric, self.camera, self.background_solid, n_points=self.settings.max_points,
+                          split_background=prior.height_prior and math.isfinite(prior.height_m))
         head = None
         if det.height_m is not None and det.height_log_sigma is not None:
             head = (det.height_m, 2.0 * det.height_log_sigma)
@@ -424,6 +427,10 @@ class Perception:
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
             points, res.n_gated = gate_far_tail(points, g.z, g.sigma, det.box, self.camera)
+            prior = self._prior(det)
+            if prior.height_prior and math.isfinite(prior.height_m):
+                points, n = bound_rigid_depth(points, g.z, RIGID_EXTENT_FACTOR * prior.height_m, self.camera)
+                res.n_gated += n
         else:
             points = self._box_plane(det.box, g.z)
         if self.ppcdo is not None and len(points) >= self.ppcdo.points:

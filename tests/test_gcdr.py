@@ -297,3 +297,20 @@ def test_cues_that_disagree_beyond_reason_are_a_conflict():
     assert "disagree beyond reason" in res.conflict and res.ok
     assert "network" in res.dropped and res.z == pytest.approx(10.0, rel=0.05)  # 3σ rule still fuses
     assert res.as_dict()["conflict"] == res.conflict
+
+
+def test_a_rigid_object_is_never_deeper_than_its_size():
+    """Points of a small rigid object smeared over 25 m of depth are clamped along their rays to
+    ±half_extent of the fused depth; their pixels do not move."""
+    from pipeline.gcdr import bound_rigid_depth
+    rng = np.random.default_rng(3)
+    uv = np.column_stack([rng.uniform(300, 340, 200), rng.uniform(200, 220, 200)])
+    depth = rng.uniform(70.0, 95.0, 200)
+    pts = CAM.unproject(uv, depth)
+    out, moved = bound_rigid_depth(pts, 78.0, 2.25, CAM)
+    uv2, z2 = CAM.project(out)
+    assert np.all((z2 >= 78.0 - 2.25 - 1e-9) & (z2 <= 78.0 + 2.25 + 1e-9))
+    np.testing.assert_allclose(uv2, uv, atol=1e-6)
+    assert moved == int(np.sum(np.abs(depth - 78.0) > 2.25))
+    same, none = bound_rigid_depth(pts, float("nan"), 2.25, CAM)
+    assert none == 0 and np.array_equal(same, pts)

@@ -159,3 +159,20 @@ def test_large_objects_are_thinned_on_a_grid_and_still_covered():
     u, v = res.uv[:, 0], res.uv[:, 1]
     assert u.min() < 30 and u.max() > 288 and v.min() < 20 and v.max() > 218
     assert len(np.unique(u)) > 20 and len(np.unique(v)) > 20
+
+
+def test_background_pixels_read_between_object_and_background_go_to_the_background():
+    """A car at 20 m in front of a tower's foot at 30 m: the tower pixels in its box read
+    20.5-29 m (in front of the background by more than the margin, and joined to the object's
+    depth mode). Each goes to the nearer of the two known depths."""
+    from pipeline.lifting import nearer_to_object
+    depth, bg, truth = scene(smear=False)
+    tower = (slice(80, 181), slice(141, 201))          # the right three quarters of the object's box
+    bg[tower] = 30.0
+    depth[tower] = np.linspace(20.5, 29.0, 60)[None, :] * np.ones((101, 1))   # no gap to the object
+    res = lift(BOX, depth, CAM, bg, n_points=2000, split_background=True)
+    assert res.ok and res.depth.max() < 26.0          # nearer the object's own depth than the tower's 30 m
+    assert lift(BOX, depth, CAM, bg, n_points=2000).depth.max() > 28.0   # machines: not split
+    own = nearer_to_object(np.array([20.0, 20.2, 20.4, 24.0, 27.0, 40.0]),
+                           np.array([30.0, 30.0, 30.0, 30.0, 30.0, np.nan]))
+    assert own.tolist() == [True, True, True, True, False, True]   # sky (NaN background): the object's
