@@ -63,7 +63,8 @@ class _Processors:
     """Builds UnitProcessors with the same models for the timed run and the latency run."""
 
     def __init__(self, rec: Recording, rec_path: Path, config: str | None, state_dir: Path):
-        self.store = ConfigStore(config or DEFAULT_CONFIG, state_dir=state_dir)
+        self.config_path = Path(config or DEFAULT_CONFIG).resolve()
+        self.store = ConfigStore(self.config_path, state_dir=state_dir)
         self.site = load_site_text(rec.site_text, str(rec_path / "site.toml"))
         self.rec = rec
         try:
@@ -89,9 +90,12 @@ class _Processors:
     @property
     def inputs(self) -> str:
         if not self.oracle:
-            return "bundled models"
+            m = self.store.config.models
+            names = ", ".join(Path(p).name for p in (m.detector, m.depth, m.ppcdo) if p)
+            whose = "bundled models" if self.config_path == Path(DEFAULT_CONFIG).resolve() else "the config's models"
+            return f"{whose} ({names}; {self.config_path})"
         depth = "oracle depth" if self.oracle_depth else "no depth (recording has none)"
-        return (f"oracle boxes + {depth} (no bundled models: model stages not measured"
+        return (f"oracle boxes + {depth} (no models: model stages not measured"
                 + (f"; {self.why}" if self.why else "") + ")")
 
 

@@ -65,11 +65,22 @@ def test_bench_json_without_depth_uses_the_anchored_model_depth(recordings, caps
     _, no_depth = recordings
     r = _bench_json(no_depth, capsys)
     _check_figures(r)
-    assert r["inputs"] == "bundled models"
+    assert r["inputs"].startswith("bundled models (twdet-s.int8.json, twdepth-s.fp32.json")
     assert r["baseline"]["depth_input"] == "depth model, anchored"
     assert r["baseline"]["frames"] > 0 and r["baseline"]["fps"] > 0
     assert r["speedup_vs_baseline"] > 0
     assert {"detect", "depth", "anchor"} <= set(r["stages_ms"])
+
+
+def test_a_users_config_is_not_called_the_bundled_models(recordings, tmp_path):
+    _, no_depth = recordings
+    from firmware_host.config_cmd import DEFAULT_CONFIG
+    models = DEFAULT_CONFIG.parent.parent / "models"
+    text = DEFAULT_CONFIG.read_text().replace('"../models/', f'"{models}/')
+    cfg = tmp_path / "site-unit.toml"
+    cfg.write_text(text)
+    r = pipeline_figures(str(no_depth), 4, str(cfg), latency=False)
+    assert r["inputs"].startswith("the config's models (twdet-s.int8.json") and str(cfg) in r["inputs"]
 
 
 def test_bench_json_with_depth(recordings, capsys):
@@ -89,7 +100,7 @@ def test_no_models_and_no_depth_is_reported_not_a_crash(recordings, tmp_path):
     # the bundled config refers to files next to it; keep only keys that need none
     r = pipeline_figures(str(no_depth), 6, str(cfg), latency=False)
     assert r["frames"] > 0
-    assert "no depth" in r["inputs"]
+    assert "no depth" in r["inputs"] and "bundled" not in r["inputs"]
     assert r["baseline"]["fps"] is None and r["speedup_vs_baseline"] is None
 
 

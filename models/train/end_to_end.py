@@ -105,9 +105,16 @@ def heldout_suite(model_args: list[str], suite: Path = HELDOUT_SUITE, work: Path
     pooled row, as eval.json and the model cards store them."""
     saved = work / "suite.json"
     towerwatch("eval", "--suite", str(suite), "--work", str(work), "--save", str(saved), *model_args)
-    doc = json.loads(saved.read_text())
-    return {"suite": str(suite.relative_to(REPO)), "models": [a.replace(str(REPO) + "/", "") for a in model_args],
-            "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    return from_saved(saved, model_args, suite)
+
+
+def from_saved(saved: Path, model_args: list[str] = (), suite: Path = HELDOUT_SUITE) -> dict:
+    """eval.json's entry from a `towerwatch eval --suite --save` file."""
+    doc = json.loads(Path(saved).read_text())
+    suite = Path(suite).resolve()
+    return {"suite": str(suite.relative_to(REPO)) if suite.is_relative_to(REPO) else str(suite),
+            "models": [a.replace(str(REPO) + "/", "") for a in model_args],
+            "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(Path(saved).stat().st_mtime)),
             "inputs": doc["inputs"], "runs": [summary(r) for r in doc["runs"]], "pooled": summary(doc["pooled"])}
 
 
@@ -139,10 +146,13 @@ def main(argv=None) -> int:
     ap.add_argument("--anchored-depth", action="store_true",
                     help="also measure anchored depth on the old seed-7 named recordings")
     ap.add_argument("--write", action="store_true", help="store the result in models/eval.json")
+    ap.add_argument("--from-saved", help="take the figures from a `towerwatch eval --suite --save` file "
+                                         "instead of running the suite again")
     a = ap.parse_args(argv)
     model_args = [x for k in ("detector", "depth", "ppcdo") if getattr(a, k)
                   for x in (f"--{k}", getattr(a, k))]
-    res = heldout_suite(model_args, Path(a.suite))
+    res = (from_saved(Path(a.from_saved), model_args, Path(a.suite)) if a.from_saved
+           else heldout_suite(model_args, Path(a.suite)))
     print(json.dumps(res, indent=1))
     depth = {}
     if a.anchored_depth:
