@@ -27,7 +27,11 @@ SQRT2 = math.sqrt(2.0)
 PIXEL_SIGMA = 1.5
 """Default σ (px) of one box edge: labelled or well-trained detector boxes."""
 MIN_BOX_PX = 4.0
-"""Boxes narrower or shorter than this carry no usable geometry."""
+"""Boxes shorter than this carry no usable height cue (one pixel is a quarter of the height)."""
+MIN_ANY_BOX_PX = 1.0
+"""A box narrower or shorter than one pixel is no measurement at all. A person 100 m away is a
+2 x 6 px box at 640 x 360 and a kite on the wire 2 x 3 px: their ground contact (or their network
+depth) still ranges them, with the pixel quantisation in σ."""
 BORDER_PX = 1.0
 """A box edge within this many pixels of the image edge counts as touching it (truncated)."""
 MIN_NETWORK_PIXELS = 5
@@ -100,6 +104,9 @@ class ClassPrior:
     pivot, m; NaN for classes without one (config/hazard_classes.toml, with its source)."""
     pivot_height_m: float = 0.0
     """Height of that pivot above the ground contact, m."""
+    ground_contact: bool = True
+    """False for airborne classes (kite, balloon, bird): the ray through the box's bottom meets
+    the ground far behind them, so the ground cue would put a kite on the wire 100 m away."""
 
 
 @dataclass(frozen=True)
@@ -197,10 +204,12 @@ def height_cue(box, camera: Camera | Intrinsics, height_m: float = math.nan,
     if not enabled:
         return invalid(name, "class has height_prior = false")
     intrinsics = camera.intrinsics if isinstance(camera, Camera) else camera
-    why = check_box(box, (intrinsics.width, intrinsics.height), min_box_px)
+    why = check_box(box, (intrinsics.width, intrinsics.height), MIN_ANY_BOX_PX)
     if why:
         return invalid(name, why)
     x1, y1, x2, y2 = _box(box)
+    if y2 - y1 < min_box_px:
+        return invalid(name, f"box {y2 - y1:.3g} px high is below the {min_box_px:g} px the height cue needs")
     if y1 <= border_px - 0.5:
         return invalid(name, "box touches the top image border (height truncated)")
     if y2 >= intrinsics.height - 0.5 - border_px:
@@ -253,7 +262,7 @@ def _planar_depth(camera: Camera, points: np.ndarray, origin: np.ndarray | None 
 def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
                pixel_sigma: float = PIXEL_SIGMA, ground_sigma_m: float = 0.05,
                contact_offset_m: float = 0.0, contact_offset_sigma_m: float = 0.0,
-               min_box_px: float = MIN_BOX_PX, border_px: float = BORDER_PX) -> Cue:
+               min_box_px: float = MIN_ANY_BOX_PX, border_px: float = BORDER_PX) -> Cue:
     """Ground-contact depth: planar depth where the ray through the box's bottom centre meets
     ``ground`` (a PlaneGround or HeightmapGround, site frame), plus ``contact_offset_m``.
 
@@ -419,7 +428,7 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
     model). A box that is unusable as such gives z = NaN with the reason."""
     prior = prior or ClassPrior()
     k = camera.intrinsics
-    why = check_box(box, (k.width, k.height))
+    why = check_box(box, (k.width, k.height), MIN_ANY_BOX_PX)
     if why:
         cues = {n: invalid(n, why) for n in ("height", "ground", "network")}
         return GcdrResult(math.nan, math.nan, cues, [], {n: why for n in cues},
@@ -430,9 +439,12 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
     else:
         h = height_cue(box, camera, prior.height_m, prior.height_sigma_m,
                        enabled=prior.height_prior, pixel_sigma=pixel_sigma)
-    g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
-                   ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
-                   contact_offset_sigma_m=prior.contact_offset_sigma_m)
+    if prior.ground_contact:
+        g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
+                       ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
+                       contact_offset_sigma_m=prior.contact_offset_sigma_m)
+    else:
+        g = invalid("ground", "an airborne class has no ground contact")
     n = network_cue(fg_depth, anchor_residual=anchor_residual, dsf=dsf, rel_floor=network_rel_floor)
     result = fuse([h, g, n], reject_sigma=reject_sigma)
     return _guard(result, truncated_sides(box, (k.width, k.height)))

@@ -72,17 +72,19 @@ def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str
         back = n.number("back_extent_m", 0.5, min=0, max=50, unit="m")
         reach = n.number("reach_m", None, min=0, exclusive_min=True, max=150, unit="m")
         pivot = n.number("pivot_height_m", 0.0, min=0, max=50, unit="m")
+        contact = n.boolean("ground_contact", True)
         if reach is not None:
             n.string("reach_source")  # a reach envelope must say where its figure comes from
         elif n.has("reach_source"):
             n.string("reach_source")
         n.finish()
-        if None not in (hazard, off, back, pivot) and (not has_prior or None not in (h, s)):
+        if None not in (hazard, off, back, pivot, contact) and (not has_prior or None not in (h, s)):
             out[name] = HazardClass(name, hazard, ClassPrior(
                 height_m=h if has_prior else math.nan, height_sigma_m=s if has_prior else math.nan,
                 height_prior=has_prior, contact_offset_m=off,
                 contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off,
-                reach_m=reach if reach is not None else math.nan, pivot_height_m=pivot), back)
+                reach_m=reach if reach is not None else math.nan, pivot_height_m=pivot,
+                ground_contact=contact), back)
     table.finish()
     root.finish()
     problems.raise_if_any(source)

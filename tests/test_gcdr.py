@@ -158,7 +158,7 @@ def test_non_finite_cue_marked_valid_is_still_dropped():
     assert res.used == ["c"] and set(res.dropped) == {"a", "b"}
 
 
-@pytest.mark.parametrize("box", [(600, 300, 601, 301), (600, 300, 600, 300), (700, 300, 600, 400),
+@pytest.mark.parametrize("box", [(600, 300, 600.5, 300.5), (600, 300, 600, 300), (700, 300, 600, 400),
                                  (np.nan, 1, 2, 3), (2000, 10, 2100, 50), (1, 2, 3)])
 def test_unusable_boxes_skip_the_object_with_a_reason(box):
     res = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(50, 20.0))
@@ -166,6 +166,24 @@ def test_unusable_boxes_skip_the_object_with_a_reason(box):
     assert set(res.dropped) == {"height", "ground", "network"}
     assert not height_cue(box, INTR, 1.8, 0.1).valid
     assert not ground_cue(box, CAM, GROUND).valid
+
+
+def test_a_person_a_few_pixels_wide_is_still_ranged_by_ground_contact():
+    """At 640x360 a person 100 m away is 2 x 6 px: too small for a useful height cue, but its
+    ground contact still ranges it (the pixel quantisation is in σ)."""
+    box = (640.0, 400.0, 642.0, 403.0)
+    res = refine(box, CAM, prior=PRIOR, ground=GROUND)
+    assert res.ok and "ground" in res.used
+    assert not res.cues["height"].valid and "height cue needs" in res.cues["height"].reason
+
+
+def test_an_airborne_class_has_no_ground_cue():
+    box = (640.0, 500.0, 660.0, 520.0)
+    assert refine(box, CAM, prior=PRIOR, ground=GROUND).cues["ground"].valid
+    kite = ClassPrior(height_prior=False, ground_contact=False)
+    res = refine(box, CAM, prior=kite, ground=GROUND, fg_depth=np.full(50, 40.0))
+    assert not res.cues["ground"].valid and "airborne" in res.cues["ground"].reason
+    assert res.used == ["network"]
 
 
 def test_border_boxes_drop_the_truncated_cues():
