@@ -1,6 +1,6 @@
 """The one interface every outside link implements, so the daemon knows no protocol.
 
-Topics (the Zenoh key space of DESIGN §4 names them; other links map them their own way):
+Topics (the Zenoh key space of docs/zenoh.md names them; other links map them their own way):
 
     alarm              AlarmEvent dict (schema "towerwatch.alarm/1"), reliable, stored first
     config             config-change event dict, reliable, stored first

@@ -314,7 +314,7 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
             "clock": f"recorded frame times at {speed:g}x, newest frame taken, older dropped"}
 def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500) -> dict:
     """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
-    as it goes, so a leak shows as a slope (DESIGN §7: memory flat over a long replay)."""
+    as it goes, so a leak shows as a slope (memory must stay flat over a long replay)."""
     from .health import count_fds, read_rss_bytes
     from .models_loader import Models
 

@@ -1,4 +1,4 @@
-"""`towerwatch run --config FILE`: the unit's host process (DESIGN §3).
+"""`towerwatch run --config FILE`: the unit's host process (docs/architecture.md §2).
 
 capture thread (the source) → bounded queue → this loop: perception + alarm policy → bus (outbox
 first for events, then Zenoh / Modbus) and the IO board. Faults are states that go out on every

@@ -1,4 +1,4 @@
-"""Frame sources for the unit daemon (DESIGN §3): replay of a recording, OpenCV (RTSP / V4L2 /
+"""Frame sources for the unit daemon (docs/architecture.md §2): replay of a recording, OpenCV (RTSP / V4L2 /
 file) and, in depthai_source.py, the OAK camera.
 
 Every source captures in its own thread into a small bounded queue. The daemon's processing

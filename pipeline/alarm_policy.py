@@ -1,4 +1,4 @@
-"""Graded alarm levels per track and for the unit, from per-frame distances (DESIGN §2.5).
+"""Graded alarm levels per track and for the unit, from per-frame distances.
 
 Every level change, and only a level change, is an AlarmEvent with the next unit-unique sequence
 number. Time is the frames' capture time, passed in; nothing here reads a clock.

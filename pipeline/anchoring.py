@@ -1,4 +1,4 @@
-"""Scene anchoring (DESIGN §2.1): the fixed camera knows the depth of its background.
+"""Scene anchoring: the fixed camera knows the depth of its background.
 
 ``background_depth`` renders the site model's planar depth once per camera pose; ``anchor``
 brings a relative inverse-depth map to metres each frame by a robust fit of 1/z = a·r + b on

@@ -2,7 +2,7 @@
 
 Relative inverse depth (MiDaS v2.1 / Depth Anything contract) or metric depth, as the manifest's
 ``output.kind`` says; the map is brought back to the frame's own size through the same letterbox
-or stretch that fed the network. Non-finite outputs stay NaN: the anchoring stage (DESIGN §2.1)
+or stretch that fed the network. Non-finite outputs stay NaN: the anchoring stage
 drops them and counts them in its quality figure, so nothing here invents a value.
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """What every image model runner shares: the onnxruntime session, the image-to-tensor step, and
 the manifest-vs-model checks.
 
-Every runner opens its session here, so all get the same options (DESIGN §3: 2–4 cores shared
+Every runner opens its session here, so all get the same options (the unit's 2–4 cores are shared
 with capture and links) and the same error style: a model that cannot be loaded, or that does not
 match its manifest, raises ModelError naming the file and both sides, never a raw onnxruntime
 traceback. ``preprocess`` turns a BGR frame into the tensor the manifest's ``input`` describes and

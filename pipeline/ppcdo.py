@@ -1,4 +1,4 @@
-"""PPCDO runner (DESIGN §2.3): a point-cloud network that predicts per-point offsets refining an
+"""PPCDO runner: a point-cloud network that predicts per-point offsets refining an
 object's pseudo points. Contract: input ``[1, N, 3]`` float32 points normalised to the object frame
 (centred on their centroid, divided by their RMS radius), output ``[1, N, 3]`` offsets in the
 same normalised units. The runner normalises, runs and maps the offsets back to metres."""

@@ -1,4 +1,4 @@
-"""Multi-object tracking of hazards across frames in the site frame (DESIGN §2.5).
+"""Multi-object tracking of hazards across frames in the site frame.
 
 Association is by 2D box overlap gated by 3D distance: a detection may join a track only where
 its site-frame position is statistically compatible with the track's prediction (normalised

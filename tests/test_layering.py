@@ -1,4 +1,4 @@
-"""DESIGN §1: imports only go down the layers. A violation here is a design bug, not style."""
+"""docs/architecture.md §1: imports only go down the layers. A violation here is a design bug, not style."""
 from __future__ import annotations
 
 import ast

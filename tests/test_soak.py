@@ -1,4 +1,4 @@
-"""Long run: memory and file descriptors stay flat over many replayed frames (DESIGN §7).
+"""Long run: memory and file descriptors stay flat over many replayed frames.
 Slow; the one-hour figure comes from `towerwatch bench --soak-frames 36000`."""
 from __future__ import annotations
 

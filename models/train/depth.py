@@ -1,6 +1,6 @@
 """The bundled depth network: a compact U-Net predicting relative inverse depth (the MiDaS
 contract: larger = nearer, unknown scale and shift, sky -> 0), so the unit anchors it to the
-site exactly as it would a production MiDaS / Depth Anything model (DESIGN §2.1).
+site exactly as it would a production MiDaS / Depth Anything model.
 
 Architecture ("twdepth-s"): encoder of strided conv-BN-SiLU stages with residual depthwise
 blocks to stride 16, a decoder of upsample + skip concat + conv back to stride 2, a 1x1 head and

@@ -1,4 +1,4 @@
-"""PPCDO (DESIGN §2.3): a Transformer refiner of an object's pseudo points.
+"""PPCDO: a Transformer refiner of an object's pseudo points.
 
 Pairs come from the twin: for each visible object in a rendered frame, the *pseudo* cloud lifts
 the object's mask pixels with the depth our bundled depth model predicts (relative inverse
@@ -229,7 +229,7 @@ def ppcdo_loss(net, pseudo, exact, w_feat=0.1):
 
 # ----------------------------------------------------------------------------------- eval
 def gcdr_rescale(pseudo, exact, rng=None, sigma=0.0):
-    """What GCDR does before PPCDO in the pipeline (DESIGN §2.2): slide the pseudo points along
+    """What GCDR does before PPCDO in the pipeline (pipeline/gcdr.py): slide the pseudo points along
     their camera rays (scale about the camera centre, the origin here) so their median depth
     equals the object's fused depth -- here the exact cloud's median, times (1 + N(0, sigma))
     to mimic the fused depth's error. PPCDO then has shape and edge smear to fix, not range."""
