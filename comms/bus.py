@@ -47,7 +47,6 @@ class _LinkState:
     recent: collections.deque = field(default_factory=collections.deque)   # (monotonic, epoch, id)
     memory: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MEMORY_FALLBACK))
     requeued: set = field(default_factory=set)     # ids put back to pending: marked "resent"
-    failures: int = 0
     backlog: bool = True                           # something may still be owed to this link
     last_error_log: float = 0.0
 
@@ -287,7 +286,6 @@ class Bus:
             if now - st.last_error_log > 60.0:
                 st.last_error_log = now
                 log.error("bus: link %s raised on publish %s: %r", st.link.name, topic, exc)
-        st.failures = 0 if ok else st.failures + 1
         return ok
 
     # -- status ----------------------------------------------------------------------------------

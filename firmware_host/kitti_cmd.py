@@ -111,11 +111,6 @@ def rect_to_site(p: np.ndarray) -> np.ndarray:
     return np.stack([p[..., 0], p[..., 2], -p[..., 1]], axis=-1)
 
 
-def site_to_rect(p: np.ndarray) -> np.ndarray:
-    p = np.asarray(p, dtype=float)
-    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
-
-
 def camera_2(calib: KittiCalib, size: tuple[int, int]) -> tuple[Camera, np.ndarray]:
     """image_2's camera in the site frame, and its centre in the rect frame (P2 = K[I | t])."""
     K = calib.K2

@@ -6,7 +6,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from comms.config_store import load_clearance_file
 from pipeline.alarm_policy import AlarmPolicy
@@ -108,7 +107,3 @@ def nearest_distance(result: FrameResult) -> tuple[float, float, Any]:
         return float("nan"), float("nan"), None
     e = near.clearance.nearest
     return float(e.distance_m), float(e.sigma_m), near
-
-
-def as_array(values: list[float]) -> np.ndarray:
-    return np.asarray(values, dtype=float)

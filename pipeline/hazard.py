@@ -165,8 +165,3 @@ def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan"))
     d_low = max(e.distance - k_sigma * sigma, 0.0) if np.isfinite(sigma) else (0.0 if np.isfinite(e.distance) else np.inf)
     return ElementClearance(e.element_id, e.kind, e.distance, sigma, d_low, e.point_object,
                             e.point_element, e.horizontal, e.vertical, nominal_m)
-
-
-def report_to_clearances(report: DistanceReport) -> HazardMeasurement:
-    """Exact distances (truth, oracle evaluation): σ = 0."""
-    return HazardMeasurement(tuple(_clearance(e, 0.0, 0.0) for e in report.elements))

@@ -121,12 +121,6 @@ def rot_y(deg: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def rot_x(deg: float) -> np.ndarray:
-    a = math.radians(deg)
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
 def heading_rotation(heading_deg: float) -> np.ndarray:
     """Local frame (x forward, y left, z up) -> site frame for a compass heading (degrees
     clockwise from north): local +x points along the heading."""

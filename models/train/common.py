@@ -100,15 +100,6 @@ def write_json(path: str | Path, data: dict) -> Path:
     return path
 
 
-def ms_per_run(fn, warmup: int = 3, runs: int = 20) -> float:
-    for _ in range(warmup):
-        fn()
-    t = time.perf_counter()
-    for _ in range(runs):
-        fn()
-    return 1000.0 * (time.perf_counter() - t) / runs
-
-
 class GrowingFolder:
     """A training folder the data builder may still be adding scenes to: ``changed()`` is true
     (at most every ``every`` steps) when it holds more scene files than at the last load, so a

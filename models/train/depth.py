@@ -103,18 +103,6 @@ def to_tensor(images_bgr):
 
 
 # ----------------------------------------------------------------------------------- loss
-def align(pred, target, mask):
-    """Per-image least-squares scale, shift: argmin sum mask (s·pred + t − target)²."""
-    m = mask.float()
-    n = m.sum((1, 2, 3)).clamp(min=1)
-    sp = (m * pred).sum((1, 2, 3)); st = (m * target).sum((1, 2, 3))
-    spp = (m * pred * pred).sum((1, 2, 3)); spt = (m * pred * target).sum((1, 2, 3))
-    det = n * spp - sp * sp
-    s = (n * spt - sp * st) / det.clamp(min=1e-12)
-    t = (st - s * sp) / n
-    return s.view(-1, 1, 1, 1), t.view(-1, 1, 1, 1)
-
-
 def _normalise(x, mask):
     """MiDaS normalisation per image: (x − median) / mean |x − median| over the mask. Both
     prediction and target are normalised the same way, so the loss is invariant to a
