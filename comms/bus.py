@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
 from .link import RELIABLE_TOPICS, Link, UnitServices
+from .messages import SCHEMAS
 from .outbox import Outbox, OutboxEntry
 
 log = logging.getLogger(__name__)
 
-STATE_SCHEMA = "towerwatch.state/1"
+STATE_SCHEMA = SCHEMAS["state"]
 CLEAN_STOP_KEY = "bus_clean_stop"
 MEMORY_FALLBACK = 10_000        # unstored reliable events kept in memory per link (storage failing)
 
@@ -69,8 +70,7 @@ class Bus:
                 raise ValueError(f"two links named {link.name!r}")
             self._links[link.name] = _LinkState(link)
             outbox.register_link(link.name)
-            if hasattr(link, "on_reconnect"):
-                link.on_reconnect = self.wake          # type: ignore[attr-defined]
+            link.on_reconnect = self.wake
         clean = outbox.take_meta(CLEAN_STOP_KEY)
         if not clean:
             for name, st in self._links.items():
@@ -251,7 +251,7 @@ class Bus:
     def _check_epoch(self, st: _LinkState) -> None:
         """The link's transport dropped since our last send: what it accepted in the window
         before may be lost; send it again."""
-        epoch = getattr(st.link, "epoch", None)
+        epoch = st.link.epoch
         if epoch == st.seen_epoch:
             return
         if st.seen_epoch is not None and st.recent:

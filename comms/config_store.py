@@ -34,6 +34,7 @@ from pipeline.unit_config import (AlarmSection, Layer, UnitConfig, check_live_ke
                                   leaves, nested, unit_config_from_layers)
 
 from .atomic_file import atomic_write_text
+from .messages import Fault
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +43,8 @@ AUDIT_NAME = "config_audit.jsonl"
 REJECTED_PREFIX = "overrides.rejected-"          # + UTC time + ".json"; the reason in + ".reason"
 LEGACY_REJECTED_GLOB = f"{OVERRIDES_NAME}.rejected-*"  # what older software set aside
 CLEARED_DIR = "rejected"                         # quarantined files an operator has cleared
-CONFIG_QUARANTINED = "CONFIG_QUARANTINED"
-CONFIG_NOT_APPLIED = "CONFIG_NOT_APPLIED"
+CONFIG_QUARANTINED = Fault.CONFIG_QUARANTINED
+CONFIG_NOT_APPLIED = Fault.CONFIG_NOT_APPLIED
 
 Check = Callable[[UnitConfig], None]
 

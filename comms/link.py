@@ -15,7 +15,7 @@ Requests coming back from the outside (config get/set, event history) are answer
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 RELIABLE_TOPICS = ("alarm", "config")
 
@@ -36,6 +36,13 @@ class Link(ABC):
     """A connection to the outside world (Zenoh session, Modbus server, IO board)."""
 
     name: str = "link"
+    epoch: Any = None
+    """The connection's epoch: it changes whenever the transport may have lost messages it had
+    accepted (a dropped session). The bus then resends what this link accepted in the last
+    ``resend_window_s``. A link whose transport never loses accepted messages leaves it None."""
+    on_reconnect: Callable[[], None] | None = None
+    """Set by the bus: the link calls it (from its own thread) when it is back after being down,
+    so what it missed is sent at once instead of on the next publish or tick."""
 
     @abstractmethod
     def publish(self, topic: str, payload: dict[str, Any] | bytes,

@@ -65,6 +65,8 @@ from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from pipeline.events import parse_level
+from pipeline.finite import finite_or_none
 from pipeline.schema import ConfigError
 from pipeline.unit_config import ModbusRtuSection, ModbusSection, ModbusTcpSection
 
@@ -78,7 +80,6 @@ SOURCE_RTU = "modbus-rtu"
 MAX_UNLOCK_FAILURES = 5
 MAX_TRACKS = 1000
 UNLOCK_LOCKOUT_S = 60.0
-LEVEL_NAMES = {"NONE": 0, "NOTICE": 1, "WARNING": 2, "ALARM": 3}
 
 
 # -- small helpers -------------------------------------------------------------------------------
@@ -139,20 +140,6 @@ _PYMODBUS_LOGGER = logging.getLogger("pymodbus.logging")
 def _install_log_filter() -> None:
     if not any(isinstance(f, _QuietPymodbus) for f in _PYMODBUS_LOGGER.filters):
         _PYMODBUS_LOGGER.addFilter(_QuietPymodbus())
-
-
-def _level(value: Any) -> int | None:
-    if isinstance(value, str):
-        return LEVEL_NAMES.get(value.upper())
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-        return max(0, min(3, int(value)))
-    return None
-
-
-def _num(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return None
-    return float(value) if math.isfinite(value) else None
 
 
 def _dict(value: Any) -> dict[str, Any]:
@@ -332,7 +319,6 @@ class ModbusLink(Link):
     """
 
     name = "modbus"
-    on_reconnect: Callable[[], None] | None = None  # the bus sets it: flush what we missed
 
     def __init__(self, tcp: ModbusTcpSection | None, rtu: ModbusRtuSection | None,
                  modbus: ModbusSection, *, voltage_kv: float | None = None,
@@ -473,7 +459,7 @@ class ModbusLink(Link):
                 faults |= 1 << rm.StatusBit.LINK_DOWN
             self._faults = faults
             self._faults2 = words["status2"]
-            level = _level(state.get("unit_level"))
+            level = parse_level(state.get("unit_level"), clamp=True, default=None)
             if level is not None:
                 self._unit_level = level
             if state.get("track_count") == 0:
@@ -481,8 +467,8 @@ class ModbusLink(Link):
             seq = state.get("last_event_seq")
             if isinstance(seq, int) and not isinstance(seq, bool) and seq > self._last_seq:
                 self._last_seq = seq
-                self._last_time = _num(state.get("last_event_time"))
-            if (kv := _num(state.get("voltage_kv"))) is not None:
+                self._last_time = finite_or_none(state.get("last_event_time"))
+            if (kv := finite_or_none(state.get("voltage_kv"))) is not None:
                 self._voltage_kv = kv
                 rm.put(self._hr, rm.point(rm.HOLDING, "voltage_class_kv"), kv)
             self._snapshot = dict(state)
@@ -493,7 +479,7 @@ class ModbusLink(Link):
         seq = event.get("seq")
         if not isinstance(seq, int) or isinstance(seq, bool) or seq < 1:
             raise ValueError(f"alarm event without a valid seq: {seq!r}")
-        level = _level(event.get("level"))
+        level = parse_level(event.get("level"), clamp=True, default=None)
         if level is None:
             raise ValueError(f"alarm event {seq}: bad level {event.get('level')!r}")
         with self._lock:
@@ -502,10 +488,10 @@ class ModbusLink(Link):
             self._applied_seq = seq
             if seq >= self._last_seq:
                 self._last_seq = seq
-                self._last_time = _num(event.get("time"))
+                self._last_time = finite_or_none(event.get("time"))
             if event.get("scope") == "unit":
                 self._unit_level = level
-                previous = _level(event.get("previous_level"))
+                previous = parse_level(event.get("previous_level"), clamp=True, default=None)
                 if previous is not None and level > previous:
                     self._raise_seq = seq
             elif event.get("scope") == "track":
@@ -557,8 +543,8 @@ class ModbusLink(Link):
         rm.put(ir, P("active_alarms"), self._alarm_bits())
         nearest = s.get("nearest") if isinstance(s.get("nearest"), dict) else None
         n = nearest or {}
-        distance = _num(n.get("distance_m"))
-        d_low = _num(n.get("d_low_m"))
+        distance = finite_or_none(n.get("distance_m"))
+        d_low = finite_or_none(n.get("d_low_m"))
         rm.put(ir, P("nearest_distance_m"), distance)
         rm.put(ir, P("nearest_distance_dm"), distance)
         rm.put(ir, P("nearest_d_low_dm"), d_low)
@@ -566,24 +552,24 @@ class ModbusLink(Link):
         tid = n.get("track_id")
         rm.put(ir, P("nearest_track_id"),
                tid if isinstance(tid, int) and not isinstance(tid, bool) and tid >= 0 else None)
-        rm.put(ir, P("track_count"), _num(s.get("track_count")))
+        rm.put(ir, P("track_count"), finite_or_none(s.get("track_count")))
         rm.put(ir, P("last_event_seq"), self._last_seq or None)
         rm.put(ir, P("last_event_time"), self._last_time)
         health = _dict(s.get("health"))
         figure = lambda key: s.get(key, health.get(key))  # noqa: E731
-        rm.put(ir, P("fps"), _num(figure("fps")))
+        rm.put(ir, P("fps"), finite_or_none(figure("fps")))
         latency = figure("latency_ms")
         if isinstance(latency, dict):  # Health.snapshot() windowed statistics
             latency = next((latency[k] for k in ("p90", "p50", "max")
-                            if _num(latency.get(k)) is not None), None)
-        rm.put(ir, P("latency_ms"), _num(latency))
+                            if finite_or_none(latency.get(k)) is not None), None)
+        rm.put(ir, P("latency_ms"), finite_or_none(latency))
         temps = _dict(s.get("temperatures"))
-        rm.put(ir, P("cpu_temp"), _num(temps.get("cpu_c", figure("cpu_temp_c"))))
-        rm.put(ir, P("camera_temp"), _num(temps.get("camera_c", figure("camera_temp_c"))))
+        rm.put(ir, P("cpu_temp"), finite_or_none(temps.get("cpu_c", figure("cpu_temp_c"))))
+        rm.put(ir, P("camera_temp"), finite_or_none(temps.get("camera_c", figure("camera_temp_c"))))
         thr = _dict(s.get("thresholds_m"))
-        rm.put(ir, P("alarm_threshold_dm"), _num(thr.get("alarm")))
-        rm.put(ir, P("warning_threshold_dm"), _num(thr.get("warning")))
-        rm.put(ir, P("notice_threshold_dm"), _num(thr.get("notice")))
+        rm.put(ir, P("alarm_threshold_dm"), finite_or_none(thr.get("alarm")))
+        rm.put(ir, P("warning_threshold_dm"), finite_or_none(thr.get("warning")))
+        rm.put(ir, P("notice_threshold_dm"), finite_or_none(thr.get("notice")))
         rm.put(ir, P("map_version"), rm.MAP_VERSION)
         rm.put(ir, P("status2"), self._faults2)
         rm.put(self._hr, rm.point(rm.HOLDING, "acknowledge"), self._acked_seq)

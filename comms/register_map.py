@@ -26,6 +26,8 @@ from enum import IntEnum
 from pathlib import Path
 from typing import Any, Iterable
 
+from .messages import Fault
+
 MAP_VERSION = 2  # 2: 30025 status2 appended; 30001-30024 unchanged
 
 INPUT = "input"
@@ -107,13 +109,21 @@ STATUS2_BIT_TEXT = {
 
 # Link-set bits: the Modbus link sets them itself; a fault name never does.
 LINK_BITS = (StatusBit.STATE_STALE, StatusBit.WRITES_UNLOCKED)
-# fault name (as in state["faults"]) -> (status register point name, bit)
-FAULT_BITS: dict[str, tuple[str, int]] = {
-    **{b.name: ("status", int(b)) for b in StatusBit if b not in LINK_BITS},
-    **{b.name: ("status2", int(b)) for b in StatusBit2},
-}
-STATUS_REGISTERS = ("status", "status2")
+
+
+def _fault_bit(fault: Fault) -> tuple[str, int]:
+    if fault.name in StatusBit2.__members__:
+        return "status2", int(StatusBit2[fault.name])
+    return "status", int(StatusBit[fault.name])
+
+
+# each fault (comms.messages.Fault, as in state["faults"]) -> (status register point name, bit):
+# the one map; every status bit but the link-set ones is a fault's
+FAULT_BITS: dict[Fault, tuple[str, int]] = {f: _fault_bit(f) for f in Fault}
 _LINK_BIT_NAMES = frozenset(b.name for b in LINK_BITS)
+if {b.name for b in (*StatusBit, *StatusBit2)} - _LINK_BIT_NAMES != set(Fault.__members__):
+    raise RuntimeError("register_map: the status bits and comms.messages.Fault disagree")
+STATUS_REGISTERS = ("status", "status2")
 
 
 def fault_words(names: Iterable[Any]) -> dict[str, int]:

@@ -39,18 +39,17 @@ from typing import Any, Callable
 import zenoh
 
 from pipeline.schema import ConfigError
-from pipeline.unit_config import ZenohSection
+from pipeline.unit_config import ZenohSection, deep_merge
 
 from .link import RELIABLE_TOPICS, Link, UnitServices
+from .messages import SCHEMAS, TOPIC_SCHEMAS
 from .outbox import to_json
 
 log = logging.getLogger(__name__)
 
-CONFIG_SCHEMA = "towerwatch.config/1"
-EVENTS_SCHEMA = "towerwatch.events/1"
-ERROR_SCHEMA = "towerwatch.error/1"
-DEFAULT_SCHEMAS = {"alarm": "towerwatch.alarm/1", "config": "towerwatch.config_change/1",
-                   "state": "towerwatch.state/1", "objects": "towerwatch.objects/1"}
+CONFIG_SCHEMA = SCHEMAS["config"]
+EVENTS_SCHEMA = SCHEMAS["events"]
+ERROR_SCHEMA = SCHEMAS["error"]
 MAX_REQUEST_BYTES = 64 * 1024
 EVENTS_DEFAULT_LIMIT = 1000
 EVENTS_MAX_LIMIT = 10_000
@@ -58,13 +57,6 @@ _BAD_CHUNK_CHARS = set("*$?#/ ")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _JPEG = zenoh.Encoding.IMAGE_JPEG
-
-
-def _deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in top.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def _check_chunk(value: str, what: str) -> str:
@@ -117,7 +109,7 @@ def zenoh_config(section: ZenohSection, resolve_path: Callable[[str], Path] = Pa
         transport["auth"] = {"usrpwd": {"user": section.user, "password": section.password}}
     if transport:
         cfg["transport"] = transport
-    return _deep_merge(cfg, extra or {})
+    return deep_merge(cfg, extra or {})
 
 
 class ZenohLink(Link):
@@ -141,7 +133,6 @@ class ZenohLink(Link):
                             for k in ("root_ca_certificate", "connect_certificate", "connect_private_key")]
         self.retry_s = retry_s
         self.poll_s = poll_s
-        self.on_reconnect: Callable[[], None] | None = None
         self._services: UnitServices | None = None
         self._lock = threading.RLock()
         self._session: zenoh.Session | None = None
@@ -374,7 +365,7 @@ class ZenohLink(Link):
                 enc = _JPEG if topic.startswith("snapshot/") else zenoh.Encoding.ZENOH_BYTES
             else:
                 if "schema" not in payload:
-                    payload = {"schema": DEFAULT_SCHEMAS.get(topic, f"towerwatch.{topic.split('/')[0]}/1"),
+                    payload = {"schema": TOPIC_SCHEMAS.get(topic, f"towerwatch.{topic.split('/')[0]}/1"),
                                **payload}
                 data, enc = to_json(payload).encode(), _JSON
             att = to_json(attachment).encode() if attachment is not None else None

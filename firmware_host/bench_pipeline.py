@@ -18,6 +18,7 @@ import numpy as np
 from comms.bus import Bus
 from comms.config_store import ConfigStore
 from comms.link import Link
+from comms.messages import ObjectsMessage
 from comms.outbox import Outbox
 from pipeline.camera import Camera
 from pipeline.site import Site, load_site_text
@@ -297,8 +298,7 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
             for ev in step.events:
                 bus.publish("alarm", ev.to_dict())
             r = step.result
-            bus.publish("objects", {"schema": "towerwatch.objects/1", "seq": frame.seq, "t": frame.t_capture,
-                                    "tracks": r.as_dict()["tracks"]})
+            bus.publish("objects", ObjectsMessage(frame.seq, frame.t_capture, r.as_dict()["tracks"]).to_dict())
             d, s, _ = nearest_distance(r)
             bus.publish("state", {"unit_level": step.unit_level.name, "nearest_m": d, "sigma_m": s})
             ms = (link.handed[-1][1] - t_cap) * 1e3

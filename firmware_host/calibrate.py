@@ -397,7 +397,7 @@ def _toml_str(text: str) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def _num(value: float, digits: int) -> str:
+def _decimal_text(value: float, digits: int) -> str:
     text = f"{value:.{digits}f}"
     return text.lstrip("-") if float(text) == 0 else text
 
@@ -408,13 +408,13 @@ def rewrite_site_text(text: str, pose: Pose, calibration: dict) -> str:
     newline = "\r\n" if "\r\n" in text else "\n"
     lines = text.splitlines(keepends=True)
     pose_values = {
-        "position": "[" + ", ".join(_num(c, 3) for c in pose.position) + "]",
-        "yaw_deg": _num(pose.yaw_deg, 4),
-        "pitch_deg": _num(pose.pitch_deg, 4),
-        "roll_deg": _num(pose.roll_deg, 4),
+        "position": "[" + ", ".join(_decimal_text(c, 3) for c in pose.position) + "]",
+        "yaw_deg": _decimal_text(pose.yaw_deg, 4),
+        "pitch_deg": _decimal_text(pose.pitch_deg, 4),
+        "roll_deg": _decimal_text(pose.roll_deg, 4),
     }
     cal_values = {
-        "rms_px": _num(float(calibration["rms_px"]), 3),
+        "rms_px": _decimal_text(float(calibration["rms_px"]), 3),
         "points": str(int(calibration["points"])),
         "method": _toml_str(str(calibration["method"])),
         "date": _toml_str(str(calibration["date"])),

@@ -21,6 +21,7 @@ import cv2
 
 from comms.bus import Bus
 from comms.config_store import ConfigChange, ConfigStore, check_thresholds
+from comms.messages import FRAME_FAULTS, ConfigChangeEvent, Fault, ObjectsMessage, UnitState
 from comms.outbox import Outbox
 from pipeline.events import EventSequence, Level
 from pipeline.schema import ConfigError
@@ -157,21 +158,21 @@ class Daemon:
             faults.add(self.ioboard.status().fault)
         th = self.processor.thresholds(None)
         seq, t = self._last_event
-        return {
-            "site_id": self.site.site_id, "unit_id": self.site.unit_id, "time": time.time(),
-            "faults": sorted(faults), "unit_level": int(self._last["unit_level"]),
-            "unit_level_name": Level(self._last["unit_level"]).name,
-            "nearest": self._last["nearest"], "track_count": self._last["track_count"],
-            "hazard_unmeasured": self._last.get("hazard_unmeasured", []),
-            "last_event_seq": seq, "last_event_time": t, "fps": snap.get("fps"),
-            "latency_ms": snap.get("latency_ms"), "temperatures": {"cpu_c": snap.get("cpu_temp_c"),
-                                                                   "camera_c": st.temperature_c},
-            "thresholds_m": {"alarm": th.alarm_m, "warning": th.warning_m, "notice": th.notice_m},
-            "rule": {"id": th.rule_id, "verified": th.verified, "status": th.status},
-            "voltage_kv": self.site.voltage_kv, "source": {"connected": st.connected, "frames": st.frames,
-                                                           "drops": st.drops, "reconnects": st.reconnects},
-            "health": snap, "config": self.store.status(),
-        }
+        return UnitState(
+            site_id=self.site.site_id, unit_id=self.site.unit_id, time=time.time(),
+            faults=sorted(faults), unit_level=int(self._last["unit_level"]),
+            unit_level_name=Level(self._last["unit_level"]).name,
+            nearest=self._last["nearest"], track_count=self._last["track_count"],
+            hazard_unmeasured=self._last.get("hazard_unmeasured", []),
+            last_event_seq=seq, last_event_time=t, fps=snap.get("fps"),
+            latency_ms=snap.get("latency_ms"), temperatures={"cpu_c": snap.get("cpu_temp_c"),
+                                                             "camera_c": st.temperature_c},
+            thresholds_m={"alarm": th.alarm_m, "warning": th.warning_m, "notice": th.notice_m},
+            rule={"id": th.rule_id, "verified": th.verified, "status": th.status},
+            voltage_kv=self.site.voltage_kv, source={"connected": st.connected, "frames": st.frames,
+                                                     "drops": st.drops, "reconnects": st.reconnects},
+            health=snap, config=self.store.status(),
+        ).to_dict()
 
     def _on_config_change(self, config: UnitConfig, change: ConfigChange) -> None:
         """Apply an accepted (saved) change. Should this still fail, the store makes it the fault
@@ -179,9 +180,10 @@ class Daemon:
         try:
             self.processor.set_alarm_config(config.alarm)
         finally:
-            event = {"schema": "towerwatch.config_change/1", "seq": self.sequence.next(), "time": change.time,
-                     "site_id": self.site.site_id, "unit_id": self.site.unit_id, **change.as_dict()}
-            self.bus.publish("config", event)
+            done = change.as_dict()
+            event = ConfigChangeEvent(seq=self.sequence.next(), time=change.time, site_id=self.site.site_id,
+                                      unit_id=self.site.unit_id, source=done["source"], changes=done["changes"])
+            self.bus.publish("config", event.to_dict())
             log.info("config changed by %s: %s", change.source, json.dumps(change.as_dict()["changes"]))
 
     # -- the loop --------------------------------------------------------------------------------
@@ -218,11 +220,11 @@ class Daemon:
             step = self.processor.step(frame)
         except Exception:  # a model that fails at run time is a fault, not a crash
             log.exception("processing frame %d failed", frame.seq)
-            self.faults.add("MODEL_FAILED")
+            self.faults.add(Fault.MODEL_FAILED)
             return
-        self.faults.discard("MODEL_FAILED")
+        self.faults.discard(Fault.MODEL_FAILED)
         r = step.result
-        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED", "HAZARD_UNMEASURED", "DETECTIONS_CAPPED"):
+        for f in FRAME_FAULTS:
             (self.faults.add if f in r.faults else self.faults.discard)(f)
         for name, ms in r.stage_ms.items():
             self.health.stage(name, ms / 1000.0)
@@ -241,8 +243,7 @@ class Daemon:
                 self._snapshot(frame, step, payload)
         if self.ioboard is not None:
             self.ioboard.set_level(step.unit_level)
-        self.bus.publish("objects", {"schema": "towerwatch.objects/1", "seq": frame.seq, "t": frame.t_capture,
-                                     "tracks": r.as_dict()["tracks"]})
+        self.bus.publish("objects", ObjectsMessage(frame.seq, frame.t_capture, r.as_dict()["tracks"]).to_dict())
         self.health.frame()
         self.health.latency(time.monotonic() - t_read)
 

@@ -36,6 +36,7 @@ from typing import Any, Callable, Iterable, TextIO
 import zenoh
 
 from comms.zenoh_link import zenoh_config
+from pipeline.finite import finite_or_none
 from pipeline.schema import ConfigError
 from pipeline.unit_config import ZenohSection, ZenohTls
 
@@ -197,10 +198,6 @@ def _level_of(state: dict[str, Any]) -> str | None:
     return None if v is None else str(v)
 
 
-def _num(v: Any) -> float | None:
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
-
-
 class FleetMonitor:
     """Follows the units under ``key`` (a key expression of their liveliness tokens, e.g.
     ``towerwatch/**`` or ``towerwatch/demo-110/*``). Call ``poll()`` often (it drains the
@@ -299,11 +296,11 @@ class FleetMonitor:
     def _take_state(r: UnitRow, st: dict[str, Any], now: float) -> None:
         r.states += 1
         r.state_rx = now
-        r.state_time = _num(st.get("time"))
+        r.state_time = finite_or_none(st.get("time"))
         r.level = _level_of(st)
         near = st.get("nearest")
         if isinstance(near, dict):
-            r.nearest_m = _num(near.get("distance_m"))
+            r.nearest_m = finite_or_none(near.get("distance_m"))
             r.nearest_class = near.get("hazard_class")
         else:
             r.nearest_m = r.nearest_class = None
@@ -312,7 +309,7 @@ class FleetMonitor:
         fps = st.get("fps")
         if fps is None and isinstance(st.get("health"), dict):
             fps = st["health"].get("fps")
-        r.fps = _num(fps)
+        r.fps = finite_or_none(fps)
         comms = st.get("comms") if isinstance(st.get("comms"), dict) else {}
         r.links = comms.get("links") if isinstance(comms.get("links"), dict) else {}
         r.storage_ok = comms.get("storage_ok")

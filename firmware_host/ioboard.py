@@ -14,7 +14,6 @@ current outputs at once. The daemon keeps alarming on Zenoh and Modbus meanwhile
 """
 from __future__ import annotations
 
-import enum
 import logging
 import struct
 import threading
@@ -22,11 +21,14 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from comms.messages import Fault
+from pipeline.events import Level, parse_level
+
 from .sources import Backoff
 
 log = logging.getLogger(__name__)
 
-IO_BOARD_LOST = "IO_BOARD_LOST"
+IO_BOARD_LOST = Fault.IO_BOARD_LOST
 
 # -- message types -----------------------------------------------------------------------------
 SET_OUTPUTS = 0x01      # host → board: outputs u8, level u8                 → ACK
@@ -49,14 +51,6 @@ MIN_BODY = 4                                   # type, seq, crc16
 MAX_ENCODED = MAX_PAYLOAD + MIN_BODY + 2       # COBS adds at most 1 byte per 254, +1 code byte
 
 
-class Level(enum.IntEnum):
-    """Same values as pipeline.events.Level (NONE < NOTICE < WARNING < ALARM)."""
-    NONE = 0
-    NOTICE = 1
-    WARNING = 2
-    ALARM = 3
-
-
 # Alarm level → outputs (documented in docs/ioboard.md §4).
 LEVEL_OUTPUTS = {
     Level.NONE: 0,
@@ -67,19 +61,7 @@ LEVEL_OUTPUTS = {
 
 
 def outputs_for_level(level: Any) -> int:
-    return LEVEL_OUTPUTS[_level(level)]
-
-
-def _level(level: Any) -> Level:
-    if isinstance(level, str):
-        try:
-            return Level[level.upper()]
-        except KeyError:
-            raise ValueError(f"unknown alarm level {level!r}") from None
-    try:
-        return Level(int(level))
-    except (TypeError, ValueError):
-        raise ValueError(f"unknown alarm level {level!r}") from None
+    return LEVEL_OUTPUTS[parse_level(level)]
 
 
 # -- CRC and COBS ------------------------------------------------------------------------------
@@ -342,7 +324,7 @@ class IoBoard:
 
     def set_level(self, level: Any) -> None:
         """Outputs follow the alarm level (Level, its int value or its name)."""
-        lv = _level(level)
+        lv = parse_level(level)
         with self._lock:
             self._level = lv
             self._wanted = LEVEL_OUTPUTS[lv]

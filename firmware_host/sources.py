@@ -24,11 +24,12 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from comms.messages import Fault
 from pipeline.frame import Frame
 
 log = logging.getLogger(__name__)
 
-CAMERA_LOST = "CAMERA_LOST"
+CAMERA_LOST = Fault.CAMERA_LOST
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ An AlarmEvent is what SCADA, the platform and the outbox see; its JSON form
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import MISSING, dataclass, fields
 from enum import IntEnum
 from typing import Any, Callable
@@ -83,8 +84,8 @@ class AlarmEvent:
                 raise ValueError(f"{f.name}: required key is missing")
             values[f.name] = data[f.name]
         try:
-            values["level"] = _level(values["level"])
-            values["previous_level"] = _level(values["previous_level"])
+            values["level"] = parse_level(values["level"])
+            values["previous_level"] = parse_level(values["previous_level"])
         except (KeyError, ValueError) as exc:
             raise ValueError(f"level: {exc}") from None
         if not isinstance(values["seq"], int) or isinstance(values["seq"], bool) or values["seq"] < 1:
@@ -113,15 +114,31 @@ class AlarmEvent:
         return cls(**values)
 
 
-def _level(value: Any) -> Level:
-    if isinstance(value, str):
-        try:
-            return Level[value]
-        except KeyError:
-            raise ValueError(f"unknown level {value!r}") from None
-    if isinstance(value, int) and not isinstance(value, bool):
-        return Level(value)
-    raise ValueError(f"expected a level name, got {value!r}")
+def parse_level(value: Any, *, clamp: bool = False, default: Any = MISSING) -> Level:
+    """A Level from a Level, its int value or its name (any case): the one level parser of the
+    unit (events, links, the IO board). ``clamp``: a finite number outside 0..3 becomes the
+    nearest level (a reader of foreign data). Anything else raises ValueError naming the value,
+    or gives ``default`` when one is given."""
+    try:
+        if isinstance(value, str):
+            try:
+                return Level[value.upper()]
+            except KeyError:
+                raise ValueError(f"unknown level {value!r}") from None
+        if isinstance(value, bool):
+            raise ValueError(f"expected a level name, got {value!r}")
+        if clamp and isinstance(value, numbers.Real) and math.isfinite(value):
+            return Level(max(int(Level.NONE), min(int(Level.ALARM), int(value))))
+        if isinstance(value, numbers.Integral):
+            try:
+                return Level(int(value))
+            except ValueError:
+                raise ValueError(f"unknown level {value!r}") from None
+        raise ValueError(f"expected a level name, got {value!r}")
+    except ValueError:
+        if default is MISSING:
+            raise
+        return default
 
 
 class EventSequence:

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .distance import DistanceReport, ElementDistance, SiteDistances
+from .finite import finite_or_none
 
 ALARM_KINDS = ("conductor", "tower")
 
@@ -29,12 +30,12 @@ class ElementClearance:
     nominal_m: float = float("nan")
 
     def as_dict(self) -> dict:
-        return {"element": self.element_id, "kind": self.kind, "distance_m": _num(self.distance_m),
-                "nominal_m": _num(self.nominal_m),
-                "sigma_m": _num(self.sigma_m), "d_low_m": _num(self.d_low_m),
-                "point_object": [_num(v) for v in self.point_object],
-                "point_element": [_num(v) for v in self.point_element],
-                "horizontal_m": _num(self.horizontal_m), "vertical_m": _num(self.vertical_m)}
+        return {"element": self.element_id, "kind": self.kind, "distance_m": finite_or_none(self.distance_m),
+                "nominal_m": finite_or_none(self.nominal_m),
+                "sigma_m": finite_or_none(self.sigma_m), "d_low_m": finite_or_none(self.d_low_m),
+                "point_object": [finite_or_none(v) for v in self.point_object],
+                "point_element": [finite_or_none(v) for v in self.point_element],
+                "horizontal_m": finite_or_none(self.horizontal_m), "vertical_m": finite_or_none(self.vertical_m)}
 
 
 @dataclass(frozen=True)
@@ -66,11 +67,6 @@ class HazardMeasurement:
             if e.element_id == element_id:
                 return e
         raise KeyError(element_id)
-
-
-def _num(v: float) -> float | None:
-    v = float(v)
-    return v if np.isfinite(v) else None
 
 
 def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> np.ndarray:
