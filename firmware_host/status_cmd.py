@@ -22,10 +22,10 @@ from typing import Any, TextIO
 
 import zenoh
 
+from comms.fleet_client import DEFAULT_PREFIX, decode_json, is_wild, list_units, unit_expr
 from pipeline.schema import ConfigError
 
-from .fleet import (DEFAULT_PREFIX, add_connection_options, connect_from_args, decode_json, is_wild,
-                    list_units, unit_expr)
+from .fleet import add_connection_options, connect_from_args
 
 STATUS_SCHEMA = "towerwatch.status/1"
 

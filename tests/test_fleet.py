@@ -20,6 +20,7 @@ from typing import Any, Iterator
 
 import pytest
 
+from comms import fleet_client
 from comms.bus import Bus
 from comms.config_store import ConfigStore
 from comms.outbox import Outbox
@@ -157,7 +158,7 @@ def test_monitor_sees_a_unit_go_offline_and_come_back(router: Router, tmp_path: 
     session = client(router.endpoint)
     extra = start_unit(tmp_path, router.endpoint, 90)
     try:
-        with fleet.FleetMonitor(session, f"towerwatch/{SITE}/cam90") as mon:
+        with fleet_client.FleetMonitor(session, f"towerwatch/{SITE}/cam90") as mon:
             assert wait_until(lambda: (mon.poll(), mon.units.get(extra.key) is not None
                                        and mon.units[extra.key].online and mon.units[extra.key].states)[1], 8)
             extra.bus.stop()
@@ -201,7 +202,7 @@ def test_monitor_shows_the_last_alarm(router: Router, units: list[SimpleNamespac
     u = units[1]
     session = client(router.endpoint)
     try:
-        with fleet.FleetMonitor(session, u.key) as mon:
+        with fleet_client.FleetMonitor(session, u.key) as mon:
             assert wait_until(lambda: u.link.has_subscribers("alarm"), 5)
             ev = {**alarm(u.outbox.max_seq() + 100, "ALARM"), "unit_id": "cam01", "distance_m": 3.9}
             assert u.bus.publish("alarm", ev)
@@ -210,7 +211,7 @@ def test_monitor_shows_the_last_alarm(router: Router, units: list[SimpleNamespac
             row = mon.units[u.key]
             assert row.last_event["seq"] == ev["seq"] and row.last_event["hazard_class"] == "crane"
             # a resend of it (at-least-once) does not go backwards
-            assert fleet.FleetMonitor._take_event(row, "alarm", alarm(ev["seq"] - 1), resent=True) is False
+            assert fleet_client.FleetMonitor._take_event(row, "alarm", alarm(ev["seq"] - 1), resent=True) is False
             assert "#%d ALARM crane 3.9m" % ev["seq"] in fleet.render_table(mon)
     finally:
         session.close()
@@ -314,11 +315,11 @@ def test_changes_parsing_and_unit_expressions():
     assert fleet.parse_changes([], '{"alarm": {"raise_s": 2}}') == {"alarm": {"raise_s": 2}}
     with pytest.raises(ValueError):
         fleet.parse_changes([])
-    assert fleet.unit_expr("demo-110/cam01") == "towerwatch/demo-110/cam01"
-    assert fleet.unit_expr("towerwatch/demo-110/*") == "towerwatch/demo-110/*"
-    assert fleet.unit_expr("**") == "towerwatch/**"
-    assert fleet.unit_expr("towerwatch/demo-110/cam01/config") == "towerwatch/demo-110/cam01"
-    assert fleet.unit_expr("demo/u1", "utility/north") == "utility/north/demo/u1"
+    assert fleet_client.unit_expr("demo-110/cam01") == "towerwatch/demo-110/cam01"
+    assert fleet_client.unit_expr("towerwatch/demo-110/*") == "towerwatch/demo-110/*"
+    assert fleet_client.unit_expr("**") == "towerwatch/**"
+    assert fleet_client.unit_expr("towerwatch/demo-110/cam01/config") == "towerwatch/demo-110/cam01"
+    assert fleet_client.unit_expr("demo/u1", "utility/north") == "utility/north/demo/u1"
 
 
 # -- status ---------------------------------------------------------------------------------------
