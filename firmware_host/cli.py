@@ -8,16 +8,16 @@ import sys
 
 # Each module provides register(subparsers) that adds its subcommand with func=run(args) -> int.
 SUBCOMMAND_MODULES = (
-    "firmware_host.config_cmd",
-    "firmware_host.calibrate",
-    "firmware_host.bench",
-    "firmware_host.kitti_cmd",
-    "firmware_host.replay",
-    "firmware_host.eval_cmd",
-    "firmware_host.daemon",
-    "firmware_host.fleet",
-    "firmware_host.status_cmd",
-    "firmware_host.models_cmd",
+    "firmware_host.commands.config",
+    "firmware_host.commands.calibrate",
+    "firmware_host.commands.bench",
+    "firmware_host.commands.kitti",
+    "firmware_host.commands.replay",
+    "firmware_host.commands.eval",
+    "firmware_host.commands.run",
+    "firmware_host.commands.monitor",
+    "firmware_host.commands.status",
+    "firmware_host.commands.models",
     "sim.cli",
 )
 

@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     if rc:
         return rc
     print("\n-- 6. scored frame by frame against the twin's truth (towerwatch eval, docs/evaluation.md)")
-    from firmware_host.eval_cmd import print_table, score_run
+    from firmware_host.commands.eval import print_table, score_run
     score = score_run(rec, replay_out, cfg)
     print_table([score], inputs=inputs)
     print("\n" + "\n".join(verdict(score, oracle)))

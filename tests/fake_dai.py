@@ -1,4 +1,4 @@
-"""A stand-in for the ``depthai`` module, just wide enough for firmware_host.depthai_source.
+"""A stand-in for the ``depthai`` module, just wide enough for firmware_host.unit.sources.depthai.
 
 ``FakeDai(images, fps)`` is passed where the module would be (``dai_factory=lambda: fake``).
 Each ``Pipeline()`` is one "boot" of the camera; its output queue hands out the images in turn

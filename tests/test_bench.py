@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
-from firmware_host import bench
-from firmware_host.bench_pipeline import capture_to_bus_latency, naive_baseline_fps, pipeline_figures
+from firmware_host.commands import bench
+from firmware_host.commands.bench_pipeline import capture_to_bus_latency, naive_baseline_fps, pipeline_figures
 from pipeline.frame import Frame
 from pipeline.site import load_site_text
 from sim.recording import Recording
@@ -80,7 +80,7 @@ def test_bench_json_with_depth(recordings, capsys):
 def test_no_models_and_no_depth_is_reported_not_a_crash(recordings, tmp_path):
     _, no_depth = recordings
     cfg = tmp_path / "unit.toml"
-    from firmware_host.config_cmd import DEFAULT_CONFIG
+    from firmware_host.commands.config import DEFAULT_CONFIG
     text = DEFAULT_CONFIG.read_text()
     text = text.replace('detector = "../models/twdet-s.int8.json"', 'detector = ""')
     text = text.replace('depth = "../models/twdepth-s.fp32.json"', 'depth = ""')
@@ -107,9 +107,9 @@ def test_naive_baseline_skips_frames_without_depth(recordings):
 
 def test_latency_counts_every_frame_it_processed(recordings, tmp_path):
     from comms.config_store import ConfigStore
-    from firmware_host.config_cmd import DEFAULT_CONFIG
-    from firmware_host.models_loader import Models
-    from firmware_host.processing import UnitProcessor
+    from firmware_host.commands.config import DEFAULT_CONFIG
+    from firmware_host.unit.models_loader import Models
+    from firmware_host.unit.processing import UnitProcessor
 
     with_depth, _ = recordings
     rec = Recording(with_depth)

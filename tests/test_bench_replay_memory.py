@@ -5,10 +5,10 @@ from __future__ import annotations
 import tracemalloc
 
 from comms.config_store import ConfigStore
-from firmware_host.config_cmd import DEFAULT_CONFIG
-from firmware_host.models_loader import Models
-from firmware_host.processing import UnitProcessor
-from firmware_host.replay import replay
+from firmware_host.commands.config import DEFAULT_CONFIG
+from firmware_host.unit.models_loader import Models
+from firmware_host.unit.processing import UnitProcessor
+from firmware_host.commands.replay import replay
 from pipeline.site import load_site_text
 from sim.recording import Recording
 from sim.scenario import load

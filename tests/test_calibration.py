@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_host import calibrate, cli
-from firmware_host.calibrate import (PointsFileError, SiteEditError, parse_points_csv,
-                                     rewrite_site_text)
+from firmware_host import cli
+from firmware_host.commands import calibrate
+from firmware_host.commands.calibrate import (PointsFileError, SiteEditError, parse_points_csv,
+                                              rewrite_site_text)
 from pipeline.calibration import CalibrationRefused, solve_pose
 from pipeline.camera import Camera, Intrinsics, Pose
 from pipeline.site import load_site_text

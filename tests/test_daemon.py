@@ -173,7 +173,7 @@ def test_camera_lost_is_a_published_fault_and_the_unit_recovers(tmp_path):
 
     from comms.config_store import ConfigStore
     from fake_dai import FakeDai
-    from firmware_host.daemon import Daemon
+    from firmware_host.unit.daemon import Daemon
 
     cfg = unit_toml(tmp_path, tmp_path, extra="")
     cfg.write_text(cfg.read_text().replace('kind = "replay"', 'kind = "depthai"').replace(f'uri = "{tmp_path}"', 'uri = ""'))
@@ -295,7 +295,7 @@ def test_a_saved_change_the_policy_fails_to_apply_is_config_not_applied(tmp_path
 
     import comms.register_map as rm
     from comms.config_store import ConfigStore
-    from firmware_host.daemon import Daemon
+    from firmware_host.unit.daemon import Daemon
 
     mport = free_port()
     cfg = unit_toml(tmp_path, short_recording, mport=mport,

@@ -426,7 +426,7 @@ def test_the_cap_holds_the_objects_stage_in_budget_on_a_model_that_floods_boxes(
     """30 boxes a frame: uncapped every one goes through the per-object stages; with
     max_objects = 6 only six do, the frame says DETECTIONS_CAPPED, and the objects stage takes
     a fraction of the time."""
-    from firmware_host.models_loader import load_hazard_classes
+    from firmware_host.unit.models_loader import load_hazard_classes
     from pipeline.frame import Frame
     from pipeline.perception import Perception
     from sim.scenario import load

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from firmware_host import cli
-from firmware_host.eval_cmd import load_suite
+from firmware_host.commands.eval import load_suite
 from pipeline.schema import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -25,7 +25,9 @@ from comms.bus import Bus
 from comms.config_store import ConfigStore
 from comms.outbox import Outbox
 from comms.zenoh_link import ZenohLink
-from firmware_host import cli, fleet, status_cmd
+from firmware_host import cli
+from firmware_host.commands import monitor as fleet
+from firmware_host.commands import status as status_cmd
 from pipeline.unit_config import ZenohSection
 
 from zenoh_helpers import FAST_RETRY, Router, StoreServices, client, wait_until, write_unit_config
@@ -36,7 +38,7 @@ FAULTY, WARNING = 3, 5            # unit indexes with a fault / a WARNING level
 
 
 def unit_state(i: int) -> dict[str, Any]:
-    """A state shaped like the daemon's (firmware_host.daemon.Daemon.state)."""
+    """A state shaped like the daemon's (firmware_host.unit.daemon.Daemon.state)."""
     warn = i == WARNING
     return {"site_id": SITE, "unit_id": f"cam{i:02d}", "time": time.time(),
             "faults": ["CAMERA_LOST"] if i == FAULTY else [],
@@ -350,7 +352,7 @@ def test_status_reads_one_units_health(router: Router, units: list[SimpleNamespa
 
 # -- wiring into the real `towerwatch` parser -----------------------------------------------------
 def test_registers_beside_the_existing_subcommands(monkeypatch: pytest.MonkeyPatch):
-    mods = tuple(m for m in ("firmware_host.fleet", "firmware_host.status_cmd") if m not in cli.SUBCOMMAND_MODULES)
+    mods = tuple(m for m in ("firmware_host.commands.monitor", "firmware_host.commands.status") if m not in cli.SUBCOMMAND_MODULES)
     monkeypatch.setattr(cli, "SUBCOMMAND_MODULES", cli.SUBCOMMAND_MODULES + mods)
     parser = cli.build_parser()
     a = parser.parse_args(["monitor", "--connect", "tcp/h:7447", "--once", "--json"])

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from conftest import SITES_DIR
-from firmware_host import ioboard as io
-from firmware_host.models_loader import Models, load_hazard_classes
-from firmware_host.processing import UnitProcessor
+from firmware_host.unit import ioboard as io
+from firmware_host.unit.models_loader import Models, load_hazard_classes
+from firmware_host.unit.processing import UnitProcessor
 from pipeline.alarm_policy import AlarmPolicy
 from pipeline.clearance import load_clearance_table, thresholds_for
 from pipeline.events import EventSequence, Level

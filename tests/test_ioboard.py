@@ -14,11 +14,11 @@ import tty
 import pytest
 import serial
 
-from firmware_host import ioboard as io
-from firmware_host.ioboard import (ACK, HEARTBEAT, IO_BOARD_LOST, RELAY, SET_OUTPUTS, SIREN,
-                                   STATUS, STROBE, FrameDecoder, IoBoard, Level, cobs_decode,
-                                   cobs_encode, crc16_ccitt, encode_frame)
-from firmware_host.sources import Backoff
+from firmware_host.unit import ioboard as io
+from firmware_host.unit.ioboard import (ACK, HEARTBEAT, IO_BOARD_LOST, RELAY, SET_OUTPUTS, SIREN,
+                                        STATUS, STROBE, FrameDecoder, IoBoard, Level, cobs_decode,
+                                        cobs_encode, crc16_ccitt, encode_frame)
+from firmware_host.unit.sources.backoff import Backoff
 
 
 from conftest import wait_for  # noqa: E402
@@ -303,8 +303,8 @@ def test_an_unmeasured_hazard_shows_the_warning_pattern_on_the_board(board, host
     import numpy as np
 
     from conftest import SITES_DIR
-    from firmware_host.models_loader import Models
-    from firmware_host.processing import UnitProcessor
+    from firmware_host.unit.models_loader import Models
+    from firmware_host.unit.processing import UnitProcessor
     from pipeline.frame import Frame
     from pipeline.site import site_from_dict
     from pipeline.unit_config import AlarmSection

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from firmware_host import kitti_cmd
+from firmware_host.commands import kitti as kitti_cmd
 from pipeline.kitti import box3d_corners, parse_calib, parse_labels
 
 from conftest import kitti_root

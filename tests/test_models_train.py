@@ -91,7 +91,7 @@ def test_map_of_perfect_and_empty_detections() -> None:
 
 
 def test_exports_load_in_the_pipeline_runners(tmp_path: Path, frames) -> None:
-    from firmware_host.models_loader import load_depth, load_detector
+    from firmware_host.unit.models_loader import load_depth, load_detector
     from models.train import depth as P
     from models.train import detector as M
     torch.manual_seed(0)
@@ -119,7 +119,7 @@ def test_exports_load_in_the_pipeline_runners(tmp_path: Path, frames) -> None:
 
 @pytest.mark.slow
 def test_ppcdo_loss_falls_and_export_loads(tmp_path: Path) -> None:
-    from firmware_host.models_loader import load_ppcdo
+    from firmware_host.unit.models_loader import load_ppcdo
     from models.train import ppcdo as M
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

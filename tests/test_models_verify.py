@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_host import models_cmd
+from firmware_host.commands import models as models_cmd
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = models_cmd.find_manifests(REPO / "models")
@@ -94,7 +94,7 @@ def test_verify_passes_a_good_pair_and_reports_a_broken_one(tmp_path: Path, caps
 
 def test_quantize_static_int8_from_a_recording(tmp_path: Path) -> None:
     pytest.importorskip("onnx", reason="onnxruntime.quantization needs the onnx package")
-    from firmware_host.models_loader import load_depth
+    from firmware_host.unit.models_loader import load_depth
     from sim.recording import RecordingWriter
     w, h = 32, 24
     (tmp_path / "m.onnx").write_bytes(_conv_depth_model(w, h))
@@ -192,7 +192,7 @@ def test_import_writes_a_manifest_that_verifies_and_replays(tmp_path: Path, caps
 def test_plain_and_nms_exports_decode_to_the_same_boxes(tmp_path: Path) -> None:
     """The NMS fixture is the plain head with its rows pre-selected: through their imported
     manifests both give the same best detection on a real frame."""
-    from firmware_host.models_loader import load_detector
+    from firmware_host.unit.models_loader import load_detector
     from models.importer import propose, write_manifest
     from models.verify import real_frame
     folder = _copy(["yolov8n_320.onnx", "yolov8n_320_nms.onnx"], tmp_path)
@@ -259,7 +259,7 @@ def test_the_size_budget_is_only_for_bundled_models_or_when_asked(tmp_path: Path
 
 def test_external_data_model_loads_from_any_working_directory(tmp_path: Path,
                                                               monkeypatch) -> None:
-    from firmware_host.models_loader import load_detector
+    from firmware_host.unit.models_loader import load_detector
     from models.importer import propose, write_manifest
     from models.verify import model_bytes_on_disk, real_frame
     from pipeline.onnx_session import ModelError

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_host.models_loader import load_hazard_classes
+from firmware_host.unit.models_loader import load_hazard_classes
 from pipeline.frame import Frame
 from pipeline.perception import DetectionInput, Perception, truth_detections
 from sim.scenario import load

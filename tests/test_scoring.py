@@ -1,4 +1,4 @@
-"""The frame-level scorer (firmware_host.scoring): bad units must score badly.
+"""The frame-level scorer (firmware_host.commands.scoring): bad units must score badly.
 
 Each test builds a truth timeline whose right answer is known by construction, then feeds the
 scorer a unit behaviour (always ALARM, silent, late, blind) and checks the figure that exposes it.
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_host import scoring
+from firmware_host.commands import scoring
 
 DT = 0.1
 TH = scoring.LevelThresholds(alarm_m=4.0, warning_m=6.0, notice_m=10.0)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware_host import sdnotify
-from firmware_host.sdnotify import Watchdog, notify, watchdog_interval
+from firmware_host.unit import sdnotify
+from firmware_host.unit.sdnotify import Watchdog, notify, watchdog_interval
 
 
 @pytest.fixture
@@ -135,7 +135,7 @@ def test_watchdog_pings_only_while_the_processing_loop_runs(notify_socket):
 def test_health_snapshot_stages_fps_latency_and_process_figures(tmp_path):
     import json
 
-    from firmware_host.health import Health, percentile, status_line
+    from firmware_host.unit.health import Health, percentile, status_line
 
     assert percentile([], 50) is None
     assert percentile([1.0, 2.0, 3.0, 4.0], 50) == 2.5

@@ -61,7 +61,7 @@ def test_a_towerless_view_suppresses_nothing():
 def test_perception_reports_a_site_tower_detection_instead_of_measuring_it(tmp_path):
     """A detector that calls the camera's own tower a tower crane: the unit reports the
     suppression and raises nothing; a real crane beside it is still measured."""
-    from firmware_host.models_loader import load_hazard_classes
+    from firmware_host.unit.models_loader import load_hazard_classes
     from pipeline.frame import Frame
     from pipeline.perception import Perception
 

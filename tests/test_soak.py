@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_host.bench_pipeline import soak
+from firmware_host.commands.bench_pipeline import soak
 from sim.scenario import load
 from sim.twin import Twin
 

@@ -10,10 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from firmware_host import depthai_source
-from firmware_host.depthai_source import DepthAISource
-from firmware_host.sources import (CAMERA_LOST, Backoff, FrameQueue, OpenCVSource, ReplaySource,
-                                   make_source)
+from firmware_host.unit.sources import depthai as depthai_source
+from firmware_host.unit.sources.depthai import DepthAISource
+from firmware_host.unit.sources import make_source
+from firmware_host.unit.sources.backoff import Backoff
+from firmware_host.unit.sources.base import CAMERA_LOST, FrameQueue
+from firmware_host.unit.sources.opencv import OpenCVSource
+from firmware_host.unit.sources.replay import ReplaySource
 from pipeline.frame import Frame
 from pipeline.unit_config import SourceSection
 from sim.recording import RecordingWriter

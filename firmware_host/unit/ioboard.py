@@ -24,7 +24,7 @@ from typing import Any, Callable
 from comms.messages import Fault
 from pipeline.events import Level, parse_level
 
-from .sources import Backoff
+from .sources.backoff import Backoff
 
 log = logging.getLogger(__name__)
 

@@ -15,11 +15,11 @@ import numpy as np
 from comms.config_store import ConfigStore
 from pipeline.schema import ConfigError
 from pipeline.site import load_site_text
+from firmware_host.unit.annotate import annotate, distance_chart
+from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
 from sim.recording import Recording, RecordingError
 
-from .annotate import annotate, distance_chart
-from .config_cmd import DEFAULT_CONFIG
-from .processing import UnitProcessor, load_models, nearest_distance
+from .config import DEFAULT_CONFIG
 
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:

@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config TOML (default: bundled)")
     p.add_argument("--state-dir", help="override unit.state_dir (where overrides.json lives)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
-    from firmware_host.fleet import add_remote_config_options
+    from firmware_host.commands.monitor import add_remote_config_options
 
     add_remote_config_options(p, json_flag=False)
     p.set_defaults(func=run)
@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.action in ("get", "set"):
-        from firmware_host.fleet import run_remote
+        from firmware_host.commands.monitor import run_remote
 
         return run_remote(args)
     if args.action == "clear-quarantine":
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
                  for q in store.quarantined() if not any(str(q.path.name) in w for w in store.warnings)]
     models_found: list[str] = []
     if args.action == "check":   # open every model the config names, as the daemon will
-        from firmware_host.models_loader import check_configured_models
+        from firmware_host.unit.models_loader import check_configured_models
         src = store.config.source
         problems, models_found, model_warnings = check_configured_models(
             store.config.models, store.resolve, (src.width, src.height))

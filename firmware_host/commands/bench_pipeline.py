@@ -20,12 +20,12 @@ from comms.config_store import ConfigStore
 from comms.link import Link
 from comms.messages import ObjectsMessage
 from comms.outbox import Outbox
+from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
 from pipeline.camera import Camera
 from pipeline.site import Site, load_site_text
 from sim.recording import Recording
 
-from .config_cmd import DEFAULT_CONFIG
-from .processing import UnitProcessor, load_models, nearest_distance
+from .config import DEFAULT_CONFIG
 
 INFERENCE_STAGES = ("detect", "depth")
 BASELINE_FRAMES = 20
@@ -75,7 +75,7 @@ class _Processors:
             self.why = ""
         self.oracle = models is None or models.detector is None or models.depth is None
         if self.oracle:
-            from .models_loader import Models
+            from firmware_host.unit.models_loader import Models
 
             models = Models()
         self.models = models
@@ -315,8 +315,8 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
 def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500) -> dict:
     """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
     as it goes, so a leak shows as a slope (memory must stay flat over a long replay)."""
-    from .health import count_fds, read_rss_bytes
-    from .models_loader import Models
+    from firmware_host.unit.health import count_fds, read_rss_bytes
+    from firmware_host.unit.models_loader import Models
 
     with tempfile.TemporaryDirectory(prefix="towerwatch-soak-") as tmp:
         rec_path = _recording(recording, Path(tmp))

@@ -25,7 +25,7 @@ import zenoh
 from comms.fleet_client import DEFAULT_PREFIX, decode_json, is_wild, list_units, unit_expr
 from pipeline.schema import ConfigError
 
-from .fleet import add_connection_options, connect_from_args
+from .monitor import add_connection_options, connect_from_args
 
 STATUS_SCHEMA = "towerwatch.status/1"
 

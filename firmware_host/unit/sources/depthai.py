@@ -6,7 +6,7 @@ non-blocking output queue → ``pipeline.start()``. The capture thread polls the
 short timeout. A closed queue (``dai.MessageQueue.QueueException``, which is not a
 RuntimeError), an XLink/RuntimeError, a pipeline that stopped running, or no frame for
 ``stall_timeout`` seconds all mean CAMERA_LOST: the pipeline is stopped, the device closed, and
-the whole thing rebuilt with exponential backoff (sources.ThreadedSource). The chip
+the whole thing rebuilt with exponential backoff (base.ThreadedSource). The chip
 temperature is read every few seconds into ``status().temperature_c``.
 
 The ``dai`` module comes from ``dai_factory`` (default: import depthai after switching its
@@ -24,7 +24,8 @@ from typing import Any, Callable, MutableMapping
 
 from pipeline.frame import Frame
 
-from .sources import Backoff, ThreadedSource
+from .backoff import Backoff
+from .base import ThreadedSource
 
 log = logging.getLogger(__name__)
 

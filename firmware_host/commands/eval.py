@@ -1,4 +1,4 @@
-"""`towerwatch eval`: score replays against the twin's truth, frame by frame (firmware_host.scoring).
+"""`towerwatch eval`: score replays against the twin's truth, frame by frame (firmware_host.commands.scoring).
 
     towerwatch eval REC --results DIR [--config UNIT.toml] [--json]
     towerwatch eval --suite config/eval/heldout.toml [--config UNIT.toml] [--work DIR]
@@ -24,6 +24,7 @@ from typing import Any
 
 from comms.atomic_file import atomic_write_text
 from comms.config_store import ConfigStore, load_clearance_file
+from firmware_host.unit.models_loader import load_hazard_classes
 from pipeline.clearance import thresholds_for
 from pipeline.perception import ALARM_HAZARDS
 from pipeline.schema import ConfigError, Node, Problems
@@ -31,11 +32,10 @@ from pipeline.site import load_site_text
 from sim.recording import Recording, RecordingError
 
 from . import scoring
-from .models_loader import load_hazard_classes
 from .replay import add_model_arguments
 
 SUITE_SCHEMA = "towerwatch.eval-suite/1"
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,5 +1,6 @@
-"""Frame sources for the unit daemon (docs/architecture.md §2): replay of a recording, OpenCV (RTSP / V4L2 /
-file) and, in depthai_source.py, the OAK camera.
+"""What every frame source of the unit daemon shares (docs/architecture.md §2): the status, the
+bounded queue and the capture thread. The sources are replay.py (a recording), opencv.py
+(RTSP / V4L2 / file) and depthai.py (the OAK camera); ``make_source`` (this package) picks one.
 
 Every source captures in its own thread into a small bounded queue. The daemon's processing
 loop takes frames with ``read(timeout)``; when it falls behind, the oldest queued frame is
@@ -18,7 +19,6 @@ import abc
 import collections
 import logging
 import os
-import random
 import threading
 import time
 from dataclasses import dataclass
@@ -26,6 +26,8 @@ from typing import Any, Callable
 
 from comms.messages import Fault
 from pipeline.frame import Frame
+
+from .backoff import Backoff
 
 log = logging.getLogger(__name__)
 
@@ -58,30 +60,6 @@ class SourceStatus:
     error: str | None = None
     attempts: int = 0
     last_activity: float | None = None
-
-
-class Backoff:
-    """Exponential backoff with full-range jitter: the n-th delay is drawn uniformly from
-    ``[d·(1 − jitter), d]`` where ``d = min(maximum, initial · factor**n)``. Bounded, so a camera
-    that comes back is picked up within ``maximum`` seconds; jittered, so units that lost power
-    together do not hammer a shared RTSP server in lockstep."""
-
-    def __init__(self, initial: float = 0.5, maximum: float = 30.0, factor: float = 2.0,
-                 jitter: float = 0.25, rng: Callable[[], float] = random.random):
-        if not (initial > 0 and maximum >= initial and factor >= 1 and 0 <= jitter < 1):
-            raise ValueError("backoff needs initial > 0, maximum >= initial, factor >= 1, "
-                             "0 <= jitter < 1")
-        self.initial, self.maximum, self.factor, self.jitter = initial, maximum, factor, jitter
-        self._rng = rng
-        self.failures = 0
-
-    def next(self) -> float:
-        base = min(self.maximum, self.initial * self.factor ** min(self.failures, 64))
-        self.failures += 1
-        return base * (1.0 - self.jitter * self._rng())
-
-    def reset(self) -> None:
-        self.failures = 0
 
 
 class SourceEnded(Exception):
@@ -341,183 +319,3 @@ class ThreadedSource(Source):
 
     def _close(self, handle: Any) -> None:
         pass
-
-
-class ReplaySource(ThreadedSource):
-    """Replays a recording folder (sim/recording.py). ``realtime``: frames are paced by their
-    recorded times divided by ``speed`` and a slow consumer loses the oldest ones, like a live
-    camera; otherwise frames come as fast as the consumer takes them and none is dropped.
-    Frames keep their recorded ``seq`` and ``t_capture`` (truth and frame-time checks rely on
-    them); with ``loop``, each pass adds a whole recording length to both so they keep
-    increasing."""
-
-    def __init__(self, recording_path: str | os.PathLike[str], realtime: bool = True,
-                 speed: float = 1.0, loop: bool = False, *, queue_size: int = 4,
-                 with_depth: bool = False, backoff: Backoff | None = None,
-                 clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], Any] | None = None):
-        if not speed > 0:
-            raise ValueError(f"speed must be positive, got {speed!r}")
-        super().__init__(f"replay:{recording_path}", queue_size=queue_size,
-                         block_when_full=not realtime, backoff=backoff, stall_timeout=None,
-                         clock=clock, sleep=sleep)
-        self.path = recording_path
-        self.realtime, self.speed, self.loop, self.with_depth = realtime, speed, loop, with_depth
-        self._pass = 0
-
-    def _open(self) -> Any:
-        from sim.recording import Recording
-        rec = Recording(self.path)
-        if not rec.frame_index:
-            raise RuntimeError(f"{self.path}: recording has no frames")
-        entries = rec.frame_index
-        span_t = entries[-1].t - entries[0].t
-        if len(entries) > 1:
-            span_t += span_t / (len(entries) - 1)
-        elif rec.fps:
-            span_t = 1.0 / rec.fps
-        else:
-            span_t = 1.0
-        return {"rec": rec, "it": self._frames_iter(rec), "span_seq": entries[-1].seq,
-                "span_t": span_t}
-
-    def _frames_iter(self, rec: Any) -> Any:
-        return iter(rec.frames(realtime=self.realtime, speed=self.speed, with_depth=self.with_depth,
-                               clock=self._clock, sleep=self._wait))
-
-    def _grab(self, handle: Any) -> Frame | None:
-        while True:
-            frame = next(handle["it"], None)
-            if frame is not None:
-                break
-            if self._stop.is_set():
-                return None
-            if not self.loop:
-                raise SourceEnded()
-            self._pass += 1
-            handle["it"] = self._frames_iter(handle["rec"])
-        if self._pass:
-            frame.seq += self._pass * handle["span_seq"]
-            frame.t_capture += self._pass * handle["span_t"]
-        return frame
-
-
-def _opencv_target(uri: str) -> int | str:
-    """"0" / "1" mean V4L2 device indexes; everything else goes to VideoCapture as is."""
-    text = uri.strip()
-    return int(text) if text.isdigit() else text
-
-
-class OpenCVSource(ThreadedSource):
-    """RTSP / HTTP streams, V4L2 devices (``/dev/video0`` or an index like ``"0"``) and video
-    files through ``cv2.VideoCapture``. A failed open or a failed read of a stream or device is
-    a lost camera (reconnect with backoff); the end of a regular file ends the source, or
-    restarts it with ``loop``. ``fps`` paces files when ``realtime``; ``width``/``height`` are
-    requested from devices and streams (a camera may ignore them) and files are resized to
-    them only if ``resize``."""
-
-    def __init__(self, uri: str, *, fps: float | None = None, width: int | None = None,
-                 height: int | None = None, realtime: bool = True, loop: bool = False,
-                 resize: bool = False, queue_size: int = 4, backoff: Backoff | None = None,
-                 stall_timeout: float | None = 5.0, open_timeout_s: float = 10.0,
-                 read_timeout_s: float = 5.0, cv2_module: Any = None,
-                 clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], Any] | None = None, wall: Callable[[], float] = time.time):
-        super().__init__(f"opencv:{uri}", queue_size=queue_size,
-                         block_when_full=False,
-                         backoff=backoff, stall_timeout=stall_timeout, clock=clock, sleep=sleep)
-        self.uri, self.fps, self.width, self.height = uri, fps, width, height
-        self.realtime, self.loop, self.resize = realtime, loop, resize
-        self._open_timeout_ms = int(open_timeout_s * 1000)
-        self._read_timeout_ms = int(read_timeout_s * 1000)
-        self._cv2 = cv2_module
-        self._wall = wall
-        self._next_due: float | None = None
-
-    def _cv(self) -> Any:
-        if self._cv2 is None:
-            import cv2
-            self._cv2 = cv2
-        return self._cv2
-
-    def _is_file(self) -> bool:
-        return os.path.isfile(self.uri)
-
-    def _open(self) -> Any:
-        cv2 = self._cv()
-        # a file read faster than real time waits for the consumer; live inputs drop oldest
-        self._block = not self.realtime and self._is_file()
-        target = _opencv_target(self.uri)
-        is_stream = isinstance(target, str) and "://" in target
-        if isinstance(target, str) and not is_stream and not os.path.exists(target):
-            raise FileNotFoundError(f"{target}: no such file or device")
-        if is_stream:
-            params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, self._open_timeout_ms,
-                      cv2.CAP_PROP_READ_TIMEOUT_MSEC, self._read_timeout_ms]
-            cap = cv2.VideoCapture(target, cv2.CAP_FFMPEG, params)
-        else:
-            cap = cv2.VideoCapture(target)
-        if not cap.isOpened():
-            cap.release()
-            raise RuntimeError(f"cv2.VideoCapture could not open {self.uri!r}")
-        if not self._is_file():
-            if self.width:
-                cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
-            if self.height:
-                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
-            if self.fps:
-                cap.set(cv2.CAP_PROP_FPS, self.fps)
-        self._next_due = None
-        return cap
-
-    def _grab(self, cap: Any) -> Frame | None:
-        is_file = self._is_file()
-        if is_file and self.realtime:
-            period = 1.0 / (self.fps or cap.get(self._cv().CAP_PROP_FPS) or 15.0)
-            now = self._clock()
-            if self._next_due is not None and self._next_due > now:
-                self._wait(self._next_due - now)
-            self._next_due = max(now, self._next_due or now) + period
-        ok, image = cap.read()
-        if not ok or image is None:
-            if is_file:
-                if not self.loop:
-                    raise SourceEnded()
-                cap.set(self._cv().CAP_PROP_POS_FRAMES, 0)
-                ok, image = cap.read()
-                if not ok or image is None:
-                    raise RuntimeError(f"{self.uri}: cannot rewind")
-            else:
-                raise RuntimeError(f"{self.uri}: read failed")
-        if image.ndim == 2:
-            image = self._cv().cvtColor(image, self._cv().COLOR_GRAY2BGR)
-        if self.resize and self.width and self.height and \
-                (image.shape[1], image.shape[0]) != (self.width, self.height):
-            image = self._cv().resize(image, (self.width, self.height))
-        return Frame(seq=self._next_seq(), t_capture=self._wall(), image=image, source=self.uri)
-
-    def _close(self, cap: Any) -> None:
-        cap.release()
-
-
-def make_source(section: Any, dai_factory: Callable[[], Any] | None = None,
-                **kwargs: Any) -> Source:
-    """The source a ``[source]`` config section (pipeline.unit_config.SourceSection) asks for.
-    ``dai_factory`` supplies the depthai module (tests pass a fake); extra keyword arguments go
-    to the source's constructor (backoff, clock, queue_size, ...)."""
-    kind = section.kind
-    if kind == "replay":
-        if not section.uri:
-            raise ValueError("[source] kind = \"replay\" needs uri = the recording folder")
-        return ReplaySource(section.uri, realtime=section.realtime, loop=section.loop, **kwargs)
-    if kind == "opencv":
-        if not section.uri:
-            raise ValueError("[source] kind = \"opencv\" needs uri = an RTSP URL, device or file")
-        return OpenCVSource(section.uri, fps=section.fps, width=section.width,
-                            height=section.height, realtime=section.realtime, loop=section.loop,
-                            **kwargs)
-    if kind == "depthai":
-        from firmware_host.depthai_source import DepthAISource
-        return DepthAISource(device=section.uri or None, size=(section.width, section.height),
-                             fps=section.fps, dai_factory=dai_factory, **kwargs)
-    raise ValueError(f"unknown source kind {kind!r}")

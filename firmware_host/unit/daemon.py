@@ -1,4 +1,4 @@
-"""`towerwatch run --config FILE`: the unit's host process (docs/architecture.md §2).
+"""The unit's host process (docs/architecture.md §2); `towerwatch run` (commands/run.py) starts it.
 
 capture thread (the source) → bounded queue → this loop: perception + alarm policy → bus (outbox
 first for events, then Zenoh / Modbus) and the IO board. Faults are states that go out on every
@@ -7,11 +7,8 @@ are up, WATCHDOG=1 from this loop only, STATUS= with fps and state, STOPPING=1 o
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -24,12 +21,10 @@ from comms.config_store import ConfigChange, ConfigStore, check_thresholds
 from comms.messages import FRAME_FAULTS, ConfigChangeEvent, Fault, ObjectsMessage, UnitState
 from comms.outbox import Outbox
 from pipeline.events import EventSequence, Level
-from pipeline.schema import ConfigError
 from pipeline.unit_config import UnitConfig
 
 from . import sdnotify
 from .annotate import annotate
-from .config_cmd import DEFAULT_CONFIG
 from .health import Health, status_line
 from .processing import UnitProcessor, load_models, nearest_distance
 from .sources import make_source
@@ -37,18 +32,6 @@ from .sources import make_source
 log = logging.getLogger("towerwatch.daemon")
 
 SEQ_MARK_KEY = "event_seq_mark"
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="run the unit (the systemd service's command)")
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config TOML")
-    p.add_argument("--state-dir", help="override unit.state_dir")
-    p.add_argument("--source", help="override [source] uri (a recording folder for replay)")
-    p.add_argument("--fast", action="store_true", help="replay as fast as possible (not real time)")
-    p.add_argument("--exit-at-end", action="store_true", help="stop when a replay ends (demo, tests)")
-    p.add_argument("--oracle-boxes", action="store_true", help="evaluation: truth boxes (replay only)")
-    p.add_argument("--oracle-depth", action="store_true", help="evaluation: truth depth (replay only)")
-    p.set_defaults(func=run)
 
 
 class Services:
@@ -279,22 +262,3 @@ def _int(v: Any) -> int | None:
         return int(v)
     except (TypeError, ValueError):
         return None
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        store = ConfigStore(args.config, state_dir=args.state_dir)
-        daemon = Daemon(store, source_uri=args.source, fast=args.fast, oracle_boxes=args.oracle_boxes,
-                        oracle_depth=args.oracle_depth)
-    except (ConfigError, ValueError, OSError) as exc:
-        print(f"towerwatch run: {exc}", file=sys.stderr)
-        return 2
-    daemon.exit_at_end = args.exit_at_end
-
-    def stop(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        daemon.stop_event.set()
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    return daemon.run()
