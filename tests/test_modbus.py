@@ -23,7 +23,7 @@ from pymodbus.exceptions import ModbusException
 
 from comms import register_map as rm
 from comms.config_store import ConfigStore
-from comms.modbus_link import ModbusLink
+from comms.modbus.link import ModbusLink
 from pipeline.schema import ConfigError
 from pipeline.unit_config import leaves
 from pipeline.unit_config import ModbusRtuSection, ModbusSection, ModbusTcpSection

@@ -111,7 +111,7 @@ class Daemon:
 
             links.append(ZenohLink(cfg.links.zenoh, self.site.site_id, self.site.unit_id, self.store.resolve))
         if cfg.links.modbus_tcp.enabled or cfg.links.modbus_rtu.enabled:
-            from comms.modbus_link import ModbusLink
+            from comms.modbus.link import ModbusLink
 
             links.append(ModbusLink.from_config(cfg, voltage_kv=self.site.voltage_kv))
         return links

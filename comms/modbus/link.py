@@ -70,8 +70,8 @@ from pipeline.finite import finite_or_none
 from pipeline.schema import ConfigError
 from pipeline.unit_config import ModbusRtuSection, ModbusSection, ModbusTcpSection
 
-from . import register_map as rm
-from .link import Link, UnitServices
+from .. import register_map as rm
+from ..link import Link, UnitServices
 
 log = logging.getLogger(__name__)
 
