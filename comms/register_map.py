@@ -14,7 +14,7 @@ Conventions (stated again in the doc):
   a decimetre register (scale 0.1) reads 46;
 * every point has an *n/a* raw value, shown when the quantity is unknown or not applicable.
 
-Pure: no pymodbus, no I/O. The server (comms/modbus_link.py) encodes the unit's state with
+Pure: no pymodbus, no I/O. The server (comms/modbus/, its image.py) encodes the unit's state with
 ``encode_*`` and decodes holding-register writes with ``decode_changes``.
 """
 from __future__ import annotations
