@@ -32,8 +32,8 @@ from pipeline.schema import ConfigError
 from pipeline.site import Site, load_site_text
 from pipeline.unit_config import (AlarmSection, Layer, UnitConfig, check_live_keys, deep_merge,
                                   leaves, nested, unit_config_from_layers)
+from storage.atomic_file import atomic_write_text
 
-from .atomic_file import atomic_write_text
 from .messages import Fault
 
 log = logging.getLogger(__name__)

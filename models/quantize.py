@@ -103,7 +103,7 @@ def calibration_tensors(manifest, recording: str | Path, frames: int) -> list[np
     """Up to ``frames`` frames of the recording(s), evenly spaced, each preprocessed per the
     manifest's input (the same function the runners use)."""
     from pipeline.onnx_session import preprocess
-    from sim.recording import Recording
+    from storage.recording import Recording
     entries = []
     for r in recordings_under(recording):
         rec = Recording(r)

@@ -17,11 +17,11 @@ import numpy as np
 
 from pipeline.camera import Camera, Intrinsics, Pose
 from pipeline.site import load_site_text
+from storage.recording import RecordingWriter
 
 from . import actors as A
 from .mesh import Lines, Mesh
 from .raster import FrameBuffer, Rasterizer, camera_rays, mul
-from .recording import RecordingWriter
 from .scenario import Scenario
 from .scene import StaticLayer, StaticScene, sample_tex
 from .truth import Clearance, object_truth

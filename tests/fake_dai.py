@@ -223,8 +223,8 @@ class FakeDai(types.SimpleNamespace):
 
     @classmethod
     def from_recording(cls, path: object, **kw: object) -> "FakeDai":
-        """A fake camera that shows the frames of a recording folder (sim/recording.py)."""
-        from sim.recording import Recording
+        """A fake camera that shows the frames of a recording folder (storage/recording.py)."""
+        from storage.recording import Recording
         return cls([f.image for f in Recording(path).frames()], **kw)
 
     def image(self, n: int) -> np.ndarray:

@@ -13,7 +13,7 @@ from firmware_host.commands import bench
 from firmware_host.commands.bench_pipeline import capture_to_bus_latency, naive_baseline_fps, pipeline_figures
 from pipeline.frame import Frame
 from pipeline.site import load_site_text
-from sim.recording import Recording
+from storage.recording import Recording
 from sim.scenario import load
 from sim.twin import Twin
 

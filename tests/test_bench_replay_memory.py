@@ -10,7 +10,7 @@ from firmware_host.unit.models_loader import Models
 from firmware_host.unit.processing import UnitProcessor
 from firmware_host.commands.replay import replay
 from pipeline.site import load_site_text
-from sim.recording import Recording
+from storage.recording import Recording
 from sim.scenario import load
 from sim.twin import Twin
 

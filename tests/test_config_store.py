@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from comms.atomic_file import atomic_write_text
+from storage.atomic_file import atomic_write_text
 from comms.config_store import ConfigStore, read_toml
 from pipeline.schema import ConfigError
 

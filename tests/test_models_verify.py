@@ -95,7 +95,7 @@ def test_verify_passes_a_good_pair_and_reports_a_broken_one(tmp_path: Path, caps
 def test_quantize_static_int8_from_a_recording(tmp_path: Path) -> None:
     pytest.importorskip("onnx", reason="onnxruntime.quantization needs the onnx package")
     from firmware_host.unit.models_loader import load_depth
-    from sim.recording import RecordingWriter
+    from storage.recording import RecordingWriter
     w, h = 32, 24
     (tmp_path / "m.onnx").write_bytes(_conv_depth_model(w, h))
     (tmp_path / "m.json").write_text(json.dumps(_manifest("m.onnx", w, h)))
@@ -311,7 +311,7 @@ def test_quantize_fixes_a_dynamic_input_quietly_and_leaves_nothing_behind(
     bad.update(file="static.onnx", input=dict(bad["input"], width=640, height=640))
     (folder / "static.json").write_text(json.dumps(bad))
     rec = tmp_path / "rec"
-    from sim.recording import RecordingWriter
+    from storage.recording import RecordingWriter
     with RecordingWriter(rec, fps=10, width=64, height=48) as wr:
         for i in range(2):
             wr.write(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), 1.7e9 + i / 10)

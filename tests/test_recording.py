@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sim import recording as rec
-from sim.recording import FrameProblem, Recording, RecordingError, RecordingWriter
+from storage import recording as rec
+from storage.recording import FrameProblem, Recording, RecordingError, RecordingWriter
 
 W, H = 64, 48
 T0 = 1_700_000_000.25

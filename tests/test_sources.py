@@ -19,7 +19,7 @@ from firmware_host.unit.sources.opencv import OpenCVSource
 from firmware_host.unit.sources.replay import ReplaySource
 from pipeline.frame import Frame
 from pipeline.unit_config import SourceSection
-from sim.recording import RecordingWriter
+from storage.recording import RecordingWriter
 from fake_dai import FakeDai  # tests/ is on sys.path (rootdir conftest, no __init__)
 
 FAST = dict(initial=0.05, maximum=0.2, jitter=0.0)

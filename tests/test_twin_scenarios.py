@@ -11,7 +11,7 @@ from pipeline.site import load_site_text
 from sim import scenario as S
 from sim.actors import CLASSES
 from sim.cli import main as sim_main
-from sim.recording import Recording
+from storage.recording import Recording
 from sim.twin import Twin
 
 REQUIRED = ["crane_breach", "crane_safe_work", "excavator_pass", "pump_truck_under_line",

@@ -23,7 +23,7 @@ from comms.outbox import Outbox
 from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
 from pipeline.camera import Camera
 from pipeline.site import Site, load_site_text
-from sim.recording import Recording
+from storage.recording import Recording
 
 from .config import DEFAULT_CONFIG
 

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from comms.atomic_file import atomic_write_text
 from pipeline.calibration import METHOD, CalibrationRefused, CalibrationResult, solve_pose
 from pipeline.camera import Pose
 from pipeline.schema import ConfigError
 from pipeline.site import load_site_text
+from storage.atomic_file import atomic_write_text
 
 COLUMNS = ("name", "u", "v", "x", "y", "z")
 EXIT_OK, EXIT_FAILED, EXIT_REFUSED = 0, 1, 2

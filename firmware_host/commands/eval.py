@@ -22,14 +22,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from comms.atomic_file import atomic_write_text
 from comms.config_store import ConfigStore, load_clearance_file
 from firmware_host.unit.models_loader import load_hazard_classes
 from pipeline.clearance import thresholds_for
 from pipeline.perception import ALARM_HAZARDS
 from pipeline.schema import ConfigError, Node, Problems
 from pipeline.site import load_site_text
-from sim.recording import Recording, RecordingError
+from storage.atomic_file import atomic_write_text
+from storage.recording import Recording, RecordingError
 
 from . import scoring
 from .replay import add_model_arguments

@@ -13,11 +13,11 @@ import cv2
 import numpy as np
 
 from comms.config_store import ConfigStore
-from pipeline.schema import ConfigError
-from pipeline.site import load_site_text
 from firmware_host.unit.annotate import annotate, distance_chart
 from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
-from sim.recording import Recording, RecordingError
+from pipeline.schema import ConfigError
+from pipeline.site import load_site_text
+from storage.recording import Recording, RecordingError
 
 from .config import DEFAULT_CONFIG
 

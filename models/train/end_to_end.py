@@ -54,7 +54,7 @@ def anchored_depth(rec_path: Path, depth_manifest: str | Path, every: int = 10) 
     from pipeline.anchoring import anchor as fit_anchor
     from pipeline.anchoring import background_depth
     from pipeline.site import load_site_text
-    from sim.recording import Recording
+    from storage.recording import Recording
 
     from .depth import EVAL_MAX_M, EVAL_MIN_M, absrel_aligned
     rec = Recording(rec_path)

@@ -12,7 +12,7 @@ from .base import SourceEnded, ThreadedSource
 
 
 class ReplaySource(ThreadedSource):
-    """Replays a recording folder (sim/recording.py). ``realtime``: frames are paced by their
+    """Replays a recording folder (storage/recording.py). ``realtime``: frames are paced by their
     recorded times divided by ``speed`` and a slow consumer loses the oldest ones, like a live
     camera; otherwise frames come as fast as the consumer takes them and none is dropped.
     Frames keep their recorded ``seq`` and ``t_capture`` (truth and frame-time checks rely on
@@ -34,7 +34,7 @@ class ReplaySource(ThreadedSource):
         self._pass = 0
 
     def _open(self) -> Any:
-        from sim.recording import Recording
+        from storage.recording import Recording
         rec = Recording(self.path)
         if not rec.frame_index:
             raise RuntimeError(f"{self.path}: recording has no frames")

@@ -23,6 +23,8 @@ import numpy as np
 
 from pipeline.frame import Frame
 
+from .atomic_file import atomic_write_text
+
 FORMAT = "towerwatch-recording"
 VERSION = 1
 
@@ -88,20 +90,6 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
-
-
-def _fsync_dir(path: Path) -> None:
-    """Makes a rename inside ``path`` durable (POSIX; a no-op where directories can't be opened)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _holds_recording(path: Path) -> bool:
@@ -343,13 +331,8 @@ class RecordingWriter:
             "has_truth": self._has["truth"],
             "depth_unit_m": self.depth_unit_m,
         }
-        tmp = self.path / (META + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(json.dumps(meta, indent=2, default=_json_default) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path / META)
-        _fsync_dir(self.path)
+        atomic_write_text(self.path / META, json.dumps(meta, indent=2, default=_json_default) + "\n",
+                          mode=None, temp_name=META + ".tmp")
 
 
 class RecordingError(Exception):
