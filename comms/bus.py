@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
 from .link import RELIABLE_TOPICS, Link, UnitServices
+from .messages import SCHEMAS
 from .outbox import Outbox, OutboxEntry
 
 log = logging.getLogger(__name__)
 
-STATE_SCHEMA = "towerwatch.state/1"
+STATE_SCHEMA = SCHEMAS["state"]
 CLEAN_STOP_KEY = "bus_clean_stop"
 MEMORY_FALLBACK = 10_000        # unstored reliable events kept in memory per link (storage failing)
 
@@ -47,7 +48,6 @@ class _LinkState:
     recent: collections.deque = field(default_factory=collections.deque)   # (monotonic, epoch, id)
     memory: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MEMORY_FALLBACK))
     requeued: set = field(default_factory=set)     # ids put back to pending: marked "resent"
-    failures: int = 0
     backlog: bool = True                           # something may still be owed to this link
     last_error_log: float = 0.0
 
@@ -70,8 +70,7 @@ class Bus:
                 raise ValueError(f"two links named {link.name!r}")
             self._links[link.name] = _LinkState(link)
             outbox.register_link(link.name)
-            if hasattr(link, "on_reconnect"):
-                link.on_reconnect = self.wake          # type: ignore[attr-defined]
+            link.on_reconnect = self.wake
         clean = outbox.take_meta(CLEAN_STOP_KEY)
         if not clean:
             for name, st in self._links.items():
@@ -252,7 +251,7 @@ class Bus:
     def _check_epoch(self, st: _LinkState) -> None:
         """The link's transport dropped since our last send: what it accepted in the window
         before may be lost; send it again."""
-        epoch = getattr(st.link, "epoch", None)
+        epoch = st.link.epoch
         if epoch == st.seen_epoch:
             return
         if st.seen_epoch is not None and st.recent:
@@ -287,7 +286,6 @@ class Bus:
             if now - st.last_error_log > 60.0:
                 st.last_error_log = now
                 log.error("bus: link %s raised on publish %s: %r", st.link.name, topic, exc)
-        st.failures = 0 if ok else st.failures + 1
         return ok
 
     # -- status ----------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""A stand-in for the ``depthai`` module, just wide enough for firmware_host.depthai_source.
+"""A stand-in for the ``depthai`` module, just wide enough for firmware_host.unit.sources.depthai.
 
 ``FakeDai(images, fps)`` is passed where the module would be (``dai_factory=lambda: fake``).
 Each ``Pipeline()`` is one "boot" of the camera; its output queue hands out the images in turn
@@ -223,8 +223,8 @@ class FakeDai(types.SimpleNamespace):
 
     @classmethod
     def from_recording(cls, path: object, **kw: object) -> "FakeDai":
-        """A fake camera that shows the frames of a recording folder (sim/recording.py)."""
-        from sim.recording import Recording
+        """A fake camera that shows the frames of a recording folder (storage/recording.py)."""
+        from storage.recording import Recording
         return cls([f.image for f in Recording(path).frames()], **kw)
 
     def image(self, n: int) -> np.ndarray:

@@ -1,10 +1,10 @@
-"""Long run: memory and file descriptors stay flat over many replayed frames (DESIGN §7).
+"""Long run: memory and file descriptors stay flat over many replayed frames.
 Slow; the one-hour figure comes from `towerwatch bench --soak-frames 36000`."""
 from __future__ import annotations
 
 import pytest
 
-from firmware_host.bench_pipeline import soak
+from firmware_host.commands.bench_pipeline import soak
 from sim.scenario import load
 from sim.twin import Twin
 

@@ -10,13 +10,16 @@ import cv2
 import numpy as np
 import pytest
 
-from firmware_host import depthai_source
-from firmware_host.depthai_source import DepthAISource
-from firmware_host.sources import (CAMERA_LOST, Backoff, FrameQueue, OpenCVSource, ReplaySource,
-                                   make_source)
+from firmware_host.unit.sources import depthai as depthai_source
+from firmware_host.unit.sources.depthai import DepthAISource
+from firmware_host.unit.sources import make_source
+from firmware_host.unit.sources.backoff import Backoff
+from firmware_host.unit.sources.base import CAMERA_LOST, FrameQueue
+from firmware_host.unit.sources.opencv import OpenCVSource
+from firmware_host.unit.sources.replay import ReplaySource
 from pipeline.frame import Frame
 from pipeline.unit_config import SourceSection
-from sim.recording import RecordingWriter
+from storage.recording import RecordingWriter
 from fake_dai import FakeDai  # tests/ is on sys.path (rootdir conftest, no __init__)
 
 FAST = dict(initial=0.05, maximum=0.2, jitter=0.0)

@@ -1,6 +1,6 @@
 """The bundled depth network: a compact U-Net predicting relative inverse depth (the MiDaS
 contract: larger = nearer, unknown scale and shift, sky -> 0), so the unit anchors it to the
-site exactly as it would a production MiDaS / Depth Anything model (DESIGN §2.1).
+site exactly as it would a production MiDaS / Depth Anything model.
 
 Architecture ("twdepth-s"): encoder of strided conv-BN-SiLU stages with residual depthwise
 blocks to stride 16, a decoder of upsample + skip concat + conv back to stride 2, a 1x1 head and
@@ -103,18 +103,6 @@ def to_tensor(images_bgr):
 
 
 # ----------------------------------------------------------------------------------- loss
-def align(pred, target, mask):
-    """Per-image least-squares scale, shift: argmin sum mask (s·pred + t − target)²."""
-    m = mask.float()
-    n = m.sum((1, 2, 3)).clamp(min=1)
-    sp = (m * pred).sum((1, 2, 3)); st = (m * target).sum((1, 2, 3))
-    spp = (m * pred * pred).sum((1, 2, 3)); spt = (m * pred * target).sum((1, 2, 3))
-    det = n * spp - sp * sp
-    s = (n * spt - sp * st) / det.clamp(min=1e-12)
-    t = (st - s * sp) / n
-    return s.view(-1, 1, 1, 1), t.view(-1, 1, 1, 1)
-
-
 def _normalise(x, mask):
     """MiDaS normalisation per image: (x − median) / mean |x − median| over the mask. Both
     prediction and target are normalised the same way, so the loss is invariant to a

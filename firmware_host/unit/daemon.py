@@ -1,4 +1,4 @@
-"""`towerwatch run --config FILE`: the unit's host process (DESIGN §3).
+"""The unit's host process (docs/architecture.md §2); `towerwatch run` (commands/run.py) starts it.
 
 capture thread (the source) → bounded queue → this loop: perception + alarm policy → bus (outbox
 first for events, then Zenoh / Modbus) and the IO board. Faults are states that go out on every
@@ -7,11 +7,8 @@ are up, WATCHDOG=1 from this loop only, STATUS= with fps and state, STOPPING=1 o
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -21,14 +18,13 @@ import cv2
 
 from comms.bus import Bus
 from comms.config_store import ConfigChange, ConfigStore, check_thresholds
+from comms.messages import FRAME_FAULTS, ConfigChangeEvent, Fault, ObjectsMessage, UnitState
 from comms.outbox import Outbox
 from pipeline.events import EventSequence, Level
-from pipeline.schema import ConfigError
 from pipeline.unit_config import UnitConfig
 
 from . import sdnotify
 from .annotate import annotate
-from .config_cmd import DEFAULT_CONFIG
 from .health import Health, status_line
 from .processing import UnitProcessor, load_models, nearest_distance
 from .sources import make_source
@@ -36,18 +32,6 @@ from .sources import make_source
 log = logging.getLogger("towerwatch.daemon")
 
 SEQ_MARK_KEY = "event_seq_mark"
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="run the unit (the systemd service's command)")
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="unit config TOML")
-    p.add_argument("--state-dir", help="override unit.state_dir")
-    p.add_argument("--source", help="override [source] uri (a recording folder for replay)")
-    p.add_argument("--fast", action="store_true", help="replay as fast as possible (not real time)")
-    p.add_argument("--exit-at-end", action="store_true", help="stop when a replay ends (demo, tests)")
-    p.add_argument("--oracle-boxes", action="store_true", help="evaluation: truth boxes (replay only)")
-    p.add_argument("--oracle-depth", action="store_true", help="evaluation: truth depth (replay only)")
-    p.set_defaults(func=run)
 
 
 class Services:
@@ -127,7 +111,7 @@ class Daemon:
 
             links.append(ZenohLink(cfg.links.zenoh, self.site.site_id, self.site.unit_id, self.store.resolve))
         if cfg.links.modbus_tcp.enabled or cfg.links.modbus_rtu.enabled:
-            from comms.modbus_link import ModbusLink
+            from comms.modbus.link import ModbusLink
 
             links.append(ModbusLink.from_config(cfg, voltage_kv=self.site.voltage_kv))
         return links
@@ -157,21 +141,21 @@ class Daemon:
             faults.add(self.ioboard.status().fault)
         th = self.processor.thresholds(None)
         seq, t = self._last_event
-        return {
-            "site_id": self.site.site_id, "unit_id": self.site.unit_id, "time": time.time(),
-            "faults": sorted(faults), "unit_level": int(self._last["unit_level"]),
-            "unit_level_name": Level(self._last["unit_level"]).name,
-            "nearest": self._last["nearest"], "track_count": self._last["track_count"],
-            "hazard_unmeasured": self._last.get("hazard_unmeasured", []),
-            "last_event_seq": seq, "last_event_time": t, "fps": snap.get("fps"),
-            "latency_ms": snap.get("latency_ms"), "temperatures": {"cpu_c": snap.get("cpu_temp_c"),
-                                                                   "camera_c": st.temperature_c},
-            "thresholds_m": {"alarm": th.alarm_m, "warning": th.warning_m, "notice": th.notice_m},
-            "rule": {"id": th.rule_id, "verified": th.verified, "status": th.status},
-            "voltage_kv": self.site.voltage_kv, "source": {"connected": st.connected, "frames": st.frames,
-                                                           "drops": st.drops, "reconnects": st.reconnects},
-            "health": snap, "config": self.store.status(),
-        }
+        return UnitState(
+            site_id=self.site.site_id, unit_id=self.site.unit_id, time=time.time(),
+            faults=sorted(faults), unit_level=int(self._last["unit_level"]),
+            unit_level_name=Level(self._last["unit_level"]).name,
+            nearest=self._last["nearest"], track_count=self._last["track_count"],
+            hazard_unmeasured=self._last.get("hazard_unmeasured", []),
+            last_event_seq=seq, last_event_time=t, fps=snap.get("fps"),
+            latency_ms=snap.get("latency_ms"), temperatures={"cpu_c": snap.get("cpu_temp_c"),
+                                                             "camera_c": st.temperature_c},
+            thresholds_m={"alarm": th.alarm_m, "warning": th.warning_m, "notice": th.notice_m},
+            rule={"id": th.rule_id, "verified": th.verified, "status": th.status},
+            voltage_kv=self.site.voltage_kv, source={"connected": st.connected, "frames": st.frames,
+                                                     "drops": st.drops, "reconnects": st.reconnects},
+            health=snap, config=self.store.status(),
+        ).to_dict()
 
     def _on_config_change(self, config: UnitConfig, change: ConfigChange) -> None:
         """Apply an accepted (saved) change. Should this still fail, the store makes it the fault
@@ -179,9 +163,10 @@ class Daemon:
         try:
             self.processor.set_alarm_config(config.alarm)
         finally:
-            event = {"schema": "towerwatch.config_change/1", "seq": self.sequence.next(), "time": change.time,
-                     "site_id": self.site.site_id, "unit_id": self.site.unit_id, **change.as_dict()}
-            self.bus.publish("config", event)
+            done = change.as_dict()
+            event = ConfigChangeEvent(seq=self.sequence.next(), time=change.time, site_id=self.site.site_id,
+                                      unit_id=self.site.unit_id, source=done["source"], changes=done["changes"])
+            self.bus.publish("config", event.to_dict())
             log.info("config changed by %s: %s", change.source, json.dumps(change.as_dict()["changes"]))
 
     # -- the loop --------------------------------------------------------------------------------
@@ -218,11 +203,11 @@ class Daemon:
             step = self.processor.step(frame)
         except Exception:  # a model that fails at run time is a fault, not a crash
             log.exception("processing frame %d failed", frame.seq)
-            self.faults.add("MODEL_FAILED")
+            self.faults.add(Fault.MODEL_FAILED)
             return
-        self.faults.discard("MODEL_FAILED")
+        self.faults.discard(Fault.MODEL_FAILED)
         r = step.result
-        for f in ("CAMERA_MOVED", "DEPTH_ANCHOR_FAILED", "HAZARD_UNMEASURED", "DETECTIONS_CAPPED"):
+        for f in FRAME_FAULTS:
             (self.faults.add if f in r.faults else self.faults.discard)(f)
         for name, ms in r.stage_ms.items():
             self.health.stage(name, ms / 1000.0)
@@ -241,8 +226,7 @@ class Daemon:
                 self._snapshot(frame, step, payload)
         if self.ioboard is not None:
             self.ioboard.set_level(step.unit_level)
-        self.bus.publish("objects", {"schema": "towerwatch.objects/1", "seq": frame.seq, "t": frame.t_capture,
-                                     "tracks": r.as_dict()["tracks"]})
+        self.bus.publish("objects", ObjectsMessage(frame.seq, frame.t_capture, r.as_dict()["tracks"]).to_dict())
         self.health.frame()
         self.health.latency(time.monotonic() - t_read)
 
@@ -278,22 +262,3 @@ def _int(v: Any) -> int | None:
         return int(v)
     except (TypeError, ValueError):
         return None
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        store = ConfigStore(args.config, state_dir=args.state_dir)
-        daemon = Daemon(store, source_uri=args.source, fast=args.fast, oracle_boxes=args.oracle_boxes,
-                        oracle_depth=args.oracle_depth)
-    except (ConfigError, ValueError, OSError) as exc:
-        print(f"towerwatch run: {exc}", file=sys.stderr)
-        return 2
-    daemon.exit_at_end = args.exit_at_end
-
-    def stop(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        daemon.stop_event.set()
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    return daemon.run()

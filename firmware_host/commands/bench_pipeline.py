@@ -18,13 +18,14 @@ import numpy as np
 from comms.bus import Bus
 from comms.config_store import ConfigStore
 from comms.link import Link
+from comms.messages import ObjectsMessage
 from comms.outbox import Outbox
+from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
 from pipeline.camera import Camera
 from pipeline.site import Site, load_site_text
-from sim.recording import Recording
+from storage.recording import Recording
 
-from .config_cmd import DEFAULT_CONFIG
-from .processing import UnitProcessor, load_models, nearest_distance
+from .config import DEFAULT_CONFIG
 
 INFERENCE_STAGES = ("detect", "depth")
 BASELINE_FRAMES = 20
@@ -75,7 +76,7 @@ class _Processors:
             self.why = ""
         self.oracle = models is None or models.detector is None or models.depth is None
         if self.oracle:
-            from .models_loader import Models
+            from firmware_host.unit.models_loader import Models
 
             models = Models()
         self.models = models
@@ -301,8 +302,7 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
             for ev in step.events:
                 bus.publish("alarm", ev.to_dict())
             r = step.result
-            bus.publish("objects", {"schema": "towerwatch.objects/1", "seq": frame.seq, "t": frame.t_capture,
-                                    "tracks": r.as_dict()["tracks"]})
+            bus.publish("objects", ObjectsMessage(frame.seq, frame.t_capture, r.as_dict()["tracks"]).to_dict())
             d, s, _ = nearest_distance(r)
             bus.publish("state", {"unit_level": step.unit_level.name, "nearest_m": d, "sigma_m": s})
             ms = (link.handed[-1][1] - t_cap) * 1e3
@@ -318,9 +318,9 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
             "clock": f"recorded frame times at {speed:g}x, newest frame taken, older dropped"}
 def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500) -> dict:
     """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
-    as it goes, so a leak shows as a slope (DESIGN §7: memory flat over a long replay)."""
-    from .health import count_fds, read_rss_bytes
-    from .models_loader import Models
+    as it goes, so a leak shows as a slope (memory must stay flat over a long replay)."""
+    from firmware_host.unit.health import count_fds, read_rss_bytes
+    from firmware_host.unit.models_loader import Models
 
     with tempfile.TemporaryDirectory(prefix="towerwatch-soak-") as tmp:
         rec_path = _recording(recording, Path(tmp))
