@@ -74,7 +74,7 @@ def test_bench_json_without_depth_uses_the_anchored_model_depth(recordings, caps
 
 def test_a_users_config_is_not_called_the_bundled_models(recordings, tmp_path):
     _, no_depth = recordings
-    from firmware_host.config_cmd import DEFAULT_CONFIG
+    from firmware_host.commands.config import DEFAULT_CONFIG
     models = DEFAULT_CONFIG.parent.parent / "models"
     text = DEFAULT_CONFIG.read_text().replace('"../models/', f'"{models}/')
     cfg = tmp_path / "site-unit.toml"
