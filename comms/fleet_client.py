@@ -29,7 +29,7 @@ import zenoh
 
 from pipeline.finite import finite_or_none
 from pipeline.schema import ConfigError
-from pipeline.unit_config import ZenohSection, ZenohTls
+from pipeline.unit_config import ZenohSection, ZenohTls, lookup
 
 from .zenoh_link import zenoh_config
 
@@ -372,13 +372,6 @@ class UnitReply:
         return d
 
 
-def lookup(config: dict[str, Any], dotted: str) -> Any:
-    node: Any = config
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    return node
 
 
 def _collect(pending: dict[str, Any]) -> dict[str, list[Any]]:

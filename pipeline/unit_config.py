@@ -233,13 +233,21 @@ def unit_config_from_layers(layers: list[Layer]) -> tuple[UnitConfig, dict[str, 
     return config, origin
 
 
-def _has_path(data: dict[str, Any], dotted: str) -> bool:
-    cursor: Any = data
+_ABSENT = object()
+
+
+def lookup(data: dict[str, Any], dotted: str, default: Any = None) -> Any:
+    """The value at a dotted key path (``alarm.raise_s``) of nested tables, or ``default``."""
+    node: Any = data
     for part in dotted.split("."):
-        if not isinstance(cursor, dict) or part not in cursor:
-            return False
-        cursor = cursor[part]
-    return True
+        if not isinstance(node, dict) or part not in node:
+            return default
+        node = node[part]
+    return node
+
+
+def _has_path(data: dict[str, Any], dotted: str) -> bool:
+    return lookup(data, dotted, _ABSENT) is not _ABSENT
 
 
 # -- validation ----------------------------------------------------------------------------------

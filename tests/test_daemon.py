@@ -21,6 +21,16 @@ from zenoh_helpers import Router, free_port, zconfig
 REPO = Path(__file__).resolve().parents[1]
 
 
+
+def stop_unit(p, timeout: float = 15) -> None:
+    """SIGTERM a `towerwatch run` child and wait; kill it if it does not stop in time."""
+    p.send_signal(signal.SIGTERM)
+    try:
+        p.wait(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+
 def unit_toml(tmp: Path, recording: Path, *, zport: int | None = None, mport: int | None = None,
               realtime: bool = False, models: str = "", extra: str = "") -> Path:
     site = CONFIG_DIR / "sites" / "span_110kv.toml"
@@ -273,12 +283,7 @@ def test_poisoned_overrides_let_the_unit_start_and_the_fault_shows_on_zenoh_and_
             assert p.poll() is None
         finally:
             client.close()
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=15)
-            finally:
-                if p.poll() is None:
-                    p.kill()
+            stop_unit(p)
             states.undeclare()
             watcher.close()
     assert p.returncode == 0

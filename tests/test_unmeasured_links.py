@@ -8,7 +8,6 @@ all, the excavator has no height prior and no visible ground contact, so it cann
 from __future__ import annotations
 
 import json
-import signal
 import time
 
 import pytest
@@ -17,7 +16,7 @@ from sim.scenario import load
 from sim.twin import Twin
 
 from conftest import wait_for
-from test_daemon import _status2, towerwatch, unit_toml
+from test_daemon import _status2, stop_unit, towerwatch, unit_toml
 from zenoh_helpers import Router, free_port, zconfig
 
 
@@ -79,11 +78,6 @@ def test_unmeasured_hazard_on_zenoh_state_and_modbus(tmp_path, cut_recording):
             assert wait_for(lambda: (_status2(client) or 0) & bit, 15), "Modbus HAZARD_UNMEASURED bit"
         finally:
             client.close()
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=15)
-            finally:
-                if p.poll() is None:
-                    p.kill()
+            stop_unit(p)
             states.undeclare()
             watcher.close()
