@@ -1,4 +1,4 @@
-"""GCDR: geometry-constrained depth refinement of one detected object (DESIGN §2.2).
+"""GCDR: geometry-constrained depth refinement of one detected object (docs/architecture.md).
 
 Three depth cues, each a Laplace variable with value ``z`` (planar depth, m) and scale ``b``
 (variance 2b², so the Gaussian-equivalent σ is √2·b):
@@ -22,6 +22,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from .camera import Camera, Intrinsics
+from .finite import finite_or_none
 
 SQRT2 = math.sqrt(2.0)
 PIXEL_SIGMA = 1.5
@@ -69,12 +70,9 @@ class Cue:
         return SQRT2 * self.b
 
     def as_dict(self) -> dict:
-        return {"z": _num(self.z), "b": _num(self.b), "sigma": _num(self.sigma),
+        return {"z": finite_or_none(self.z), "b": finite_or_none(self.b), "sigma": finite_or_none(self.sigma),
                 "valid": self.valid, "reason": self.reason}
 
-
-def _num(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
 
 
 def invalid(name: str, reason: str) -> Cue:
@@ -356,7 +354,7 @@ class GcdrResult:
         return self.sigma / SQRT2
 
     def as_dict(self) -> dict:
-        return {"z": _num(self.z), "sigma": _num(self.sigma), "used": list(self.used),
+        return {"z": finite_or_none(self.z), "sigma": finite_or_none(self.sigma), "used": list(self.used),
                 "dropped": dict(self.dropped), "reason": self.reason,
                 "truncated": list(self.truncated), "conflict": self.conflict or None,
                 "cues": {k: c.as_dict() for k, c in self.cues.items()}}

@@ -1,4 +1,4 @@
-"""One frame through DESIGN §2: detect → depth → anchor → lift → GCDR → PPCDO → 3D box →
+"""One frame through the pipeline (docs/architecture.md, one frame's walk): detect → depth → anchor → lift → GCDR → PPCDO → 3D box →
 hazard distance → tracks. Pure and frame-driven: a test (or the daemon) calls ``process`` with a
 Frame and gets a FrameResult; the alarm policy runs on the result's tracks afterwards.
 
@@ -10,14 +10,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from .alarm_policy import TrackMeasurement
 from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth
 from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
+from .finite import finite_or_none
 from .frame import Frame
 from .distance import SiteDistances
 from .events import Level
@@ -29,7 +29,7 @@ from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
 from .site import Site
 from .site_silhouettes import SiteStructureFilter
-from .tracking import Tracker, TrackInput, TrackState
+from .tracking import Tracker, TrackInput, TrackMeasurement, TrackState
 
 # Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
 ALARM_HAZARDS = frozenset({"machine", "vehicle", "person", "foreign_object"})
@@ -151,7 +151,7 @@ class ObjectResult:
                                "track_id": self.track_id, "skipped": self.skipped or None,
                                "n_points": self.n_points, "n_gated": self.n_gated,
                                "truncated": list(self.truncated), "unmeasured": self.unmeasured or None,
-                               "reach_d_low_m": _num(self.reach_d_low_m),
+                               "reach_d_low_m": finite_or_none(self.reach_d_low_m),
                                "keepouts_entered": list(self.keepouts_entered)}
         if self.gcdr is not None:
             out["gcdr"] = self.gcdr.as_dict()
@@ -196,10 +196,11 @@ class FrameResult:
             "seq": self.seq, "t": self.t_capture,
             "objects": [o.as_dict() for o in self.objects],
             "tracks": [_track_dict(t) for t in self.tracks],
-            "anchor": None if a is None else {"a": _num(a.a), "b": _num(a.b), "residual": _num(a.residual),
-                                              "inlier_fraction": _num(a.inlier_fraction), "ok": a.ok,
+            "anchor": None if a is None else {"a": finite_or_none(a.a), "b": finite_or_none(a.b),
+                                              "residual": finite_or_none(a.residual),
+                                              "inlier_fraction": finite_or_none(a.inlier_fraction), "ok": a.ok,
                                               "reason": a.reason or None},
-            "motion": None if m is None else {"moved": m.moved, "angle_deg": _num(m.angle_deg), "ok": m.ok,
+            "motion": None if m is None else {"moved": m.moved, "angle_deg": finite_or_none(m.angle_deg), "ok": m.ok,
                                               "reason": m.reason or None},
             "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
             "faults": list(self.faults),
@@ -207,20 +208,14 @@ class FrameResult:
         }
 
 
-def _num(v: Any) -> float | None:
-    if v is None:
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
-
 
 def _track_dict(t: TrackState) -> dict[str, Any]:
     return {"id": t.track_id, "class": t.hazard_class, "confirmed": t.confirmed, "measured": t.measured,
             "alarmable": t.alarmable, "alarm_class": t.alarm_class or None, "unmeasured": t.unmeasured or None,
             "causes": list(t.causes),
-            "position": [_num(v) for v in t.position], "velocity": [_num(v) for v in t.velocity],
-            "speed_mps": _num(t.speed_mps), "stationary": t.stationary, "distance_m": _num(t.distance_m),
-            "approach_speed_mps": _num(t.approach_speed_mps), "time_to_breach_s": _num(t.time_to_breach_s),
+            "position": [finite_or_none(v) for v in t.position], "velocity": [finite_or_none(v) for v in t.velocity],
+            "speed_mps": finite_or_none(t.speed_mps), "stationary": t.stationary, "distance_m": finite_or_none(t.distance_m),
+            "approach_speed_mps": finite_or_none(t.approach_speed_mps), "time_to_breach_s": finite_or_none(t.time_to_breach_s),
             "element": t.element}
 
 
@@ -234,13 +229,60 @@ class PerceptionSettings:
     min_anchor_inliers: float = 0.6
 
 
+class StageTimer:
+    """Milliseconds per named stage of one frame, all from one clock (FrameResult.stage_ms)."""
+
+    def __init__(self, clock: Callable[[], float]):
+        self.clock = clock
+        self.start = self._t = clock()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        """The time since the last lap (or reset) was stage ``name``."""
+        now = self.clock()
+        self.ms[name] = (now - self._t) * 1e3
+        self._t = now
+
+    def reset(self) -> None:
+        """The time from the last lap to now belongs to no stage (it still counts in the total)."""
+        self._t = self.clock()
+
+    def total(self) -> dict[str, float]:
+        self.ms["total"] = (self.clock() - self.start) * 1e3
+        return self.ms
+
+
+class DetectorRunner(Protocol):
+    """What Perception needs of a detector (pipeline.detector.Detector, or a test's fake): each
+    detection has ``box``, ``class_name``, ``hazard``, ``score``, ``height_m`` and
+    ``height_log_sigma``. An optional ``capped`` counts the detections the per-frame cap dropped."""
+
+    def detect(self, image: np.ndarray) -> Sequence[Any]: ...
+
+
+class DepthRunner(Protocol):
+    """A depth model (pipeline.depth_model.DepthModel): ``predict`` returns an object with
+    ``values`` (H, W) and ``kind`` ("relative" inverse depth, or "metric")."""
+
+    def predict(self, image: np.ndarray) -> Any: ...
+
+
+class PointRefiner(Protocol):
+    """PPCDO (pipeline.ppcdo.Ppcdo): refines ``points`` (its input size) pseudo points at a time."""
+
+    points: int
+
+    def refine(self, points: np.ndarray) -> np.ndarray: ...
+
+
 class Perception:
     """The per-frame pipeline of one camera. Models are optional so that evaluation can feed
     oracle boxes / depth; without a depth model and without oracle depth the network cue is
     absent and GCDR ranges objects from their height prior and ground contact."""
 
     def __init__(self, site: Site, frame_size: tuple[int, int], classes: dict[str, HazardClass], *,
-                 detector: Any = None, depth_model: Any = None, ppcdo: Any = None,
+                 detector: DetectorRunner | None = None, depth_model: DepthRunner | None = None,
+                 ppcdo: PointRefiner | None = None,
                  settings: PerceptionSettings = PerceptionSettings(), tracker: Tracker | None = None,
                  clock: Callable[[], float] = time.perf_counter):
         w, h = frame_size
@@ -291,19 +333,18 @@ class Perception:
                 depth: np.ndarray | None = None) -> FrameResult:
         """Run every stage on ``frame``. ``boxes`` / ``depth`` (metric, planar, NaN unknown)
         replace the detector / depth model (oracle evaluation)."""
-        stage: dict[str, float] = {}
+        timer = StageTimer(self.clock)
         faults: list[str] = []
         image = frame.image
-        t0 = self.clock()
 
         suppressed: list[dict[str, Any]] = []
         if boxes is None:
             boxes = self._detect(image) if self.detector is not None else []
-            stage["detect"] = (self.clock() - t0) * 1e3
+            timer.lap("detect")
             if getattr(self.detector, "capped", 0):   # more than models.max_objects this frame
                 faults.append("DETECTIONS_CAPPED")
             boxes, suppressed = self._site_structures(boxes)
-        t = self.clock()
+        timer.reset()
 
         metric = None
         anchor_result = None
@@ -311,23 +352,20 @@ class Perception:
             metric = np.asarray(depth, dtype=np.float64)
         elif self.depth_model is not None:
             out = self.depth_model.predict(image)
-            stage["depth"] = (self.clock() - t) * 1e3
-            t = self.clock()
+            timer.lap("depth")
             anchor_result = anchor(out.values, self.background, [b.box for b in boxes],
                                    metric=(out.kind == "metric"),
                                    min_inlier_fraction=self.settings.min_anchor_inliers)
-            stage["anchor"] = (self.clock() - t) * 1e3
+            timer.lap("anchor")
             if anchor_result.ok:
                 metric = anchor_result.metric_depth
             else:
                 faults.append("DEPTH_ANCHOR_FAILED")
-        t = self.clock()
+        timer.reset()
 
-        motion = None
         if self._motion is not None and self._frames % max(1, self.settings.motion_every) == 0:
             self._last_motion = self._motion.check(image)
-            stage["motion"] = (self.clock() - t) * 1e3
-            t = self.clock()
+            timer.lap("motion")
         motion = self._last_motion
         if motion is not None and motion.moved:
             faults.append("CAMERA_MOVED")
@@ -342,8 +380,7 @@ class Perception:
         objects = [self._object(det, metric, residual, oracle) for det in boxes]
         if any(o.unmeasured and o.detection.hazard in ALARM_HAZARDS for o in objects):
             faults.append("HAZARD_UNMEASURED")  # seen but not ranged: never a silent "safe"
-        stage["objects"] = (self.clock() - t) * 1e3
-        t = self.clock()
+        timer.lap("objects")
 
         inputs, index = [], []
         for i, o in enumerate(objects):
@@ -354,8 +391,8 @@ class Perception:
         for tr in tracks:
             if tr.measured and tr.detection is not None:
                 objects[index[tr.detection]].track_id = tr.track_id
-        stage["track"] = (self.clock() - t) * 1e3
-        stage["total"] = (self.clock() - t0) * 1e3
+        timer.lap("track")
+        stage = timer.total()
         self._frames += 1
         return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults,
                            suppressed)

@@ -40,10 +40,29 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .alarm_policy import TrackMeasurement
 from .events import Level
 
 Box = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class TrackMeasurement:
+    """One track's distance this frame: to ``element`` (nearest conductor / tower / keep-out id).
+
+    ``distance_m`` None (or non-finite), or a non-finite / negative ``sigma_m``: the hazard is in
+    view but not ranged (at least WARNING, cause ``hazard_unmeasured``). ``floor``: the least
+    level this frame's evidence supports; ``causes``: why (flags passed on to the events);
+    ``reach_d_low_m``: the reach envelope's nearest possible approach (m), if the class has one."""
+
+    track_id: int
+    hazard_class: str
+    distance_m: float | None
+    sigma_m: float | None
+    element: str | None = None
+    stationary: bool = False
+    floor: Level = Level.NONE
+    causes: tuple[str, ...] = ()
+    reach_d_low_m: float | None = None
 
 
 @dataclass(frozen=True)

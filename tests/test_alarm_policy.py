@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from conftest import CONFIG_DIR
-from pipeline.alarm_policy import AlarmPolicy, TrackMeasurement
+from pipeline.alarm_policy import AlarmPolicy
+from pipeline.tracking import TrackMeasurement
 from pipeline.clearance import load_clearance_table, thresholds_for
 from pipeline.events import AlarmEvent, EventSequence, Level
 from pipeline.schema import ConfigError

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.alarm_policy import TrackMeasurement
+from pipeline.tracking import TrackMeasurement
 from pipeline.tracking import Tracker, TrackerParams, TrackInput
 
 FPS = 15

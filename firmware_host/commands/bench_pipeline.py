@@ -20,9 +20,10 @@ from comms.config_store import ConfigStore
 from comms.link import Link
 from comms.messages import ObjectsMessage
 from comms.outbox import Outbox
-from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
+from firmware_host.unit.processing import UnitProcessor, load_models
 from pipeline.camera import Camera
 from pipeline.site import Site, load_site_text
+from pipeline.unit import nearest_distance
 from storage.recording import Recording
 
 from .config import DEFAULT_CONFIG

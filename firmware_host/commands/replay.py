@@ -14,9 +14,10 @@ import numpy as np
 
 from comms.config_store import ConfigStore
 from firmware_host.unit.annotate import annotate, distance_chart
-from firmware_host.unit.processing import UnitProcessor, load_models, nearest_distance
+from firmware_host.unit.processing import UnitProcessor, load_models
 from pipeline.schema import ConfigError
 from pipeline.site import load_site_text
+from pipeline.unit import nearest_distance
 from storage.recording import Recording, RecordingError
 
 from .config import DEFAULT_CONFIG

@@ -21,12 +21,13 @@ from comms.config_store import ConfigChange, ConfigStore, check_thresholds
 from comms.messages import FRAME_FAULTS, ConfigChangeEvent, Fault, ObjectsMessage, UnitState
 from comms.outbox import Outbox
 from pipeline.events import EventSequence, Level
+from pipeline.unit import nearest_distance
 from pipeline.unit_config import UnitConfig
 
 from . import sdnotify
 from .annotate import annotate
 from .health import Health, status_line
-from .processing import UnitProcessor, load_models, nearest_distance
+from .processing import UnitProcessor, load_models
 from .sources import make_source
 
 log = logging.getLogger("towerwatch.daemon")
