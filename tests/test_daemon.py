@@ -22,6 +22,21 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 
+def first_state(p, states, pred, timeout: float = 60):
+    """The first Zenoh state message (parsed) for which ``pred`` holds while the unit ``p`` runs;
+    None if the unit exits or ``timeout`` passes first."""
+    deadline = time.monotonic() + timeout
+    while p.poll() is None and time.monotonic() < deadline:
+        s = states.try_recv()
+        if s is None:
+            time.sleep(0.05)
+            continue
+        body = json.loads(s.payload.to_bytes())
+        if pred(body):
+            return body
+    return None
+
+
 def stop_unit(p, timeout: float = 15) -> None:
     """SIGTERM a `towerwatch run` child and wait; kill it if it does not stop in time."""
     p.send_signal(signal.SIGTERM)
@@ -256,16 +271,7 @@ def test_poisoned_overrides_let_the_unit_start_and_the_fault_shows_on_zenoh_and_
         p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth")
         client = ModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
         try:
-            seen = None
-            deadline = time.monotonic() + 60
-            while p.poll() is None and seen is None and time.monotonic() < deadline:
-                s = states.try_recv()
-                if s is None:
-                    time.sleep(0.1)
-                    continue
-                body = json.loads(s.payload.to_bytes())
-                if "CONFIG_QUARANTINED" in body.get("faults", []):
-                    seen = body
+            seen = first_state(p, states, lambda body: "CONFIG_QUARANTINED" in body.get("faults", []))
             assert p.poll() is None, "the unit must not refuse to start: " + p.stderr.read()[-2000:]
             assert seen is not None, "no Zenoh state with CONFIG_QUARANTINED"
             (q,) = seen["config"]["quarantined"]

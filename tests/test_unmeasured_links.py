@@ -8,7 +8,6 @@ all, the excavator has no height prior and no visible ground contact, so it cann
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
 
@@ -16,7 +15,7 @@ from sim.scenario import load
 from sim.twin import Twin
 
 from conftest import wait_for
-from test_daemon import _status2, stop_unit, towerwatch, unit_toml
+from test_daemon import _status2, first_state, stop_unit, towerwatch, unit_toml
 from zenoh_helpers import Router, free_port, zconfig
 
 
@@ -50,16 +49,7 @@ def test_unmeasured_hazard_on_zenoh_state_and_modbus(tmp_path, cut_recording):
         client = ModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
         level_p = rm.point(rm.INPUT, "unit_level")
         try:
-            seen = None
-            deadline = time.monotonic() + 60
-            while p.poll() is None and seen is None and time.monotonic() < deadline:
-                s = states.try_recv()
-                if s is None:
-                    time.sleep(0.05)
-                    continue
-                body = json.loads(s.payload.to_bytes())
-                if body.get("hazard_unmeasured"):
-                    seen = body
+            seen = first_state(p, states, lambda body: body.get("hazard_unmeasured"))
             assert p.poll() is None, p.stderr.read()[-2000:]
             assert seen is not None, "no Zenoh state with hazard_unmeasured"
             assert "HAZARD_UNMEASURED" in seen["faults"] and seen["unit_level_name"] == "WARNING"
