@@ -158,7 +158,7 @@ def connect_from_args(args: argparse.Namespace) -> zenoh.Session:
 
 
 def add_remote_config_options(p: argparse.ArgumentParser, *, json_flag: bool = True) -> None:
-    """What ``remote-config get|set`` takes after its action; ``config_cmd`` can call this to
+    """What ``remote-config get|set`` takes after its action; ``commands.config`` can call this to
     offer ``towerwatch config get|set`` (pass json_flag=False there: it has --json already)."""
     p.add_argument("--unit", default=None, metavar="KEYEXPR",
                    help="unit(s): towerwatch/demo-110/cam01, 'towerwatch/demo-110/*', 'demo-110/*', '**'")
@@ -288,7 +288,7 @@ def _live(mon: FleetMonitor, args: argparse.Namespace, out: TextIO, stop: thread
 
 
 def run_remote(args: argparse.Namespace, out: TextIO | None = None) -> int:
-    """``towerwatch remote-config get|set`` (and ``config get|set`` when config_cmd delegates).
+    """``towerwatch remote-config get|set`` (and ``config get|set`` when commands.config delegates).
     0: every unit answered and (set) applied it; 1: a unit refused or did not answer, none
     matched, or fewer than --expect answered; 2: bad options or no router."""
     out = out or sys.stdout
