@@ -447,15 +447,16 @@ class Perception:
     def _measure_object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
                         oracle_depth: bool = False) -> ObjectResult:
         res = ObjectResult(det)
+        prior = self._prior(det)
+        rigid = prior.height_prior and math.isfinite(prior.height_m)   # a car, a person: size known
         lifted = None
         if metric is not None:
-            prior = self._prior(det)
             lifted = lift(det.box, metric, self.camera, self.background_solid, n_points=self.settings.max_points,
-                          split_background=prior.height_prior and math.isfinite(prior.height_m))
+                          split_background=rigid)
         head = None
         if det.height_m is not None and det.height_log_sigma is not None:
             head = (det.height_m, 2.0 * det.height_log_sigma)
-        g = refine(det.box, self.camera, prior=self._prior(det), ground=self.site.ground, height_head=head,
+        g = refine(det.box, self.camera, prior=prior, ground=self.site.ground, height_head=head,
                    fg_depth=lifted.depth if lifted is not None and lifted.ok else None,
                    anchor_residual=residual, dsf=ORACLE_DSF if oracle_depth else DEFAULT_DSF,
                    network_rel_floor=ORACLE_DEPTH_RESIDUAL if oracle_depth else 0.02)
@@ -466,8 +467,7 @@ class Perception:
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
             points, res.n_gated = gate_far_tail(points, g.z, g.sigma, det.box, self.camera)
-            prior = self._prior(det)
-            if prior.height_prior and math.isfinite(prior.height_m):
+            if rigid:
                 points, n = bound_rigid_depth(points, g.z, RIGID_EXTENT_FACTOR * prior.height_m, self.camera)
                 res.n_gated += n
         else:

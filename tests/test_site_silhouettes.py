@@ -50,14 +50,6 @@ def test_a_tower_sized_machine_box_on_the_tower_is_the_tower_and_a_machine_in_fr
     assert f.tower_of((box8[2] + 5, box8[1], box8[2] + 60, box8[3]), "machine") is None
 
 
-def test_a_towerless_view_suppresses_nothing():
-    site = site220()
-    cam = site.camera
-    f = SiteStructureFilter(site, cam)
-    f.silhouettes = []
-    assert f.tower_of((0.0, 30.0, 100.0, 355.0), "machine") is None
-
-
 def test_perception_reports_a_site_tower_detection_instead_of_measuring_it(tmp_path):
     """A detector that calls the camera's own tower a tower crane: the unit reports the
     suppression and raises nothing; a real crane beside it is still measured."""

@@ -261,7 +261,7 @@ def evaluate(frames: list[tuple[int, float]], truth: dict[int, dict], results: d
                 k_true = true_distance(o, elements.keepouts)
                 if math.isfinite(k_true):
                     keep_rows.append({"d_true": k_true, "rep": reported(assoc.get(o["id"], []), elements.keepouts),
-                                      "unit": unit[i]})
+                                      "unit": unit[i], "dt": dts[i]})
 
     alarms = _alarm_scores(times, dts, unit, true_level, near_margin, series, th, conf)
     return {"frames": len(frames), "seconds": float(sum(dts)), "alarms": alarms,
@@ -271,7 +271,7 @@ def evaluate(frames: list[tuple[int, float]], truth: dict[int, dict], results: d
                           "precision": tp / (tp + fp) if tp + fp else None,
                           "alarmable_recall": tp_alarm / (tp_alarm + fn_alarm) if tp_alarm + fn_alarm else None,
                           "true_positives": tp, "false_positives": fp, "false_negatives": fn},
-            "keepouts": _keepout_scores(keep_rows, elements.keepouts, dts and float(np.median(dts)))}
+            "keepouts": _keepout_scores(keep_rows, elements.keepouts)}
 
 
 def _alarm_scores(times, dts, unit, true_level, near_margin, series, th, conf) -> dict[str, Any]:
@@ -351,7 +351,7 @@ def distance_scores(rows: list[dict]) -> dict[str, Any]:
     return out
 
 
-def _keepout_scores(rows: list[dict], names: tuple[str, ...], dt: float) -> dict[str, Any]:
+def _keepout_scores(rows: list[dict], names: tuple[str, ...]) -> dict[str, Any]:
     """Keep-outs apart: how often a visible alarmable actor was inside one, the unit's level while
     it was, and the error of the unit's keep-out distance."""
     inside = [r for r in rows if r["d_true"] <= 0.0]
@@ -360,5 +360,5 @@ def _keepout_scores(rows: list[dict], names: tuple[str, ...], dt: float) -> dict
         level_inside[LEVELS[r["unit"]]] += 1
     block = _distance_block(rows)
     return {"elements": list(names), "n": len(rows), "inside_frames": len(inside),
-            "inside_s": round(len(inside) * (dt or 0.0), 3), "unit_level_inside": level_inside,
+            "inside_s": round(sum(r["dt"] for r in inside), 3), "unit_level_inside": level_inside,
             "coverage": block["coverage"], "abs_error_m": block["abs_error_m"]}
