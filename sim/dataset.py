@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,6 +39,21 @@ JOINT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
 }
 CLASS_WEIGHTS = {"mobile_crane": 3, "excavator": 3, "pump_truck": 2, "dump_truck": 2, "tower_crane": 1,
                  "person": 3, "car": 2, "kite": 1, "balloon": 1, "bird": 1}
+
+
+@dataclass(frozen=True)
+class SceneMix:
+    """What a random scene draws from: the actors' class weights and the height of a pole-mounted
+    camera above the ground (a generated span's camera also looks down further when it is high)."""
+    class_weights: dict[str, float] = field(default_factory=lambda: dict(CLASS_WEIGHTS))
+    pole_height_m: tuple[float, float] = (6.0, 12.0)
+
+
+DEFAULT_MIX = SceneMix()
+# The classes the first bundled detector missed most (tower cranes, pump trucks, people and the
+# flying foreign objects), and poles from 4 m to 35 m: the held-out scenes of issue 12.
+FOCUS_MIX = SceneMix({"mobile_crane": 2, "excavator": 1, "pump_truck": 3, "dump_truck": 1, "tower_crane": 3,
+                      "person": 3, "car": 1, "kite": 3, "balloon": 2, "bird": 2}, (4.0, 35.0))
 
 
 def toml_dumps(data: dict[str, Any]) -> str:
@@ -76,11 +92,11 @@ def toml_dumps(data: dict[str, Any]) -> str:
     return "\n".join(out) + "\n"
 
 
-def random_site(rng: np.random.Generator) -> dict[str, Any]:
+def random_site(rng: np.random.Generator, mix: SceneMix = DEFAULT_MIX) -> dict[str, Any]:
     """Half the time a bundled site with its camera pose jittered, half a generated span."""
     if rng.random() < 0.5:
         return jittered_site(rng)
-    return generated_site(rng)
+    return generated_site(rng, mix.pole_height_m)
 
 
 def jittered_site(rng: np.random.Generator) -> dict[str, Any]:
@@ -95,7 +111,8 @@ def jittered_site(rng: np.random.Generator) -> dict[str, Any]:
     return data
 
 
-def generated_site(rng: np.random.Generator) -> dict[str, Any]:
+def generated_site(rng: np.random.Generator,
+                   pole_height_m: tuple[float, float] = DEFAULT_MIX.pole_height_m) -> dict[str, Any]:
     """A random single-circuit span: voltage, span length and direction, tower size, phase
     layout (triangle or flat), sag and envelope, ground slope, lens, and a camera either on its
     own pole behind the first tower or on the tower itself, looking along the span."""
@@ -140,7 +157,7 @@ def generated_site(rng: np.random.Generator) -> dict[str, Any]:
     if rng.random() < 0.7:
         back, side = rng.uniform(50, 120), rng.uniform(-45, 45)
         c_xy = t1 - u * back + v * side
-        c_z = ground_z(c_xy) + rng.uniform(6, 12)
+        c_z = ground_z(c_xy) + rng.uniform(*pole_height_m)
     else:
         # on the first tower, bracketed just outside its body, looking along the span
         zc = rng.uniform(min(14.0, 0.4 * H), 0.55 * H)  # low towers (35 kV) are under 25 m
@@ -149,7 +166,9 @@ def generated_site(rng: np.random.Generator) -> dict[str, Any]:
         c_z = ground_z(t1) + zc
     target = t1 + u * L * rng.uniform(0.15, 0.45)
     yaw = math.degrees(math.atan2(*(target - c_xy))) + rng.uniform(-6, 6)
-    pitch = float(rng.uniform(-6, -1))
+    # a high camera looks down at the span's middle distance rather than along the horizon
+    tilt = math.degrees(math.atan2(max(c_z - ground_z(c_xy) - 12.0, 0.0), float(np.linalg.norm(target - c_xy))))
+    pitch = float(rng.uniform(-6, -1) - tilt)
     return {
         "site_id": "generated", "unit_id": "cam01", "name": f"generated {kv:.0f} kV span",
         "voltage_kv": kv,
@@ -187,13 +206,14 @@ def _in_view_ground(site, rng, taken: list[np.ndarray] = (), n_try: int = 60):
     return None
 
 
-def random_scenario(index: int, seed: int, frames: int, size: tuple[int, int]) -> dict[str, Any]:
+def random_scenario(index: int, seed: int, frames: int, size: tuple[int, int],
+                    mix: SceneMix = DEFAULT_MIX) -> dict[str, Any]:
     rng = np.random.default_rng([seed, index, 101])
-    site_data = random_site(rng)
+    site_data = random_site(rng, mix)
     site = site_from_dict(site_data)
     cond = random_conditions(rng)
-    classes = list(CLASS_WEIGHTS)
-    p = np.array([CLASS_WEIGHTS[c] for c in classes], float)
+    classes = list(mix.class_weights)
+    p = np.array([mix.class_weights[c] for c in classes], float)
     actors = []
     taken: list[np.ndarray] = []
     for k in range(int(rng.integers(1, 5))):
