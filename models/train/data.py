@@ -39,6 +39,7 @@ REPO = Path(__file__).resolve().parents[2]
 CLASSES = ("mobile_crane", "excavator", "pump_truck", "tower_crane", "dump_truck", "car",
            "person", "kite", "balloon", "bird")
 TRAIN_SEED = 1
+FOCUS_SEED = 3              # more training scenes, drawn from sim.dataset.FOCUS_MIX (v0.3 fine-tune)
 HELDOUT_SEED = 2            # random scenes, a seed no training run uses
 NAMED_SEED = 5
 NAMED_HELDOUT = ("crane_breach", "excavator_pass", "night_crane_breach", "haze_excavator",
@@ -104,10 +105,11 @@ def _save(path: Path, images, depths, objs, meta) -> None:
 
 def render_random_scene(index: int, seed: int, frames: int, stride: int,
                         size: tuple[int, int]) -> tuple[list, list, list, dict]:
-    from sim.dataset import random_scenario, toml_dumps
+    from sim.dataset import DEFAULT_MIX, FOCUS_MIX, random_scenario, toml_dumps
     from sim.scenario import from_dict
     from sim.twin import Twin
-    data, site_data = random_scenario(index, seed, frames * stride, size)
+    mix = FOCUS_MIX if seed == FOCUS_SEED else DEFAULT_MIX
+    data, site_data = random_scenario(index, seed, frames * stride, size, mix)
     sc = from_dict(data, source=data["name"], site_text=toml_dumps(site_data))
     tw = Twin(sc, seed=seed * 100003 + index, size=size)
     images, depths, objs = [], [], []
