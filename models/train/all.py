@@ -6,7 +6,9 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
     python -m models.train.all --stages bundle --bundle depth   # one model only
     python -m models.train.all --stages detector --minutes 60 --resume
 
-Stages: data, detector, depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
+Stages: data, detector (the base run, checkpoints/detector_base.pt), detector_ft (the fine-tune
+from it on the train split with the focus scenes and the appearance augmentation, which is what
+ships: checkpoints/detector.pt), depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
 unit over the held-out suite config/eval/heldout.toml with the bundled config's models, scored
 frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
@@ -23,11 +25,12 @@ from typing import Callable
 import numpy as np
 
 from .common import CKPT_DIR, MODELS_DIR, REPO, count_params, write_json
-from .data import DATA_DIR, build, load_frames
+from .data import DATA_DIR, FOCUS_SEED, build, load_frames
 
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
-STAGES = ("data", "detector", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+STAGES = ("data", "detector", "detector_ft", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+DET_FT_STEPS = 4000         # the v0.3 fine-tune's schedule (steps after the base run)
 
 
 def calib_recordings(count: int = 48) -> Path:
@@ -154,6 +157,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--train-scenes", type=int, default=2500)
+    ap.add_argument("--focus-scenes", type=int, default=1000, help="train scenes of the focus mix (seed 3)")
     ap.add_argument("--bundle", default="detector,depth,ppcdo",
                     help="with the bundle stage: which models to export, quantise and score")
     a = ap.parse_args(argv)
@@ -164,9 +168,15 @@ def main(argv=None) -> int:
         build(DATA_DIR, "heldout", scenes=60, frames=4)
         build(DATA_DIR, "named", frames=6)
         build(DATA_DIR, "train", scenes=a.train_scenes, frames=4)
+        build(DATA_DIR, "train", scenes=a.focus_scenes, frames=4, seed=FOCUS_SEED)
     if "detector" in stages:
         from . import detector
-        detector.main(["--steps", "20000"] + common)
+        detector.main(["--checkpoint", str(CKPT_DIR / "detector_base.pt"), "--steps", "10200"] + common)
+    if "detector_ft" in stages:
+        from . import detector
+        detector.main(["--checkpoint", str(CKPT_DIR / "detector.pt"), "--init-from",
+                       str(CKPT_DIR / "detector_base.pt"), "--steps", str(DET_FT_STEPS), "--lr", "1e-3"]
+                      + common)
     if "depth" in stages:
         from . import depth
         depth.main(["--steps", "20000"] + common)

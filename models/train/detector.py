@@ -42,7 +42,7 @@ SIZE_RANGES = ((0.0, 64.0), (32.0, 160.0), (96.0, 1e9))   # max(w, h) in input p
 INPUT_W, INPUT_H = 512, 288
 CENTRE_RADIUS = 2.5
 NAME = "twdet-s"
-VERSION = "0.2.1"
+VERSION = "0.3.0"
 
 
 # ----------------------------------------------------------------------------------- network
@@ -264,7 +264,9 @@ def to_tensor(images_bgr: np.ndarray):
     return x.permute(0, 3, 1, 2).float() / 255.0
 
 
-AUGMENT = "flip, zoom-crop 1-2x (p 0.5), gain/bias, per-channel tint, noise, blur"
+AUGMENT = ("flip, zoom-crop 1-2x (p 0.5), zoom-out 0.6-1x (p 0.15), hue rotation + saturation "
+           "0.6-1.4 (p 0.4), grey (p 0.1), down-up resampling 1.5-2.5x (p 0.15), JPEG q 25-85 "
+           "(p 0.25), gain/bias, per-channel tint, noise, blur")
 MIN_KEEP = 0.2           # a zoom crop keeps a box only if this share of its area stays in view
 
 
@@ -290,6 +292,43 @@ def zoom_crop(img, t, rng, max_zoom=2.0):
     return out, t
 
 
+def zoom_out(img, t, rng, min_scale=0.6):
+    """Shrink the frame into a random place on a reflected canvas: a wider lens or a farther
+    machine than the twin drew."""
+    h, w = img.shape[:2]
+    z = float(rng.uniform(min_scale, 1.0))
+    x0, y0 = float(rng.uniform(0, w * (1 - z))), float(rng.uniform(0, h * (1 - z)))
+    m = np.array([[z, 0, x0], [0, z, y0]], np.float32)
+    out = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT)
+    t = dict(t)
+    if len(t["box"]):
+        t["box"] = (t["box"].reshape(-1, 4) * z + [x0, y0, x0, y0]).astype(np.float32)
+    return out, t
+
+
+def appearance(img, rng):
+    """Colours, resolution and compression the twin never drew, so the net learns machines by
+    their shape: a crane painted another colour, under another sky, through a softer lens or a
+    harsher encoder is still a crane. ``img`` is one uint8 BGR frame."""
+    if rng.random() < 0.4:
+        hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + int(rng.integers(0, 180))) % 180).astype(np.uint8)
+        hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.6, 1.4), 0, 255).astype(np.uint8)
+        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    if rng.random() < 0.1:
+        img = cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+    if rng.random() < 0.15:
+        h, w = img.shape[:2]
+        f = float(rng.uniform(1.5, 2.5))
+        small = cv2.resize(img, (max(8, int(w / f)), max(8, int(h / f))), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    if rng.random() < 0.25:
+        ok, enc = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(25, 86))])
+        if ok:
+            img = cv2.imdecode(enc, cv2.IMREAD_COLOR)
+    return img
+
+
 def batch(fs, idx, rng, augment=True):
     imgs = fs.images[idx].copy()
     tg = []
@@ -303,6 +342,10 @@ def batch(fs, idx, rng, augment=True):
                 if len(bx) else bx
         if augment and rng.random() < 0.5:
             imgs[k], t = zoom_crop(imgs[k], t, rng)
+        elif augment and rng.random() < 0.3:
+            imgs[k], t = zoom_out(imgs[k], t, rng)
+        if augment:
+            imgs[k] = appearance(imgs[k], rng)
         if augment and rng.random() < 0.15:
             imgs[k] = cv2.GaussianBlur(imgs[k], (3, 3), 0)
         tg.append(t)
@@ -479,6 +522,12 @@ def train(a) -> dict:
     cfg = default_config(a)
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
+    elif a.init_from:
+        # a fine-tune: the earlier run's weights, a fresh optimiser and schedule
+        _, st0 = load_weights(a.init_from, net)
+        net.train()
+        cfg["init_from"] = {"checkpoint": Path(a.init_from).name, "step": st0["step"],
+                            "version": st0["config"].get("version")}
     folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every)
     fs = load_frames(folder.folder, limit=a.limit, with_depth=False)
     cfg["train_frames"] = len(fs)
@@ -534,6 +583,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reload-every", type=int, default=100,
                     help="re-read the train folder every N steps if scenes were added")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init-from", default=None,
+                    help="start a new run from this checkpoint's weights (fine-tune)")
     ap.add_argument("--eval-only", action="store_true")
     ap.add_argument("--eval-split", default="heldout")
     ap.add_argument("--export", action="store_true", help="write models/detector.onnx")
