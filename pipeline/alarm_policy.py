@@ -40,6 +40,13 @@ Floors and causes (issue 13, "a hazard in view is never silent"):
 * every event names the ``causes`` of the track that sets it (``clearance`` when the distance
   alone decided, plus ``hazard_unmeasured``, ``reach_envelope``, ``keepout:<name>``,
   ``truncated``...).
+
+Unit conditions (issue 13, "camera moved, model failed"): a condition of the whole unit — the
+view no longer matches the calibration (``camera_moved``), the frame could not be processed
+(``model_failed``) — is a WARNING floor of the unit, raised after raise_s and cleared after
+clear_s without it, through the same rules; its unit events have no track and name the condition
+as their cause. A frame passed with ``blind=True`` (nothing could be analysed) is no evidence
+about any track: none is cleared or lost by it, so an ALARM stays ALARM while the unit is blind.
 """
 from __future__ import annotations
 
@@ -53,13 +60,15 @@ from .tracking import TrackMeasurement
 from .unit_config import AlarmSection
 
 GRADES = (Level.NOTICE, Level.WARNING, Level.ALARM)
+CONDITIONS = ("camera_moved", "model_failed")
+CONDITION_LEVEL = Level.WARNING
 ThresholdsFn = Callable[[AlarmSection, "str | None"], Thresholds]
 
 
 @dataclass
 class _Track:
     track_id: int
-    hazard_class: str
+    hazard_class: str | None
     thresholds: Thresholds
     last_seen: float
     level: Level = Level.NONE
@@ -105,6 +114,7 @@ class AlarmPolicy:
         self.unit_id = unit_id
         self.max_gap_s = max_gap_s
         self._tracks: dict[int, _Track] = {}
+        self._conditions: dict[str, _Track] = {}
         self._unit_level = Level.NONE
         self._unit_driver = _Snapshot()
         self._last_t: float | None = None
@@ -123,6 +133,10 @@ class AlarmPolicy:
 
     def track_levels(self) -> dict[int, Level]:
         return {tid: tr.level for tid, tr in self._tracks.items()}
+
+    def conditions(self) -> dict[str, Level]:
+        """The unit conditions held now and their levels (those still clearing included)."""
+        return {name: tr.level for name, tr in self._conditions.items() if tr.level != Level.NONE}
 
     def tracks_with(self, cause: str) -> list[int]:
         """Ids of the tracks measured in the latest frame with ``cause`` (e.g. the tracks in view
@@ -155,10 +169,17 @@ class AlarmPolicy:
             tr.restart_clearing()
 
     # -- per frame ------------------------------------------------------------------------------
-    def update(self, t: float, measurements: Iterable[TrackMeasurement]) -> list[AlarmEvent]:
-        """Advance to frame time ``t`` with this frame's measurements; the events it decided."""
+    def update(self, t: float, measurements: Iterable[TrackMeasurement],
+               conditions: Iterable[str] = (), *, blind: bool = False) -> list[AlarmEvent]:
+        """Advance to frame time ``t`` with this frame's measurements and the unit conditions in
+        force (``CONDITIONS``); the events it decided. ``blind``: the frame could not be analysed,
+        so the tracks it did not measure are held, not aged."""
         if not math.isfinite(t):
             raise ValueError(f"frame time must be finite, got {t!r}")
+        active = set(conditions)
+        unknown = active - set(CONDITIONS)
+        if unknown:
+            raise ValueError(f"unknown unit condition(s) {sorted(unknown)}; known: {list(CONDITIONS)}")
         self._advance(t)
         now = self._clock
         events: list[AlarmEvent] = []
@@ -190,6 +211,9 @@ class AlarmPolicy:
         for tid in sorted(set(self._tracks) - set(valid)):
             tr = self._tracks[tid]
             tr.restart_clearing()
+            if blind:
+                tr.last_seen = now
+                continue
             if now - tr.last_seen > self.lost_timeout(tr.stationary):
                 del self._tracks[tid]
                 if tr.level != Level.NONE:
@@ -197,8 +221,26 @@ class AlarmPolicy:
                     events.append(self._track_event(t, tr, previous, "lost"))
                     lowered_by_loss.append(True)
 
+        self._step_conditions(now, active)
         events.extend(self._unit_events(t, lowered_by_loss))
         return events
+
+    def _step_conditions(self, now: float, active: set[str]) -> None:
+        """A condition in force is a WARNING floor; one not in force is evidence that it has
+        cleared (d_low = +inf), so it falls after clear_s and is then forgotten."""
+        th = self.thresholds(None)
+        for name in CONDITIONS:
+            tr = self._conditions.get(name)
+            if tr is None:
+                if name not in active:
+                    continue
+                tr = self._conditions[name] = _Track(-1, None, th, now, causes=(name,))
+            on = name in active
+            tr.thresholds, tr.last_seen = th, now
+            tr.d_low_m = None if on else math.inf
+            tr.level = self._step(tr, now, not on, CONDITION_LEVEL if on else Level.NONE)
+            if not on and tr.level == Level.NONE:
+                del self._conditions[name]
 
     def _advance(self, t: float) -> None:
         if self._last_t is not None:
@@ -257,14 +299,20 @@ class AlarmPolicy:
                            tr.level, previous, crossed, reason)
 
     def _unit_events(self, t: float, lowered_by_loss: list[bool]) -> list[AlarmEvent]:
-        level = max((tr.level for tr in self._tracks.values()), default=Level.NONE)
+        # a hazard's track sets the unit level before a condition at the same level
+        drivers = [*self._tracks.values(), *self._conditions.values()]
+        level = max((tr.level for tr in drivers), default=Level.NONE)
         previous, before = self._unit_level, self._unit_driver
         if level != Level.NONE:
-            worst = min((tr for tr in self._tracks.values() if tr.level == level),
-                        key=lambda tr: (math.inf if tr.d_low_m is None else tr.d_low_m, tr.track_id))
-            self._unit_driver = _Snapshot(worst.track_id, worst.hazard_class, worst.distance_m,
-                                          worst.sigma_m, worst.d_low_m, worst.element, worst.thresholds,
-                                          worst.causes)
+            worst = min((tr for tr in drivers if tr.level == level),
+                        key=lambda tr: (tr.track_id < 0, math.inf if tr.d_low_m is None else tr.d_low_m,
+                                        tr.track_id))
+            cond = worst.track_id < 0
+            self._unit_driver = _Snapshot(None if cond else worst.track_id, worst.hazard_class,
+                                          None if cond else worst.distance_m,
+                                          None if cond else worst.sigma_m,
+                                          None if cond else worst.d_low_m, worst.element,
+                                          None if cond else worst.thresholds, worst.causes)
         self._unit_level = level
         if level == previous:
             return []

@@ -441,3 +441,73 @@ def test_unverified_rule_is_visible_on_events() -> None:
     feed.hold(1.0, {1: 4.0})
     ev = feed.events[0]
     assert ev.verified is False and ev.rule_status == "unverified" and ev.threshold_m == 5.0
+
+
+# -- unit conditions: camera moved, model failed (issue 13) ---------------------------------------
+def test_camera_moved_is_a_unit_warning_that_clears_after_clear_s():
+    p = make_policy()
+    ev = []
+    t = T0
+    for _ in range(15):                                   # 1 s with the condition in force
+        ev += p.update(t, [], ["camera_moved"])
+        t += DT
+    raised = unit_events(ev)
+    assert [e.level for e in raised] == [Level.WARNING]
+    assert raised[0].track_id is None and raised[0].causes == ("camera_moved",)
+    assert raised[0].threshold_m is None and raised[0].distance_m is None
+    assert raised[0].time - T0 == pytest.approx(AlarmSection().raise_s, abs=DT)
+    assert p.conditions() == {"camera_moved": Level.WARNING}
+    ev = []
+    for _ in range(int(AlarmSection().clear_s / DT) - 2):  # not yet clear_s without it
+        ev += p.update(t, [])
+        t += DT
+    assert ev == [] and p.unit_level == Level.WARNING
+    for _ in range(5):
+        ev += p.update(t, [])
+        t += DT
+    assert [(e.level, e.reason) for e in unit_events(ev)] == [(Level.NONE, "clear")]
+    assert p.conditions() == {}
+
+
+def test_a_condition_never_lowers_a_hazard_and_the_hazard_drives_the_unit_event():
+    p = make_policy()
+    f = Feed(p)
+    f.hold(1.0, {1: 2.0})                                 # ALARM on a crane at 2 m
+    assert p.unit_level == Level.ALARM
+    ev = []
+    for _ in range(30):
+        ev += p.update(f.t, [TrackMeasurement(1, "mobile_crane", 2.0, 0.0, "phase-A")], ["camera_moved"])
+        f.t += DT
+    assert unit_events(ev) == [] and p.unit_level == Level.ALARM
+
+
+def test_blind_frames_hold_every_track_and_raise_model_failed():
+    a = AlarmSection()
+    p = make_policy(a)
+    f = Feed(p)
+    f.hold(1.0, {1: 2.0})
+    assert p.unit_level == Level.ALARM
+    ev = []
+    for _ in range(int((p.lost_timeout(False) + 5) / DT)):   # blind past the lost timeout
+        ev += p.update(f.t, [], ["model_failed"], blind=True)
+        f.t += DT
+    assert ev == [] and p.unit_level == Level.ALARM and p.track_levels() == {1: Level.ALARM}
+    assert p.conditions() == {"model_failed": Level.WARNING}
+    # without the blind flag the same frames would have lost the crane
+    q = make_policy(a)
+    g = Feed(q)
+    g.hold(1.0, {1: 2.0})
+    g.hold(p.lost_timeout(False) + 5, {})
+    assert q.unit_level == Level.NONE
+
+
+def test_a_blind_unit_with_no_hazard_goes_to_warning_and_an_unknown_condition_is_refused():
+    p = make_policy()
+    ev = []
+    t = T0
+    for _ in range(15):
+        ev += p.update(t, [], ["model_failed"], blind=True)
+        t += DT
+    assert [(e.level, e.causes) for e in unit_events(ev)] == [(Level.WARNING, ("model_failed",))]
+    with pytest.raises(ValueError, match="unknown unit condition"):
+        p.update(t, [], ["camera_tilted"])
