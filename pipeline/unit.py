@@ -18,6 +18,10 @@ from .perception import FrameResult, HazardClass, Perception, PerceptionSettings
 from .unit_config import AlarmSection
 
 
+# faults of a frame that are unit conditions of the alarm policy (a WARNING floor of the unit)
+UNIT_CONDITION_FAULTS = (("camera_moved", "CAMERA_MOVED"),)
+
+
 @dataclass
 class StepOutput:
     result: FrameResult
@@ -65,11 +69,19 @@ class UnitStep:
         result = self.perception.process(frame, boxes=boxes, depth=depth)
         # Alarmability is the tracker's: a track once measured as an alarmable hazard stays so
         # until it leaves the view, whatever its votes drift to (docs/alarms.md, class drift).
-        events = self.policy.update(frame.t_capture, alarm_inputs(result))
+        conditions = [c for c, fault in UNIT_CONDITION_FAULTS if fault in result.faults]
+        events = self.policy.update(frame.t_capture, alarm_inputs(result), conditions)
         unmeasured = self.policy.tracks_with("hazard_unmeasured")
         if unmeasured and "HAZARD_UNMEASURED" not in result.faults:
             result.faults.append("HAZARD_UNMEASURED")  # the fault bit follows the level it raised
         return StepOutput(result, events, self.policy.track_levels(), self.policy.unit_level, unmeasured)
+
+    def blind(self, frame: Frame) -> StepOutput:
+        """A frame that could not be processed (a model failed to run): every track keeps its
+        level, and the unit is at least WARNING with the cause ``model_failed`` after raise_s."""
+        events = self.policy.update(frame.t_capture, [], ["model_failed"], blind=True)
+        result = FrameResult(frame.seq, frame.t_capture, [], [], None, None, {}, faults=["MODEL_FAILED"])
+        return StepOutput(result, events, self.policy.track_levels(), self.policy.unit_level)
 
 
 def nearest_distance(result: FrameResult) -> tuple[float, float, Any]:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.events import Level
 from sim.scenario import load
 from sim.twin import Twin
 
@@ -342,4 +343,64 @@ def test_a_saved_change_the_policy_fails_to_apply_is_config_not_applied(tmp_path
         client.close()
         daemon.stop_event.set()
         runner.join(timeout=15)
+    assert not runner.is_alive()
+
+
+def test_a_model_that_fails_at_run_time_is_model_failed_and_warning_on_modbus(tmp_path):
+    """A model that starts raising mid-run (issue 13): the daemon keeps running, the unit goes to
+    WARNING with MODEL_FAILED — read by a real Modbus master from the level register and the
+    status bit — and returns to NONE once frames are processed again."""
+    import threading
+
+    from pymodbus.client import ModbusTcpClient
+
+    import comms.register_map as rm
+    from comms.config_store import ConfigStore
+    from fake_dai import FakeDai
+    from firmware_host.unit.daemon import Daemon
+
+    mport = free_port()
+    cfg = unit_toml(tmp_path, tmp_path, mport=mport)
+    cfg.write_text(cfg.read_text().replace('kind = "replay"', 'kind = "depthai"').replace(f'uri = "{tmp_path}"', 'uri = ""'))
+    fake = FakeDai(fps=20)
+    daemon = Daemon(ConfigStore(cfg), oracle_boxes=True, dai_factory=lambda: fake, notify=lambda *a: True)
+    runner = threading.Thread(target=daemon.run, daemon=True)
+    runner.start()
+    client = ModbusTcpClient("127.0.0.1", port=mport, timeout=1, retries=0)
+    level_reg = rm.point(rm.INPUT, "unit_level").address
+    status_reg = rm.point(rm.INPUT, "status").address
+
+    def read(address):
+        try:
+            if not (client.connected or client.connect()):
+                return None
+            rr = client.read_input_registers(address, count=1, device_id=1)
+        except Exception:
+            client.close()
+            return None
+        return None if rr.isError() else rr.registers[0]
+
+    perception = daemon.processor.perception
+    working = perception.process
+    try:
+        assert wait_for(lambda: daemon.state()["source"]["frames"] > 5, 20)
+        assert read(level_reg) == 0
+
+        def broken(*a, **kw):
+            raise RuntimeError("onnxruntime: invalid output shape")
+
+        perception.process = broken
+        assert wait_for(lambda: read(level_reg) == int(Level.WARNING), 15), "WARNING on Modbus 30003"
+        assert wait_for(lambda: (read(status_reg) or 0) & (1 << rm.StatusBit.MODEL_FAILED), 10)
+        st = daemon.state()
+        assert "MODEL_FAILED" in st["faults"] and st["unit_level_name"] == "WARNING"
+        perception.process = working
+        assert wait_for(lambda: read(level_reg) == 0, 20), "cleared clear_s after frames resume"
+        assert wait_for(lambda: not (read(status_reg) or 0) & (1 << rm.StatusBit.MODEL_FAILED), 10)
+        assert runner.is_alive()
+    finally:
+        perception.process = working
+        client.close()
+        daemon.stop_event.set()
+        runner.join(timeout=10)
     assert not runner.is_alive()

@@ -200,15 +200,20 @@ class Daemon:
         return 0
 
     def _process(self, frame, t_read: float) -> None:
+        blind = False
         try:
             step = self.processor.step(frame)
+            self.faults.discard(Fault.MODEL_FAILED)
         except Exception:  # a model that fails at run time is a fault, not a crash
             log.exception("processing frame %d failed", frame.seq)
             self.faults.add(Fault.MODEL_FAILED)
-            return
-        self.faults.discard(Fault.MODEL_FAILED)
+            try:   # blind: every level held, the unit at least WARNING (docs/alarms.md §2.10)
+                step, blind = self.processor.blind(frame), True
+            except Exception:
+                log.exception("holding the alarm state through frame %d failed", frame.seq)
+                return
         r = step.result
-        for f in FRAME_FAULTS:
+        for f in FRAME_FAULTS if not blind else ():   # a blind frame says nothing of the view
             (self.faults.add if f in r.faults else self.faults.discard)(f)
         for name, ms in r.stage_ms.items():
             self.health.stage(name, ms / 1000.0)
