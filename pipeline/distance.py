@@ -432,18 +432,25 @@ class _PackedSolid:
 
     def _closest(self, p: np.ndarray) -> tuple[float, np.ndarray]:
         """Distance and closest solid point for one point (1, 3), as ``Prism.distance``."""
+        return self._closest_many(p)[0]
+
+    def _closest_many(self, p: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        """``_closest`` of each row of p (m, 3): the figures are per point."""
         d, t, d2, inside = self._per_prism(p)
-        j = int(np.argmin(d[0]))
-        z = float(p[0, 2])
-        cz = min(max(z, self.z_lo[j]), self.z_hi[j])
-        if inside[0, j]:
-            cxy = p[0, :2]
-        else:
-            lo = self.starts[j]
-            hi = self.starts[j + 1] if j + 1 < len(self.starts) else len(self.a)
-            k = lo + int(np.argmin(d2[0, lo:hi]))
-            cxy = self.a[k] + t[0, k] * self.e[k]
-        return float(d[0, j]), np.array([cxy[0], cxy[1], cz])
+        out = []
+        for r in range(len(p)):
+            j = int(np.argmin(d[r]))
+            z = float(p[r, 2])
+            cz = min(max(z, self.z_lo[j]), self.z_hi[j])
+            if inside[r, j]:
+                cxy = p[r, :2]
+            else:
+                lo = self.starts[j]
+                hi = self.starts[j + 1] if j + 1 < len(self.starts) else len(self.a)
+                k = lo + int(np.argmin(d2[r, lo:hi]))
+                cxy = self.a[k] + t[r, k] * self.e[k]
+            out.append((float(d[r, j]), np.array([cxy[0], cxy[1], cz])))
+        return out
 
     def nearest(self, q: np.ndarray) -> tuple[int, float, np.ndarray]:
         """(row of q, distance, closest element point) of the point of q nearest the solid."""
@@ -596,8 +603,8 @@ class _ConductorIndex:
         return d_band, np.clip(s, 0.0, self.b_span)
 
     def _upper(self, q: np.ndarray, rows: np.ndarray, s: np.ndarray, w2: np.ndarray) -> np.ndarray:
-        """Per conductor, an upper bound on the polyline distance of the points rows (m, C):
-        the curve points straight above or below them."""
+        """Per conductor, an upper bound on the polyline distance of the points rows (m, C), or
+        per group and conductor for rows (G, m, C): the curve points straight above or below them."""
         c = np.broadcast_to(self.cidx, rows.shape)
         ss, ww = s[rows, c], w2[rows, c]
         inside = (ss >= self.a) & (ss <= self.b)
@@ -606,9 +613,9 @@ class _ConductorIndex:
         fr = (t - i)[..., None]
         f0 = self.F[c, i]
         f = f0 + fr * (self.F[c, i + 1] - f0)
-        gap = (np.abs(q[rows, 2][..., None] - f) + self.dev).min(axis=2)
+        gap = (np.abs(q[rows, 2][..., None] - f) + self.dev).min(axis=-1)
         up = np.where(inside, np.sqrt(ww + gap * gap), np.inf) + self.slack
-        return up.min(axis=0)
+        return up.min(axis=-2)
 
     def query(self, q: np.ndarray):
         """Per conductor: (row, distance, closest point) — the exact query's figures — or None
@@ -665,6 +672,99 @@ class _ConductorIndex:
                 out[c] = (j, db, np.array([p1[0] + sc[j, c] * u[0], p1[1] + sc[j, c] * u[1], q[j, 2]]))
         return out
 
+
+    def _chunked_bounds(self, q: np.ndarray):
+        parts = [self._bounds(q[c0:c0 + _INDEX_CHUNK]) for c0 in range(0, len(q), _INDEX_CHUNK)]
+        return tuple(np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
+                     for i in range(4))
+
+    def query_many(self, q: np.ndarray, starts: np.ndarray) -> list:
+        """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty), all in one
+        pass: the same figures as one ``query`` per group, bit for bit. Every step is per point
+        or per (point, segment) pair, or a reduction within a group in the order ``query`` takes
+        it (ties go to the same point); the refinement limit and its fallback are per group."""
+        n, G, C = len(q), len(starts), self.C
+        ends = np.r_[starts[1:], n]
+        sizes = ends - starts
+        gid = np.repeat(np.arange(G), sizes)
+        # The bounds of a group as query computes them: numpy's matrix product takes another
+        # path for a lone row, and query slices a large group into chunks, so such groups are
+        # bounded on their own; the rest together (the product is the same row by row).
+        alone = (sizes == 1) | (sizes > _INDEX_CHUNK)
+        if alone.any():
+            parts = [self._chunked_bounds(q[a:b]) for a, b in zip(starts.tolist(), ends.tolist())]
+            if not alone.all():
+                rest = np.flatnonzero(~alone)
+                sel = np.concatenate([np.arange(starts[g], ends[g]) for g in rest])
+                together = self._bounds(q[sel])
+                at = np.r_[0, np.cumsum(sizes[rest])]
+                for j, g in enumerate(rest.tolist()):
+                    parts[g] = tuple(x[at[j]:at[j + 1]] for x in together)
+            lo, s, w, w2 = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        else:
+            lo, s, w, w2 = self._bounds(q)
+        rows = np.empty((G, _UPPER_ROWS, C), dtype=np.intp)
+        for g, (a, m) in enumerate(zip(starts.tolist(), sizes.tolist())):
+            k = min(_UPPER_ROWS, m)
+            sel = (np.argpartition(lo[a:a + m], k - 1, axis=0)[:k] if k < m
+                   else np.broadcast_to(np.arange(m)[:, None], (m, C)))
+            rows[g, :k] = sel + a
+            rows[g, k:] = sel[:1] + a          # padding: a repeated row leaves the minimum alone
+        best = self._upper(q, rows, s, w2)                         # (G, C)
+        d_band, sc = self._sheet(q, s, w, best[gid])
+        best = np.minimum(best, np.minimum.reduceat(d_band, starts, axis=0))
+        rows, cs = np.nonzero(lo <= best[gid])
+        rg = gid[rows]
+        r = best[rg, cs] + self.slack[cs]
+        half = np.sqrt(np.maximum(r * r - w2[rows, cs], 0.0)) + self.slack[cs]
+        gids = self.curve_of[cs]
+        real = gids >= 0
+        pr, pj = np.nonzero(real)
+        g = gids[pr, pj]
+        sp = s[rows[pr], cs[pr]]
+        first = np.searchsorted(self.keys, sp - half[pr] + g * _KEY_STRIDE, side="right") - 1
+        last = np.searchsorted(self.keys, sp + half[pr] + g * _KEY_STRIDE, side="right") - 1
+        first = np.clip(first, self.vstart[g], self.vend[g] - 1)
+        last = np.clip(last, self.vstart[g], self.vend[g] - 1)
+        counts = np.maximum(last - first + 1, 0)
+        failed = np.bincount(rg[pr], weights=counts, minlength=G) > _REFINE_PAIRS
+        if failed.any():
+            counts = np.where(failed[rg[pr]], 0, counts)
+        total = int(counts.sum())
+        owner = np.repeat(np.arange(len(pr)), counts)
+        seg = first[owner] + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+        prow = rows[pr][owner]
+        pc = cs[pr][owner]
+        rel = q[prow] - self.seg_a[seg]
+        ab = self.seg_ab[seg]
+        t = np.clip(np.einsum("ij,ij->i", rel, ab) / self.seg_ab2[seg], 0.0, 1.0)
+        rel -= t[:, None] * ab
+        d2 = np.einsum("ij,ij->i", rel, rel)
+        key = gid[prow] * C + pc
+        order = np.lexsort((d2, key))
+        kk, at = np.unique(key[order], return_index=True)
+        out: list = [[None] * C for _ in range(G)]
+        for kc, k in zip(kk.tolist(), order[at].tolist()):
+            gg, c = divmod(kc, C)
+            out[gg][c] = (int(prow[k]) - int(starts[gg]), math.sqrt(float(d2[k])),
+                          self.seg_a[seg[k]] + t[k] * ab[k])
+        for gg, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
+            if failed[gg]:
+                out[gg] = None
+                continue
+            jb = np.argmin(d_band[a:b], axis=0)
+            for c in range(C):
+                j = int(jb[c])
+                db = float(d_band[a + j, c])
+                if out[gg][c] is None or db < out[gg][c][1]:
+                    if not math.isfinite(db):
+                        out[gg] = None
+                        break
+                    u = self.b_u[c]
+                    p1 = self.b_p1[c]
+                    out[gg][c] = (j, db, np.array([p1[0] + sc[a + j, c] * u[0], p1[1] + sc[a + j, c] * u[1],
+                                                   q[a + j, 2]]))
+        return out
 
 class _SolidIndex:
     """Every packable tower and keep-out at once: one array of footprint edges, reduced to
@@ -733,6 +833,33 @@ class _SolidIndex:
             out.append((k, dist, closest))
         return out
 
+
+    def query_many(self, q: np.ndarray, starts: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
+        """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty) in one pass,
+        the same figures bit for bit: the distances are per point, and each group's nearest row
+        is its first minimum in row order, as ``query`` takes it."""
+        n, G = len(q), len(starts)
+        ends = np.r_[starts[1:], n]
+        gid = np.repeat(np.arange(G), ends - starts)
+        gap = np.maximum(np.maximum(self.lo - q[:, None, :], q[:, None, :] - self.hi), 0.0)
+        lb = np.sqrt(np.einsum("nej,nej->ne", gap, gap))
+        firsts = [np.unique(np.argmin(lb[a:b], axis=0)) + a for a, b in zip(starts.tolist(), ends.tolist())]
+        d_first = self._distance(q[np.concatenate(firsts)])
+        at = np.r_[0, np.cumsum([len(f) for f in firsts])]
+        ub = np.minimum.reduceat(d_first, at[:-1], axis=0)           # (G, E)
+        cand = np.flatnonzero(np.any(lb <= ub[gid] + 1e-9, axis=1))
+        chunk = max(1, _SOLID_CHUNK // len(self.a))
+        d = np.concatenate([self._distance(q[cand[c0:c0 + chunk]]) for c0 in range(0, len(cand), chunk)])
+        bounds = np.searchsorted(cand, np.r_[starts, n])
+        arg = np.empty((G, len(self.packed)), dtype=np.intp)
+        for g in range(G):
+            a, b = bounds[g], bounds[g + 1]
+            arg[g] = cand[a + np.argmin(d[a:b], axis=0)]
+        out: list[list[tuple[int, float, np.ndarray]]] = [[] for _ in range(G)]
+        for e, p in enumerate(self.packed):
+            for g, (dist, closest) in enumerate(p._closest_many(q[arg[:, e]])):
+                out[g].append((int(arg[g, e]) - int(starts[g]), dist, closest))
+        return out
 
 def _same_plane(band, origin: np.ndarray, u: np.ndarray) -> bool:
     """Whether a sheet's extreme curves start at ``origin`` and run along ``u`` (to 1 µm over
@@ -835,11 +962,31 @@ class SiteDistances:
         """The reference: every point through the exact per-element search."""
         return self._query(points, fast=False)
 
+    def query_many(self, point_sets) -> list[DistanceReport]:
+        """``[query(p) for p in point_sets]``, the same figures bit for bit, in one pass over the
+        site: the start-up bounds and the exact refinement run over all the sets' points at
+        once, reduced per set. A frame's objects and their shifted copies (hazard.measure_many)
+        are many small clouds, where the per-query overhead, not the arithmetic, was the cost."""
+        sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
+        idxs = [np.flatnonzero(np.all(np.isfinite(p), axis=1)) for p in sets]
+        qs = [p[i] for p, i in zip(sets, idxs)]
+        live = [g for g, i in enumerate(idxs) if i.size]
+        done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in sets]
+        if live:
+            q = np.concatenate([qs[g] for g in live])
+            starts = np.r_[0, np.cumsum([len(qs[g]) for g in live])[:-1]].astype(np.intp)
+            for index in (self._wire_index, self._solid_index):
+                if index is None:
+                    continue
+                for g, found in zip(live, index[1].query_many(q, starts)):
+                    if found is not None:
+                        done[g].update(zip(index[0], found))
+        return [self._report(q, i, d, fast=True) for q, i, d in zip(qs, idxs, done)]
+
     def _query(self, points, fast: bool) -> DistanceReport:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
         idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
         q = p[idx]
-        report = DistanceReport()
         done: dict[str, tuple[int, float, np.ndarray]] = {}
         if fast and idx.size:
             for index in (self._wire_index, self._solid_index):
@@ -847,6 +994,12 @@ class SiteDistances:
                     found = index[1].query(q)
                     if found is not None:
                         done.update(zip(index[0], found))
+        return self._report(q, idx, done, fast)
+
+    def _report(self, q: np.ndarray, idx: np.ndarray, done: dict, fast: bool) -> DistanceReport:
+        """The report of the finite points q (rows idx of the query), given the elements the
+        indexes measured (``done``); the others by their own search."""
+        report = DistanceReport()
         for eid, kind, element in self._elements:
             if idx.size == 0:
                 nan3 = np.full(3, np.nan)

@@ -74,6 +74,20 @@ def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> n
     return centre + (points - centre) * factor
 
 
+@dataclass(frozen=True)
+class MeasureRequest:
+    """One object's clearance query (the arguments of ``measure``)."""
+
+    points: np.ndarray
+    camera_centre: np.ndarray
+    depth_m: float
+    depth_sigma_m: float
+    k_sigma: float = 2.0
+    min_sigma_m: float = 0.05
+    footprint_m: float = 0.0
+    back_extent_m: float = 0.0
+
+
 def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndarray,
             depth_m: float, depth_sigma_m: float, k_sigma: float = 2.0,
             min_sigma_m: float = 0.05, footprint_m: float = 0.0,
@@ -95,29 +109,62 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
     visible points around each element's nearest approach are also measured pushed back by this
     along their rays (a point's pushed copy is at most this much nearer than the point itself, so
     only points near the nearest approach can matter)."""
-    pts = np.asarray(points, dtype=float).reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    centre = np.asarray(camera_centre, dtype=float)
-    base = distances.query(pts)
-    if back_extent_m > 0 and len(pts):
-        pushed = push_back(_candidates(pts, base, reach_m=2.0 * back_extent_m + 1.0), centre, back_extent_m)
-        pts = np.vstack([pts, pushed])
-        base = _merge(base, distances.query(pushed), offset=len(pts) - len(pushed))
-    if len(pts) == 0 or not np.isfinite(depth_m) or depth_m <= 0:
-        return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
-    sig = float(depth_sigma_m) if np.isfinite(depth_sigma_m) and depth_sigma_m >= 0 else np.inf
-    if np.isinf(sig):
-        return HazardMeasurement(tuple(_clearance(e, np.inf, k_sigma) for e in base.elements))
-    cand = _candidates(pts, base, reach_m=sig * 1.5 + 2.0)
-    near = distances.query(scale_along_rays(cand, centre, max(depth_m - sig, 0.1 * depth_m) / depth_m))
-    far = distances.query(scale_along_rays(cand, centre, (depth_m + sig) / depth_m))
-    nominal_d = {e.element_id: e.distance for e in nominal.query(cand).elements} if nominal is not None else {}
-    out = []
-    for e, en, ef in zip(base.elements, near.elements, far.elements):
-        s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), min_sigma_m),
-                           footprint_m))
-        out.append(_clearance(e, s, k_sigma, nominal_d.get(e.element_id, float("nan"))))
-    return HazardMeasurement(tuple(out))
+    request = MeasureRequest(points, camera_centre, depth_m, depth_sigma_m, k_sigma, min_sigma_m,
+                             footprint_m, back_extent_m)
+    return measure_many(distances, [request], nominal)[0][0]
+
+
+def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
+                 nominal: SiteDistances | None = None,
+                 extra: list[np.ndarray] = ()) -> tuple[list[HazardMeasurement], list[DistanceReport]]:
+    """``measure`` of every request (a frame's objects), the same figures, in three passes over
+    the site whatever the number of objects: (1) every cloud, and the ``extra`` point sets the
+    caller wants measured against ``distances`` (their reports are returned second); (2) every
+    pushed-back copy; (3) every cloud's σ-shifted copies, and its candidates against ``nominal``.
+    Each pass is one ``SiteDistances.query_many``: the queries were small, so their number, not
+    their points, was the cost."""
+    pts, centres = [], []
+    for r in requests:
+        p = np.asarray(r.points, dtype=float).reshape(-1, 3)
+        pts.append(p[np.all(np.isfinite(p), axis=1)])
+        centres.append(np.asarray(r.camera_centre, dtype=float))
+    first = distances.query_many(pts + list(extra))
+    base, extra_reports = first[:len(pts)], first[len(pts):]
+    pushing = [i for i, r in enumerate(requests) if r.back_extent_m > 0 and len(pts[i])]
+    pushed = {i: push_back(_candidates(pts[i], base[i], reach_m=2.0 * requests[i].back_extent_m + 1.0),
+                           centres[i], requests[i].back_extent_m) for i in pushing}
+    for i, rep in zip(pushing, distances.query_many([pushed[i] for i in pushing])):
+        pts[i] = np.vstack([pts[i], pushed[i]])
+        base[i] = _merge(base[i], rep, offset=len(pts[i]) - len(pushed[i]))
+    out: list[HazardMeasurement | None] = [None] * len(requests)
+    shifted, cands, sigmas = [], {}, {}
+    for i, r in enumerate(requests):
+        depth_m, s = r.depth_m, r.depth_sigma_m
+        if len(pts[i]) == 0 or not np.isfinite(depth_m) or depth_m <= 0:
+            out[i] = HazardMeasurement(tuple(_clearance(e, np.inf, r.k_sigma) for e in base[i].elements))
+            continue
+        sig = float(s) if np.isfinite(s) and s >= 0 else np.inf
+        if np.isinf(sig):
+            out[i] = HazardMeasurement(tuple(_clearance(e, np.inf, r.k_sigma) for e in base[i].elements))
+            continue
+        cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 + 2.0)
+        cands[i], sigmas[i] = cand, sig
+        shifted.append(scale_along_rays(cand, centres[i], max(depth_m - sig, 0.1 * depth_m) / depth_m))
+        shifted.append(scale_along_rays(cand, centres[i], (depth_m + sig) / depth_m))
+    order = list(cands)
+    moved = distances.query_many(shifted) if shifted else []
+    nominal_reports = nominal.query_many([cands[i] for i in order]) if nominal is not None and order else []
+    for j, i in enumerate(order):
+        r = requests[i]
+        near, far = moved[2 * j], moved[2 * j + 1]
+        nominal_d = {e.element_id: e.distance for e in nominal_reports[j].elements} if nominal is not None else {}
+        els = []
+        for e, en, ef in zip(base[i].elements, near.elements, far.elements):
+            s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), r.min_sigma_m),
+                               r.footprint_m))
+            els.append(_clearance(e, s, r.k_sigma, nominal_d.get(e.element_id, float("nan"))))
+        out[i] = HazardMeasurement(tuple(els))
+    return out, extra_reports
 
 
 def push_back(points: np.ndarray, centre: np.ndarray, extent: float) -> np.ndarray:

@@ -19,12 +19,12 @@ from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
 from .finite import finite_or_none
 from .frame import Frame
-from .distance import SiteDistances
 from .events import Level
 from .gcdr import (DEFAULT_DSF, RIGID_EXTENT_FACTOR, ClassPrior, DistanceSensitivity, GcdrResult,
                    bound_rigid_depth, gate_far_tail, refine,
                    rescale_points)
-from .hazard import HazardMeasurement, measure
+from .distance import DistanceReport
+from .hazard import HazardMeasurement, MeasureRequest, measure_many
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
 from .site import Site
@@ -304,8 +304,6 @@ class Perception:
         # picks up tower pixels and measures itself onto the tower.
         self.background = background_depth(self.site, cam)
         self.background_solid = background_depth(self.site, cam, include_towers=True)
-        self._wires = SiteDistances(conductors=[(c.id, c.envelope_polylines(), c.envelope_extremes())
-                                                for c in self.site.conductors])  # the reach envelope's
         self._motion: CameraMotionDetector | None = None
         self._last_motion: MotionResult | None = None
         self._frames = 0
@@ -377,7 +375,7 @@ class Perception:
         else:
             residual = math.nan
         oracle = depth is not None
-        objects = [self._object(det, metric, residual, oracle) for det in boxes]
+        objects = self._objects(boxes, metric, residual, oracle)
         if any(o.unmeasured and o.detection.hazard in ALARM_HAZARDS for o in objects):
             faults.append("HAZARD_UNMEASURED")  # seen but not ranged: never a silent "safe"
         timer.lap("objects")
@@ -432,9 +430,41 @@ class Perception:
         return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,
                           unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
 
-    def _object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
-                oracle_depth: bool = False) -> ObjectResult:
-        res = self._measure_object(det, metric, residual, oracle_depth)
+    def _objects(self, boxes: list[DetectionInput], metric: np.ndarray | None, residual: float,
+                 oracle_depth: bool) -> list[ObjectResult]:
+        """Every detection of the frame: each object's cloud on its own, then all the clearance
+        queries of the frame together (hazard.measure_many: three passes over the site, the
+        reach envelopes' pivots riding on the first), then each object's result and verdict."""
+        prepared = [self._prepare_object(det, metric, residual, oracle_depth) for det in boxes]
+        requests = [req for _, req, _ in prepared if req is not None]
+        pivots = [pv for _, req, pv in prepared if req is not None and pv is not None]
+        clearances, pivot_reports = measure_many(self.site.distances, requests,
+                                                 nominal=self.site.nominal_distances, extra=pivots)
+        clearances, pivot_reports = iter(clearances), iter(pivot_reports)
+        out = []
+        for res, req, pv in prepared:
+            clearance = next(clearances) if req is not None else None
+            reach = next(pivot_reports) if req is not None and pv is not None else None
+            out.append(self._verdict(self._measure_object(res, clearance, reach)))
+        return out
+
+    def _measure_object(self, res: ObjectResult, clearance: HazardMeasurement | None,
+                        reach: DistanceReport | None) -> ObjectResult:
+        """One object's measurement from the frame's batched queries: its clearances, the
+        keep-outs it entered, and its reach envelope's nearest approach (``reach``: the report of
+        its pivots, ``_reach_pivots``). A skipped object comes with neither."""
+        if clearance is None:
+            return res
+        res.clearance = clearance
+        res.keepouts_entered = tuple(e.element_id for e in clearance.elements
+                                     if e.kind == "keepout" and np.isfinite(e.d_low_m) and e.d_low_m <= 0.0)
+        if reach is not None:
+            d = [e.distance for e in reach.elements if e.kind == "conductor" and np.isfinite(e.distance)]
+            res.reach_d_low_m = float(min(d) - self._prior(res.detection).reach_m) if d else None
+        return res
+
+    def _verdict(self, res: ObjectResult) -> ObjectResult:
+        det = res.detection
         if not res.ok:
             if _box_size(det.box) > 0 and _box_size(det.box) >= UNMEASURED_MIN_PX:
                 res.unmeasured = res.skipped or "not ranged"
@@ -444,8 +474,10 @@ class Perception:
             res.unmeasured = res.gcdr.conflict
         return res
 
-    def _measure_object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
-                        oracle_depth: bool = False) -> ObjectResult:
+    def _prepare_object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
+                        oracle_depth: bool = False) -> tuple[ObjectResult, MeasureRequest | None, np.ndarray | None]:
+        """One object up to its clearance query: (result so far, the query — None when it was
+        skipped —, the reach envelope's pivot points or None)."""
         res = ObjectResult(det)
         prior = self._prior(det)
         rigid = prior.height_prior and math.isfinite(prior.height_m)   # a car, a person: size known
@@ -463,7 +495,7 @@ class Perception:
         res.gcdr = g
         if not g.ok:
             res.skipped = g.reason or "no depth cue"
-            return res
+            return res, None, None
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
             points, res.n_gated = gate_far_tail(points, g.z, g.sigma, det.box, self.camera)
@@ -482,19 +514,15 @@ class Perception:
         res.top = highest_point(points)
         query = points if len(points) >= 16 or res.box3d is None else np.vstack([points, res.box3d.corners()])
         footprint = g.z / self.camera.intrinsics.fx
-        res.clearance = measure(self.site.distances, query, self.camera.pose.centre, g.z, g.sigma,
-                                self.settings.k_sigma, footprint_m=footprint,
-                                nominal=self.site.nominal_distances, back_extent_m=self._back_extent(det))
-        res.keepouts_entered = tuple(e.element_id for e in res.clearance.elements
-                                     if e.kind == "keepout" and np.isfinite(e.d_low_m) and e.d_low_m <= 0.0)
-        res.reach_d_low_m = self._reach(det, g)
-        return res
+        request = MeasureRequest(query, self.camera.pose.centre, g.z, g.sigma, self.settings.k_sigma,
+                                 footprint_m=footprint, back_extent_m=self._back_extent(det))
+        return res, request, self._reach_pivots(det, g)
 
-    def _reach(self, det: DetectionInput, g: GcdrResult) -> float | None:
+    def _reach_pivots(self, det: DetectionInput, g: GcdrResult) -> np.ndarray | None:
         """Reach envelope of an articulated class: the pivot above the measured ground contact
         (the ray through the box's bottom centre, dropped to the ground) anywhere in its depth
-        interval z ± k·σ, its least distance to a conductor there, less the class's reach. None
-        without a reach figure or a usable depth."""
+        interval z ± k·σ; its least distance to a conductor there, less the class's reach, is the
+        object's ``reach_d_low_m`` (``_objects``). None without a reach figure or a usable depth."""
         prior = self._prior(det)
         if not (math.isfinite(prior.reach_m) and g.ok and math.isfinite(g.sigma)):
             return None
@@ -504,8 +532,7 @@ class Perception:
         base = self.camera.unproject(np.repeat([[0.5 * (x1 + x2), y2]], 3, axis=0), zs)
         gz = self.site.ground.height(base[:, 0], base[:, 1])
         base[:, 2] = np.where(np.isfinite(gz), gz, base[:, 2]) + prior.pivot_height_m
-        d = [e.distance for e in self._wires.query(base).elements if np.isfinite(e.distance)]
-        return float(min(d) - prior.reach_m) if d else None
+        return base
 
     def _back_extent(self, det: DetectionInput) -> float:
         known = self.classes.get(det.class_name)

@@ -1,0 +1,158 @@
+"""The batched site queries (issue 14): ``SiteDistances.query_many`` and ``hazard.measure_many``
+give the figures of one query per set, bit for bit, so batching a frame's objects changes
+nothing but speed. (The culled query against the exact one: tests/test_distance.py.)"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pipeline.distance as distance_mod
+from pipeline.catenary import Catenary
+from pipeline.distance import DistanceReport, SiteDistances, conductor_envelope_polylines
+from pipeline.hazard import HazardMeasurement, MeasureRequest, measure, measure_many
+from pipeline.site import load_site_text
+from pipeline.structures import KeepOut, Prism, Tower
+
+SITES = Path(__file__).resolve().parents[1] / "config" / "sites"
+
+
+def _identical(a: DistanceReport, b: DistanceReport) -> None:
+    assert [e.element_id for e in a.elements] == [e.element_id for e in b.elements]
+    for x, y in zip(a.elements, b.elements):
+        assert (x.kind, x.point_index) == (y.kind, y.point_index), x.element_id
+        for u, v in ((x.distance, y.distance), (x.horizontal, y.horizontal), (x.vertical, y.vertical)):
+            assert u == v or (np.isnan(u) and np.isnan(v)), (x.element_id, u, v)
+        assert np.array_equal(x.point_object, y.point_object, equal_nan=True), x.element_id
+        assert np.array_equal(x.point_element, y.point_element, equal_nan=True), x.element_id
+
+
+def _groups(rng, lo, hi, near):
+    """Point sets of every size the pipeline makes (none, one point, a few, a cloud, more than
+    one bounds chunk), around the elements and anywhere, some with non-finite rows."""
+    sets = []
+    for _ in range(int(rng.integers(1, 7))):
+        n = int(rng.choice([0, 1, 2, 3, 8, 9, 40, 300, 1200]))
+        if rng.random() < 0.5:
+            c = near[rng.integers(len(near))]
+        else:
+            c = rng.uniform(lo, hi)
+        pts = c + rng.normal(0.0, rng.choice([0.05, 0.5, 3.0, 20.0]), (n, 3))
+        if n > 3 and rng.random() < 0.3:
+            pts[rng.integers(n)] = np.nan
+        sets.append(pts)
+    return sets
+
+
+def _check_site(sd: SiteDistances, lo, hi, near, rng, trials: int) -> None:
+    for trial in range(trials):
+        sets = _groups(rng, lo, hi, near)
+        if trial % 8 == 0:
+            sets.append(rng.uniform(lo, hi, (4097 + int(rng.integers(0, 3)), 3)))
+        many = sd.query_many(sets)
+        assert len(many) == len(sets)
+        for pts, report in zip(sets, many):
+            _identical(report, sd.query(pts))
+
+
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_query_many_is_query_per_set_on_example_sites(site_file):
+    site = load_site_text((SITES / site_file).read_text(), site_file)
+    curves = np.concatenate([np.concatenate(c.envelope_polylines()) for c in site.conductors])
+    near = np.vstack([curves, np.array([t.position for t in site.towers])])
+    lo, hi = curves.min(axis=0) - [60, 60, 30], curves.max(axis=0) + [60, 60, 20]
+    rng = np.random.default_rng(1414)
+    for sd in (site.distances, site.nominal_distances):
+        _check_site(sd, lo, hi, near, rng, trials=25)
+    assert site.distances.query_many([]) == []
+
+
+def test_query_many_on_random_sites_with_fallbacks(monkeypatch):
+    """Non-planar wires (their own search), and groups past the refinement limit (the tree
+    search for that group only): still one query's figures per set."""
+    rng = np.random.default_rng(7)
+    for trial in range(6):
+        p1 = rng.uniform([-50, -50, 20], [50, 50, 60])
+        p2 = p1 + np.r_[rng.uniform(-300, 300, 2), rng.uniform(-15, 15)]
+        c1, c2 = sorted(rng.uniform(300, 3000, 2))
+        polys = conductor_envelope_polylines(p1, p2, c1, c2, n_curves=int(rng.integers(1, 6)))
+        band = (Catenary(p1, p2, c1), Catenary(p1, p2, c2)) if c1 < c2 and len(polys) > 1 else None
+        tower = Tower.default_body("T", p1 - [0, 0, p1[2]], p1[2] + 2.0, heading_deg=float(rng.uniform(0, 90)))
+        keep = KeepOut("K", Prism(np.array([[0, 0], [12, 1], [14, 9], [5, 14], [-2, 8]]) + p2[:2], 0.0, 8.0))
+        wiggly = np.column_stack([np.linspace(0, 50, 40), 5 * np.sin(np.linspace(0, 6, 40)),
+                                  np.full(40, 30.0)]) + p1 * [1, 1, 0]
+        sd = SiteDistances(conductors=[("A", polys, band), ("W", wiggly)], towers=[tower], keepouts=[keep])
+        lo = np.minimum(p1, p2) - [40, 40, 30]
+        hi = np.maximum(p1, p2) + [40, 40, 20]
+        near = np.vstack([polys[0], wiggly])
+        _check_site(sd, lo, hi, near, rng, trials=8)
+        monkeypatch.setattr(distance_mod, "_REFINE_PAIRS", 200)
+        _check_site(sd, lo, hi, near, rng, trials=8)
+        monkeypatch.undo()
+
+
+def _same_measurement(a: HazardMeasurement, b: HazardMeasurement) -> None:
+    assert len(a.elements) == len(b.elements)
+    for x, y in zip(a.elements, b.elements):
+        assert (x.element_id, x.kind) == (y.element_id, y.kind)
+        for u, v in ((x.distance_m, y.distance_m), (x.sigma_m, y.sigma_m), (x.d_low_m, y.d_low_m),
+                     (x.nominal_m, y.nominal_m), (x.horizontal_m, y.horizontal_m), (x.vertical_m, y.vertical_m)):
+            assert u == v or (np.isnan(u) and np.isnan(v)), (x.element_id, u, v)
+        assert np.array_equal(x.point_object, y.point_object, equal_nan=True)
+        assert np.array_equal(x.point_element, y.point_element, equal_nan=True)
+
+
+def _measure_one_query_at_a_time(distances, r: MeasureRequest, nominal) -> HazardMeasurement:
+    """hazard.measure as it was before batching (one SiteDistances.query per step): the reference."""
+    from pipeline.hazard import _candidates, _clearance, _merge, push_back, scale_along_rays
+
+    pts = np.asarray(r.points, dtype=float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    centre = np.asarray(r.camera_centre, dtype=float)
+    base = distances.query(pts)
+    if r.back_extent_m > 0 and len(pts):
+        pushed = push_back(_candidates(pts, base, reach_m=2.0 * r.back_extent_m + 1.0), centre, r.back_extent_m)
+        pts = np.vstack([pts, pushed])
+        base = _merge(base, distances.query(pushed), offset=len(pts) - len(pushed))
+    sig = float(r.depth_sigma_m) if np.isfinite(r.depth_sigma_m) and r.depth_sigma_m >= 0 else np.inf
+    if len(pts) == 0 or not np.isfinite(r.depth_m) or r.depth_m <= 0 or np.isinf(sig):
+        return HazardMeasurement(tuple(_clearance(e, np.inf, r.k_sigma) for e in base.elements))
+    cand = _candidates(pts, base, reach_m=sig * 1.5 + 2.0)
+    near = distances.query(scale_along_rays(cand, centre, max(r.depth_m - sig, 0.1 * r.depth_m) / r.depth_m))
+    far = distances.query(scale_along_rays(cand, centre, (r.depth_m + sig) / r.depth_m))
+    nominal_d = {e.element_id: e.distance for e in nominal.query(cand).elements} if nominal is not None else {}
+    out = []
+    for e, en, ef in zip(base.elements, near.elements, far.elements):
+        s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), r.min_sigma_m),
+                           r.footprint_m))
+        out.append(_clearance(e, s, r.k_sigma, nominal_d.get(e.element_id, float("nan"))))
+    return HazardMeasurement(tuple(out))
+
+
+def test_measure_many_is_measure_per_object():
+    site = load_site_text((SITES / "span_110kv.toml").read_text())
+    centre = site.camera.pose.centre
+    rng = np.random.default_rng(21)
+    wire = np.concatenate(site.conductor("A").envelope_polylines())
+    for trial in range(12):
+        requests = []
+        for _ in range(int(rng.integers(1, 5))):
+            n = int(rng.choice([0, 1, 5, 200, 900]))
+            c = wire[rng.integers(len(wire))] + rng.normal(0.0, 6.0, 3)
+            pts = c + rng.normal(0.0, rng.choice([0.3, 2.0]), (n, 3))
+            depth = float(np.linalg.norm(c - centre)) if rng.random() < 0.9 else float("nan")
+            sigma = float(rng.choice([0.0, 0.5, 3.0, np.inf]))
+            requests.append(MeasureRequest(pts, centre, depth, sigma, k_sigma=2.0,
+                                           footprint_m=float(rng.uniform(0, 0.1)),
+                                           back_extent_m=float(rng.choice([0.0, 0.5, 2.0]))))
+        extra = [rng.normal(c, 1.0, (3, 3)) for c in wire[rng.integers(len(wire), size=2)]]
+        for nominal in (site.nominal_distances, None):
+            many, extra_reports = measure_many(site.distances, requests, nominal, extra=extra)
+            for r, m in zip(requests, many):
+                _same_measurement(m, _measure_one_query_at_a_time(site.distances, r, nominal))
+                _same_measurement(m, measure(site.distances, r.points, r.camera_centre, r.depth_m,
+                                             r.depth_sigma_m, r.k_sigma, r.min_sigma_m, r.footprint_m,
+                                             nominal, r.back_extent_m))
+            for pts, rep in zip(extra, extra_reports):
+                _identical(rep, site.distances.query(pts))
