@@ -28,7 +28,19 @@ def frames(tmp_path_factory):
 
 
 def test_dataset_splits_never_share_seeds() -> None:
-    assert len({D.TRAIN_SEED, D.HELDOUT_SEED, D.NAMED_SEED}) == 3
+    assert len({D.TRAIN_SEED, D.FOCUS_SEED, D.HELDOUT_SEED, D.NAMED_SEED}) == 4
+
+
+def test_a_run_names_its_scenes_per_seed(tmp_path: Path) -> None:
+    for name in ("scene_s1_00000", "scene_s1_00001", "scene_s1_00002", "scene_s3_00000",
+                 "scene_s3_00004", "crane_breach", "scene_s2_00000"):
+        (tmp_path / f"{name}.npz").write_bytes(b"")
+    (tmp_path / "scene_s1_00003.tmp.npz").write_bytes(b"")
+    picked = [f.stem for f in D.scene_files(tmp_path, D.parse_per_seed("1:2,3:1"))]
+    assert picked == ["scene_s1_00000", "scene_s1_00001", "scene_s3_00000"]
+    assert len(D.scene_files(tmp_path)) == 7
+    with pytest.raises(ValueError, match="--scenes"):
+        D.parse_per_seed("1:500,three:5")
 
 
 @pytest.mark.slow
@@ -165,6 +177,23 @@ def test_zoom_crop_boxes_follow_the_pixels() -> None:
             x1, y1, x2, y2 = xs[sel].min(), ys[sel].min(), xs[sel].max() + 1, ys[sel].max() + 1
             assert np.allclose([x1, y1, x2, y2], b, atol=2.5), (b, (x1, y1, x2, y2))
     assert kept >= 10                                  # the object survives most crops
+
+
+def test_zoom_out_and_appearance_keep_boxes_on_the_object() -> None:
+    from models.train.detector import appearance, zoom_out
+    img = np.full((288, 512, 3), 40, np.uint8)
+    img[100:140, 200:260] = 255
+    t = {"box": np.array([[200, 100, 260, 140]], np.float32), "cls": np.array([1]),
+         "height": np.array([4.0], np.float32), "range": np.array([80.0], np.float32),
+         "trunc": np.array([False])}
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        out, tt = zoom_out(img, {k: v.copy() for k, v in t.items()}, rng)
+        out = appearance(out, rng)
+        assert out.shape == img.shape and out.dtype == np.uint8
+        (b,) = tt["box"]
+        ys, xs = np.nonzero(out.max(axis=2) > 150)
+        assert np.allclose([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], b, atol=2.5)
 
 
 def test_sigma_scale_shifts_only_the_exported_log_sigma() -> None:

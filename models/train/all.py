@@ -31,6 +31,7 @@ DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "detector_ft", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
 DET_FT_STEPS = 4000         # the v0.3 fine-tune's schedule (steps after the base run)
+DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 579 of the focus mix
 
 
 def calib_recordings(count: int = 48) -> Path:
@@ -157,7 +158,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--train-scenes", type=int, default=2500)
-    ap.add_argument("--focus-scenes", type=int, default=1000, help="train scenes of the focus mix (seed 3)")
+    ap.add_argument("--focus-scenes", type=int, default=579, help="train scenes of the focus mix (seed 3)")
     ap.add_argument("--bundle", default="detector,depth,ppcdo",
                     help="with the bundle stage: which models to export, quantise and score")
     a = ap.parse_args(argv)
@@ -171,12 +172,13 @@ def main(argv=None) -> int:
         build(DATA_DIR, "train", scenes=a.focus_scenes, frames=4, seed=FOCUS_SEED)
     if "detector" in stages:
         from . import detector
-        detector.main(["--checkpoint", str(CKPT_DIR / "detector_base.pt"), "--steps", "10200"] + common)
+        detector.main(["--checkpoint", str(CKPT_DIR / "detector_base.pt"), "--steps", "10200",
+                       "--scenes", f"1:{a.train_scenes}"] + common)
     if "detector_ft" in stages:
         from . import detector
         detector.main(["--checkpoint", str(CKPT_DIR / "detector.pt"), "--init-from",
-                       str(CKPT_DIR / "detector_base.pt"), "--steps", str(DET_FT_STEPS), "--lr", "1e-3"]
-                      + common)
+                       str(CKPT_DIR / "detector_base.pt"), "--steps", str(DET_FT_STEPS), "--lr", "1e-3",
+                       "--scenes", DET_FT_SCENES] + common)
     if "depth" in stages:
         from . import depth
         depth.main(["--steps", "20000"] + common)

@@ -105,13 +105,13 @@ class GrowingFolder:
     (at most every ``every`` steps) when it holds more scene files than at the last load, so a
     trainer started alongside the builder picks the new scenes up instead of waiting for it."""
 
-    def __init__(self, folder: str | Path, every: int):
-        self.folder, self.every = Path(folder), every
+    def __init__(self, folder: str | Path, every: int, per_seed: dict[int, int] | None = None):
+        self.folder, self.every, self.per_seed = Path(folder), every, per_seed
         self.count = self._count()
 
     def _count(self) -> int:
         from .data import scene_files
-        return len(scene_files(self.folder))
+        return len(scene_files(self.folder, self.per_seed))
 
     def changed(self, step: int) -> bool:
         if not self.every or step == 0 or step % self.every:

@@ -195,8 +195,33 @@ class FrameSet:
         return len(self.images)
 
 
-def scene_files(folder: str | Path) -> list[Path]:
-    return [f for f in sorted(Path(folder).glob("*.npz")) if not f.name.endswith(".tmp.npz")]
+def scene_files(folder: str | Path | list[Path], per_seed: dict[int, int] | None = None) -> list[Path]:
+    """The finished scene files of a folder (or the given list); with ``per_seed`` {seed: n},
+    only random scenes ``scene_s{seed}_{index}`` with index < n: a training run names the
+    scenes it uses, so a folder that has grown since does not change what it reproduces."""
+    files = folder if isinstance(folder, list) else sorted(Path(folder).glob("*.npz"))
+    files = [Path(f) for f in files if not str(f).endswith(".tmp.npz")]
+    if per_seed is None:
+        return files
+    keep = []
+    for f in files:
+        parts = f.stem.split("_")
+        if len(parts) == 3 and parts[0] == "scene" and parts[1][1:].isdigit() and parts[2].isdigit():
+            seed, index = int(parts[1][1:]), int(parts[2])
+            if index < per_seed.get(seed, 0):
+                keep.append(f)
+    return keep
+
+
+def parse_per_seed(text: str) -> dict[int, int]:
+    """"1:500,3:579" -> {1: 500, 3: 579} (seed: number of scenes from index 0)."""
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        seed, _, n = part.partition(":")
+        if not (seed.strip().isdigit() and n.strip().isdigit()):
+            raise ValueError(f"--scenes: expected seed:count[,seed:count...], got {part!r}")
+        out[int(seed)] = int(n)
+    return out
 
 
 def iter_frames(folder: str | Path | list[Path], limit: int | None = None,
@@ -223,11 +248,12 @@ def iter_frames(folder: str | Path | list[Path], limit: int | None = None,
                 return
 
 
-def load_frames(folder: str | Path, limit: int | None = None, with_depth: bool = True) -> FrameSet:
-    """All frames under ``folder`` (at most ``limit``), filled into arrays allocated once from
-    the scene files' frame counts, so loading 10 k frames needs their size in memory, not
-    twice it."""
-    files = scene_files(folder)
+def load_frames(folder: str | Path | list[Path], limit: int | None = None, with_depth: bool = True,
+                per_seed: dict[int, int] | None = None) -> FrameSet:
+    """All frames under ``folder`` (at most ``limit``; ``per_seed``: see scene_files), filled into
+    arrays allocated once from the scene files' frame counts, so loading 10 k frames needs their
+    size in memory, not twice it."""
+    files = scene_files(folder, per_seed)
     if not files:
         raise FileNotFoundError(f"{folder}: no scene files (build them with models.train.data)")
     total = 0

@@ -31,7 +31,7 @@ import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
                      load_weights, photometric, resume, setup, torch_or_exit, warmup_cosine_lr)
-from .data import CLASSES, DATA_DIR, load_frames
+from .data import CLASSES, DATA_DIR, load_frames, parse_per_seed
 
 torch = torch_or_exit()
 import torch.nn as nn                     # noqa: E402
@@ -293,13 +293,14 @@ def zoom_crop(img, t, rng, max_zoom=2.0):
 
 
 def zoom_out(img, t, rng, min_scale=0.6):
-    """Shrink the frame into a random place on a reflected canvas: a wider lens or a farther
+    """Shrink the frame into a random place on a canvas of its edge pixels: a wider lens or a farther
     machine than the twin drew."""
     h, w = img.shape[:2]
     z = float(rng.uniform(min_scale, 1.0))
     x0, y0 = float(rng.uniform(0, w * (1 - z))), float(rng.uniform(0, h * (1 - z)))
     m = np.array([[z, 0, x0], [0, z, y0]], np.float32)
-    out = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT)
+    # replicate, not reflect: a reflected border would copy machines without their labels
+    out = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
     t = dict(t)
     if len(t["box"]):
         t["box"] = (t["box"].reshape(-1, 4) * z + [x0, y0, x0, y0]).astype(np.float32)
@@ -528,8 +529,11 @@ def train(a) -> dict:
         net.train()
         cfg["init_from"] = {"checkpoint": Path(a.init_from).name, "step": st0["step"],
                             "version": st0["config"].get("version")}
-    folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every)
-    fs = load_frames(folder.folder, limit=a.limit, with_depth=False)
+    if a.scenes:
+        cfg["scenes"] = a.scenes
+    per_seed = parse_per_seed(cfg["scenes"]) if cfg.get("scenes") else None
+    folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every, per_seed)
+    fs = load_frames(folder.folder, limit=a.limit, with_depth=False, per_seed=per_seed)
     cfg["train_frames"] = len(fs)
     anchors, strides = anchor_points(INPUT_H, INPUT_W)
     rng = np.random.default_rng([cfg["seed"], step])
@@ -542,7 +546,7 @@ def train(a) -> dict:
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg)
         if folder.changed(step):
-            fs = load_frames(folder.folder, limit=a.limit, with_depth=False)
+            fs = load_frames(folder.folder, limit=a.limit, with_depth=False, per_seed=per_seed)
             cfg["train_frames"] = len(fs)
             print(f"reloaded: {len(fs)} train frames", flush=True)
         idx = rng.integers(0, len(fs), cfg["batch"])
@@ -576,6 +580,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--limit", type=int, default=None, help="use at most this many train frames")
+    ap.add_argument("--scenes", default=None,
+                    help="train only on these random scenes: seed:count[,seed:count] (e.g. 1:500,3:579)")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--save-every", type=int, default=50)
     ap.add_argument("--max-minutes", type=float, default=None,
