@@ -533,6 +533,20 @@ class _ConductorIndex:
         self.keys = np.concatenate(keys)
         self.seg_a = np.concatenate(seg_a)
         self.seg_ab = np.concatenate(seg_ab)
+        # per segment |dz/ds| (0 for each curve's closing dummy), and per curve whether its
+        # slopes only rise along s (a convex graph, as every catenary: the steepest slope over a
+        # stretch is then at one of its ends) and its steepest slope
+        ds = np.diff(self.keys)
+        dz = self.seg_ab[:-1, 2]
+        slope = np.zeros(len(self.keys))
+        real_seg = np.zeros(len(self.keys), dtype=bool)
+        for v0, v1 in zip(vstart, vend):
+            real_seg[v0:v1] = True
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope[:-1] = np.where(real_seg[:-1], dz / ds, 0.0)
+        self.seg_slope = np.abs(slope)
+        self.convex = np.array([bool(np.all(np.diff(slope[v0:v1]) >= 0.0)) for v0, v1 in zip(vstart, vend)])
+        self.max_slope = np.array([float(self.seg_slope[v0:v1].max(initial=0.0)) for v0, v1 in zip(vstart, vend)])
         self.seg_ab2 = np.maximum(np.einsum("ij,ij->i", self.seg_ab, self.seg_ab), 1e-300)
         self.vstart = np.asarray(vstart, dtype=np.intp)
         self.vend = np.asarray(vend, dtype=np.intp)
@@ -630,19 +644,7 @@ class _ConductorIndex:
         d_band, sc = self._sheet(q, s, w, best)
         best = np.minimum(best, d_band.min(axis=0))
         rows, cs = np.nonzero(lo <= best)
-        # windows along the span: within reach r of the point (less its offset from the plane)
-        r = best[cs] + self.slack[cs]
-        half = np.sqrt(np.maximum(r * r - w2[rows, cs], 0.0)) + self.slack[cs]
-        gids = self.curve_of[cs]                                   # (m, K), −1 for padding
-        real = gids >= 0
-        pr, pj = np.nonzero(real)
-        g = gids[pr, pj]
-        sp = s[rows[pr], cs[pr]]
-        first = np.searchsorted(self.keys, sp - half[pr] + g * _KEY_STRIDE, side="right") - 1
-        last = np.searchsorted(self.keys, sp + half[pr] + g * _KEY_STRIDE, side="right") - 1
-        first = np.clip(first, self.vstart[g], self.vend[g] - 1)
-        last = np.clip(last, self.vstart[g], self.vend[g] - 1)
-        counts = np.maximum(last - first + 1, 0)
+        pr, first, counts = self._windows(q, rows, cs, best[cs], s, w2)
         total = int(counts.sum())
         if total > _REFINE_PAIRS:
             return None
@@ -673,6 +675,46 @@ class _ConductorIndex:
         return out
 
 
+    def _windows(self, q: np.ndarray, rows: np.ndarray, cs: np.ndarray, best: np.ndarray,
+                 s: np.ndarray, w2: np.ndarray):
+        """The segments each surviving (point, conductor) pair (rows, cs; ``best``: that pair's
+        upper bound) must be measured against, per curve: (survivor of each window, first segment,
+        segment count). A segment can hold a nearer point only within reach r = best + slack, so
+        within h = √(r² − w²) along the span (w: the offset from the plane); and since the
+        curve's slope is at most m over that stretch (at its ends for a convex curve), a curve
+        g below or above the point at s must come up at that slope: the reach along the span is
+        δ ≤ (g·m + √(g²m² − (1 + m²)(g² − h²))) / (1 + m²), none when the root is imaginary
+        (the curve cannot come within r), and h when g ≤ m·h (it may level with the point)."""
+        r = best + self.slack[cs]
+        half = np.sqrt(np.maximum(r * r - w2[rows, cs], 0.0)) + self.slack[cs]
+        gids = self.curve_of[cs]                                   # (m, K), −1 for padding
+        pr, pj = np.nonzero(gids >= 0)
+        g = gids[pr, pj]
+        c = cs[pr]
+        sp = s[rows[pr], c]
+        h = half[pr]
+        key = g * _KEY_STRIDE
+        lo_v = np.clip(np.searchsorted(self.keys, sp - h + key, side="right") - 1, self.vstart[g], self.vend[g] - 1)
+        hi_v = np.clip(np.searchsorted(self.keys, sp + h + key, side="right") - 1, self.vstart[g], self.vend[g] - 1)
+        m = np.where(self.convex[g], np.maximum(self.seg_slope[lo_v], self.seg_slope[hi_v]), self.max_slope[g])
+        # the curve's height at s, from its table (within dev of the polyline); none off the table
+        inside = (sp >= self.a[c]) & (sp <= self.b[c])
+        t = np.clip((sp - self.a[c]) / self.step[c], 0.0, _GRID - 1.000001)
+        i = t.astype(np.intp)
+        f0 = self.F[c, i, pj]
+        f = f0 + (t - i) * (self.F[c, i + 1, pj] - f0)
+        gap = np.where(inside, np.maximum(np.abs(q[rows[pr], 2] - f) - self.dev[c, pj] - self.slack[c], 0.0), 0.0)
+        m2 = 1.0 + m * m
+        disc = gap * gap * m * m - m2 * (gap * gap - h * h)
+        reach = np.where(gap <= m * h, h, (gap * m + np.sqrt(np.maximum(disc, 0.0))) / m2 + self.slack[c])
+        reach = np.minimum(reach, h)
+        first = np.searchsorted(self.keys, sp - reach + key, side="right") - 1
+        last = np.searchsorted(self.keys, sp + reach + key, side="right") - 1
+        first = np.clip(first, self.vstart[g], self.vend[g] - 1)
+        last = np.clip(last, self.vstart[g], self.vend[g] - 1)
+        counts = np.where((gap > m * h) & (disc < 0.0), 0, np.maximum(last - first + 1, 0))
+        return pr, first, counts
+
     def _chunked_bounds(self, q: np.ndarray):
         parts = [self._bounds(q[c0:c0 + _INDEX_CHUNK]) for c0 in range(0, len(q), _INDEX_CHUNK)]
         return tuple(np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
@@ -684,7 +726,7 @@ class _ConductorIndex:
         or per (point, segment) pair, or a reduction within a group in the order ``query`` takes
         it (ties go to the same point); the refinement limit and its fallback are per group."""
         n, G, C = len(q), len(starts), self.C
-        ends = np.r_[starts[1:], n]
+        ends = np.append(starts[1:], n)
         sizes = ends - starts
         gid = np.repeat(np.arange(G), sizes)
         # The bounds of a group as query computes them: numpy's matrix product takes another
@@ -697,7 +739,7 @@ class _ConductorIndex:
                 rest = np.flatnonzero(~alone)
                 sel = np.concatenate([np.arange(starts[g], ends[g]) for g in rest])
                 together = self._bounds(q[sel])
-                at = np.r_[0, np.cumsum(sizes[rest])]
+                at = np.concatenate([[0], np.cumsum(sizes[rest])])
                 for j, g in enumerate(rest.tolist()):
                     parts[g] = tuple(x[at[j]:at[j + 1]] for x in together)
             lo, s, w, w2 = (np.concatenate([p[i] for p in parts]) for i in range(4))
@@ -715,18 +757,7 @@ class _ConductorIndex:
         best = np.minimum(best, np.minimum.reduceat(d_band, starts, axis=0))
         rows, cs = np.nonzero(lo <= best[gid])
         rg = gid[rows]
-        r = best[rg, cs] + self.slack[cs]
-        half = np.sqrt(np.maximum(r * r - w2[rows, cs], 0.0)) + self.slack[cs]
-        gids = self.curve_of[cs]
-        real = gids >= 0
-        pr, pj = np.nonzero(real)
-        g = gids[pr, pj]
-        sp = s[rows[pr], cs[pr]]
-        first = np.searchsorted(self.keys, sp - half[pr] + g * _KEY_STRIDE, side="right") - 1
-        last = np.searchsorted(self.keys, sp + half[pr] + g * _KEY_STRIDE, side="right") - 1
-        first = np.clip(first, self.vstart[g], self.vend[g] - 1)
-        last = np.clip(last, self.vstart[g], self.vend[g] - 1)
-        counts = np.maximum(last - first + 1, 0)
+        pr, first, counts = self._windows(q, rows, cs, best[rg, cs], s, w2)
         failed = np.bincount(rg[pr], weights=counts, minlength=G) > _REFINE_PAIRS
         if failed.any():
             counts = np.where(failed[rg[pr]], 0, counts)
@@ -808,58 +839,73 @@ class _SolidIndex:
 
     def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
         # a point farther from an element's bounding box than the best point found near it
-        # cannot be nearest to that element
-        gap = np.maximum(np.maximum(self.lo - q[:, None, :], q[:, None, :] - self.hi), 0.0)
-        lb = np.sqrt(np.einsum("nej,nej->ne", gap, gap))
-        first = np.unique(np.argmin(lb, axis=0))
-        ub = self._distance(q[first]).min(axis=0)
-        cand = np.flatnonzero(np.any(lb <= ub + 1e-9, axis=1))
-        return self._query(q, cand)
-
-    def _query(self, q: np.ndarray, cand: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
-        chunk = max(1, _SOLID_CHUNK // len(self.a))
-        best = np.full(len(self.packed), np.inf)
-        arg = np.zeros(len(self.packed), dtype=np.intp)
-        for c0 in range(0, len(cand), chunk):
-            rows = cand[c0:c0 + chunk]
-            d = self._distance(q[rows])
-            k = np.argmin(d, axis=0)
-            v = d[k, np.arange(d.shape[1])]
-            better = v < best
-            best[better], arg[better] = v[better], rows[k[better]]
-        out = []
-        for p, k in zip(self.packed, arg.tolist()):
-            dist, closest = p._closest(q[k:k + 1])
-            out.append((k, dist, closest))
-        return out
-
+        # cannot be nearest to that element (query_many, with every point in one group)
+        return self.query_many(q, np.zeros(1, dtype=np.intp))[0]
 
     def query_many(self, q: np.ndarray, starts: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
         """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty) in one pass,
         the same figures bit for bit: the distances are per point, and each group's nearest row
         is its first minimum in row order, as ``query`` takes it."""
         n, G = len(q), len(starts)
-        ends = np.r_[starts[1:], n]
+        ends = np.append(starts[1:], n)
         gid = np.repeat(np.arange(G), ends - starts)
         gap = np.maximum(np.maximum(self.lo - q[:, None, :], q[:, None, :] - self.hi), 0.0)
         lb = np.sqrt(np.einsum("nej,nej->ne", gap, gap))
         firsts = [np.unique(np.argmin(lb[a:b], axis=0)) + a for a, b in zip(starts.tolist(), ends.tolist())]
         d_first = self._distance(q[np.concatenate(firsts)])
-        at = np.r_[0, np.cumsum([len(f) for f in firsts])]
-        ub = np.minimum.reduceat(d_first, at[:-1], axis=0)           # (G, E)
+        at = np.cumsum([0] + [len(f) for f in firsts[:-1]])
+        ub = np.minimum.reduceat(d_first, at, axis=0)               # (G, E)
         cand = np.flatnonzero(np.any(lb <= ub[gid] + 1e-9, axis=1))
         chunk = max(1, _SOLID_CHUNK // len(self.a))
         d = np.concatenate([self._distance(q[cand[c0:c0 + chunk]]) for c0 in range(0, len(cand), chunk)])
-        bounds = np.searchsorted(cand, np.r_[starts, n])
+        bounds = np.searchsorted(cand, np.append(starts, n))
         arg = np.empty((G, len(self.packed)), dtype=np.intp)
         for g in range(G):
             a, b = bounds[g], bounds[g + 1]
             arg[g] = cand[a + np.argmin(d[a:b], axis=0)]
+        # every group's nearest point of every element at once, over all the edges: the same
+        # formulas as _PackedSolid._closest (hence its figures), one array pass instead of one
+        # per element
+        E = len(self.packed)
+        rows = arg.reshape(-1)
+        t, d2, inside, d = self._per_prism(q[rows])
         out: list[list[tuple[int, float, np.ndarray]]] = [[] for _ in range(G)]
-        for e, p in enumerate(self.packed):
-            for g, (dist, closest) in enumerate(p._closest_many(q[arg[:, e]])):
-                out[g].append((int(arg[g, e]) - int(starts[g]), dist, closest))
+        n_prisms = len(self.z_lo)
+        for r, row in enumerate(rows.tolist()):
+            g, e = divmod(r, E)
+            p0 = int(self.elem_starts[e])
+            p1 = int(self.elem_starts[e + 1]) if e + 1 < E else n_prisms
+            j = p0 + int(np.argmin(d[r, p0:p1]))
+            z = float(q[row, 2])
+            cz = min(max(z, self.z_lo[j]), self.z_hi[j])
+            if inside[r, j]:
+                cxy = q[row, :2]
+            else:
+                lo = self.starts[j]
+                hi = self.starts[j + 1] if j + 1 < n_prisms else len(self.a)
+                k = lo + int(np.argmin(d2[r, lo:hi]))
+                cxy = self.a[k] + t[r, k] * self.e[k]
+            out[g].append((row - int(starts[g]), float(d[r, j]), np.array([cxy[0], cxy[1], cz])))
         return out
+
+    def _per_prism(self, q: np.ndarray):
+        """Per point and prism of every element: the edge parameters t and squared distances,
+        whether the point's footprint is inside, and the distance (as _PackedSolid._per_prism)."""
+        a, e = self.a, self.e
+        rx = q[:, None, 0] - a[:, 0]
+        ry = q[:, None, 1] - a[:, 1]
+        t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / self.e2, 0.0, 1.0)
+        dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
+        d2 = dx * dx + dy * dy
+        straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
+        with np.errstate(invalid="ignore"):
+            x_cross = a[:, 0] + ry * self.inv_slope
+        crossing = straddle & (q[:, None, 0] < x_cross)
+        inside = (np.add.reduceat(crossing.astype(np.int32), self.starts, axis=1) % 2) == 1
+        dh = np.where(inside, 0.0, np.sqrt(np.minimum.reduceat(d2, self.starts, axis=1)))
+        z = q[:, 2:3]
+        dz = np.maximum(np.maximum(self.z_lo - z, z - self.z_hi), 0.0)
+        return t, d2, inside, np.hypot(dh, dz)
 
 def _same_plane(band, origin: np.ndarray, u: np.ndarray) -> bool:
     """Whether a sheet's extreme curves start at ``origin`` and run along ``u`` (to 1 µm over
@@ -974,7 +1020,7 @@ class SiteDistances:
         done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in sets]
         if live:
             q = np.concatenate([qs[g] for g in live])
-            starts = np.r_[0, np.cumsum([len(qs[g]) for g in live])[:-1]].astype(np.intp)
+            starts = np.cumsum([0] + [len(qs[g]) for g in live[:-1]]).astype(np.intp)
             for index in (self._wire_index, self._solid_index):
                 if index is None:
                     continue
