@@ -30,7 +30,7 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "detector_ft", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
-DET_FT_STEPS = 4000         # the v0.3 fine-tune's schedule (steps after the base run)
+DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
 DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 579 of the focus mix
 
 
