@@ -87,7 +87,8 @@ def test_the_heldout_suite_has_every_scenario_and_shares_no_seed_with_tuning():
     _, held = load_suite(REPO / "config" / "eval" / "heldout.toml")
     _, tune = load_suite(REPO / "config" / "eval" / "tuning.toml")
     _, quick = load_suite(REPO / "config" / "eval" / "tuning_quick.toml")
-    tune = tune + quick
+    _, det = load_suite(REPO / "config" / "eval" / "tuning_detector.toml")
+    tune = tune + quick + det
     assert {r.scenario for r in held} == {p.stem for p in SCENARIO_DIR.glob("*.toml")}
     assert not {(r.scenario, r.seed) for r in held} & {(r.scenario, r.seed) for r in tune}
     # seeds spoken for by training, tests, the demo and earlier tuning (docs/evaluation.md)
