@@ -164,15 +164,40 @@ def last_compute_nodes(model, n: int) -> list[str]:
     return names[-n:] if n > 0 else []
 
 
+def matching_nodes(model, patterns) -> list[str]:
+    """Names of the nodes whose name matches one of ``patterns`` (fnmatch: ``/d1/*``, or an exact
+    name). A pattern that matches no node is refused: a typo must not silently quantise what was
+    meant to stay float."""
+    from fnmatch import fnmatchcase
+    names = [node.name for node in model.graph.node]
+    out: list[str] = []
+    for pat in patterns:
+        hit = [n for n in names if fnmatchcase(n, pat)]
+        if not hit:
+            raise QuantizeError(f"float node {pat!r} matches no node of the model")
+        out += [n for n in hit if n not in out]
+    return out
+
+
 def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str | Path | None = None,
              manifest: str | Path | None = None, frames: int = 64, per_channel: bool = True,
              reduce_range: bool | None = None, method: str = "minmax",
              out_manifest: str | Path | None = None,
              keep_tail_float: bool = True, float_last: int = 0,
-             verbose: bool = False) -> dict[str, Any]:
+             float_nodes: tuple[str, ...] | list[str] = (),
+             activation_symmetric: bool = False, percentile: float | None = None,
+             extra_options: dict | None = None, verbose: bool = False) -> dict[str, Any]:
     """Static INT8 QDQ of a detector or depth model; returns what was written. ``calib`` is a
     recording folder or a list of ready input tensors. ``float_last`` keeps that many of the
-    last compute nodes float as well. Raises QuantizeError (one line) for what it cannot do."""
+    last compute nodes float as well; ``float_nodes`` (names or fnmatch patterns, see
+    matching_nodes) keeps those nodes float. ``activation_symmetric`` uses symmetric activation
+    ranges; ``percentile`` (method "percentile" only; onnxruntime's default 99.999) is the share
+    of each activation's calibration values its range covers; ``extra_options`` goes to
+    quantize_static as is. Raises QuantizeError (one line) for what it cannot do.
+
+    twdepth-s (docs/models.md, INT8): its AbsRel is lost to a few outlying activation values that
+    MinMax stretches the 8-bit range over; method="percentile", percentile=99.99,
+    per_channel=False, reduce_range=True keeps it within 0.002 of FP32, all convs INT8."""
     try:
         import onnx
         from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod,
@@ -198,6 +223,9 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
                             f"model, not {m.kind!r}")
     if method not in ("minmax", "entropy", "percentile"):
         raise QuantizeError(f"method: expected minmax, entropy or percentile, got {method!r}")
+    if percentile is not None and (method != "percentile" or not 50.0 < percentile <= 100.0):
+        raise QuantizeError(f"percentile {percentile!r}: needs method 'percentile' and a value in "
+                            f"(50, 100]")
     out = Path(out) if out else model.with_name(model.stem + ".int8.onnx")
     tensors = list(calib) if isinstance(calib, list) else calibration_tensors(m, calib, frames)
     if not tensors:
@@ -239,9 +267,13 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
                     f"({' '.join(str(exc).split())[:160]}); export it with a static input "
                     f"(Ultralytics: dynamic=False, imgsz=[h, w])") from None
         exclude: list[str] = []
-        if keep_tail_float or float_last:
+        named: list[str] = []
+        if keep_tail_float or float_last or float_nodes:
             pm = onnx.load(str(pre))
+            tail_nodes(pm)                                  # names unnamed nodes
+            named = matching_nodes(pm, float_nodes)
             exclude = (tail_nodes(pm) if keep_tail_float else []) + last_compute_nodes(pm, float_last)
+            exclude += [n for n in named if n not in exclude]
             onnx.save(pm, str(pre))
         tmp_out = Path(tmp) / "int8.onnx"
         cwd_before = set(os.listdir("."))
@@ -249,7 +281,11 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
             quantize_static(str(pre), str(tmp_out), Reader(), quant_format=QuantFormat.QDQ,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                             per_channel=per_channel, reduce_range=reduce_range,
-                            calibrate_method=methods[method], nodes_to_exclude=exclude)
+                            calibrate_method=methods[method], nodes_to_exclude=exclude,
+                            extra_options={"ActivationSymmetric": activation_symmetric,
+                                           **({"CalibPercentile": percentile}
+                                              if percentile is not None else {}),
+                                           **(extra_options or {})})
         except Exception as exc:
             raise QuantizeError(f"{model}: quantisation failed "
                                 f"({' '.join(str(exc).split())[:200]})") from None
@@ -263,10 +299,12 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
     om = Path(out_manifest) if out_manifest else out.with_suffix(".json")
     data["file"] = os.path.relpath(out.resolve(), om.resolve().parent).replace(os.sep, "/")
     desc = data.get("description", "")
+    how = method + (f" {percentile}" if percentile is not None else "")
     data["description"] = (desc + " " if desc else "") + (
-        f"INT8 static QDQ ({method}, {len(tensors)} calibration frames, per_channel="
+        f"INT8 static QDQ ({how}, {len(tensors)} calibration frames, per_channel="
         f"{per_channel}, reduce_range={reduce_range}, {len(exclude)} output-side nodes kept "
-        f"float) of {model.name}.")
+        f"float{f' (of them {len(named)} named)' if named else ''}"
+        f"{', symmetric activations' if activation_symmetric else ''}) of {model.name}.")
     om.write_text(json.dumps(data, indent=1) + "\n")
     parse_manifest(om.read_text(), str(om))     # still valid
     return {"model": str(out), "manifest": str(om), "calibration_frames": len(tensors),
@@ -274,4 +312,5 @@ def quantize(model: str | Path, calib: str | Path | list[np.ndarray], out: str |
             "input_fixed": fixed,
             "seconds": round(time.perf_counter() - t0, 1), "reduce_range": reduce_range,
             "float_tail_nodes": len(exclude), "float_last_compute": float_last, "method": method,
-            "per_channel": per_channel}
+            "per_channel": per_channel, "float_nodes": named, "percentile": percentile,
+            "activation_symmetric": activation_symmetric}
