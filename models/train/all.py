@@ -30,6 +30,8 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "detector_ft", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+# INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
+DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
 DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 579 of the focus mix
 
@@ -66,7 +68,7 @@ def _frame(w=640, h=360):
 
 def _bundle_image_model(module, checkpoint: str, stem: str, *, with_depth: bool, score: Callable,
                         run: Callable, score_kw: dict | None = None,
-                        export_kw: Callable | None = None) -> dict:
+                        export_kw: Callable | None = None, quantize_kw: dict | None = None) -> dict:
     """Export FP32, quantise INT8 on the training seed's frames, and score both through the
     pipeline's own runner: held-out and named-scenario splits, ms at 1 and 2 threads.
     ``score(runner, frames)`` evaluates one split; ``run(runner, image)`` is one inference."""
@@ -78,7 +80,7 @@ def _bundle_image_model(module, checkpoint: str, stem: str, *, with_depth: bool,
     write_json(MODELS_DIR / f"{stem}.fp32.json", module.manifest_dict(fp32.name))
     q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{stem}.int8.onnx",
                  MODELS_DIR / f"{stem}.fp32.json", frames=48,
-                 out_manifest=MODELS_DIR / f"{stem}.int8.json")
+                 out_manifest=MODELS_DIR / f"{stem}.int8.json", **(quantize_kw or {}))
     r = {"version": module.VERSION, "export": kw, "step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
          "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
@@ -127,7 +129,7 @@ def bundle_depth(results: dict) -> None:
     results["depth"] = _bundle_image_model(
         P, "depth.pt", DEPTH_STEM, with_depth=True,
         score=lambda dm, fs: P.evaluate_runner(lambda im: dm.predict(im).values, fs),
-        run=lambda dm, img: dm.predict(img))
+        run=lambda dm, img: dm.predict(img), quantize_kw=DEPTH_INT8)
 
 
 def bundle_ppcdo(results: dict) -> None:
