@@ -6,9 +6,9 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
     python -m models.train.all --stages bundle --bundle depth   # one model only
     python -m models.train.all --stages detector --minutes 60 --resume
 
-Stages: data, detector (the base run, checkpoints/detector_base.pt), detector_ft (the fine-tune
-from it on the train split with the focus scenes and the appearance augmentation, which is what
-ships: checkpoints/detector.pt), depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
+Stages: data, detector (checkpoints/detector.pt, what ships), detector_ft (an experiment, not in
+the default run: the fine-tune of it on the focus scenes with the appearance augmentation,
+checkpoints/detector_ft.pt, scored worse on the tuning suites and not shipped), depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
 unit over the held-out suite config/eval/heldout.toml with the bundled config's models, scored
 frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
@@ -29,7 +29,9 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames
 
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
-STAGES = ("data", "detector", "detector_ft", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+STAGES = ("data", "detector", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+# not in the default run: the v0.3 detector fine-tune, measured and rejected (docs/models.md)
+EXPERIMENTS = ("detector_ft",)
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
@@ -165,22 +167,26 @@ def main(argv=None) -> int:
                     help="with the bundle stage: which models to export, quantise and score")
     a = ap.parse_args(argv)
     stages = [s.strip() for s in a.stages.split(",") if s.strip()]
+    unknown = set(stages) - set(STAGES) - set(EXPERIMENTS)
+    if unknown:
+        ap.error(f"--stages: unknown {sorted(unknown)}; known: {', '.join(STAGES + EXPERIMENTS)}")
     common = ["--threads", str(a.threads), "--max-minutes", str(a.minutes)] + (
         ["--resume"] if a.resume else [])
     if "data" in stages:
         build(DATA_DIR, "heldout", scenes=60, frames=4)
         build(DATA_DIR, "named", frames=6)
         build(DATA_DIR, "train", scenes=a.train_scenes, frames=4)
+    if "detector_ft" in stages:
         build(DATA_DIR, "train", scenes=a.focus_scenes, frames=4, seed=FOCUS_SEED)
     if "detector" in stages:
         from . import detector
-        detector.main(["--checkpoint", str(CKPT_DIR / "detector_base.pt"), "--steps", "10200",
+        detector.main(["--checkpoint", str(CKPT_DIR / "detector.pt"), "--steps", "10200",
                        "--scenes", f"1:{a.train_scenes}"] + common)
     if "detector_ft" in stages:
         from . import detector
-        detector.main(["--checkpoint", str(CKPT_DIR / "detector.pt"), "--init-from",
-                       str(CKPT_DIR / "detector_base.pt"), "--steps", str(DET_FT_STEPS), "--lr", "1e-3",
-                       "--scenes", DET_FT_SCENES] + common)
+        detector.main(["--checkpoint", str(CKPT_DIR / "detector_ft.pt"), "--init-from",
+                       str(CKPT_DIR / "detector.pt"), "--steps", str(DET_FT_STEPS), "--lr", "1e-3",
+                       "--scenes", DET_FT_SCENES, "--appearance"] + common)
     if "depth" in stages:
         from . import depth
         depth.main(["--steps", "20000"] + common)

@@ -140,8 +140,7 @@ def detector_card(r: dict, e2e: dict | None = None) -> str:
     c = r["config"]
     L = [f"# twdet-s — bundled detector (v{version(r)})\n", prelim(r),
          "## Files\n`twdet-s.fp32.onnx` + `twdet-s.fp32.json`, `twdet-s.int8.onnx` + "
-         "`twdet-s.int8.json` (static INT8 QDQ), checkpoint `checkpoints/detector.pt` (the base run "
-         "it was fine-tuned from: `checkpoints/detector_base.pt`).\n",
+         "`twdet-s.int8.json` (static INT8 QDQ), checkpoint `checkpoints/detector.pt`.\n",
          "## Architecture\nAnchor-free single-stage: conv-BN-SiLU stem, 4 strided stages with "
          "residual depthwise blocks (16/32/64/96/128 channels), top-down FPN (64 ch) to strides "
          "8/16/32, a shared decoupled head (class tower, box tower) per level: l,t,r,b distances "

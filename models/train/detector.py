@@ -42,7 +42,7 @@ SIZE_RANGES = ((0.0, 64.0), (32.0, 160.0), (96.0, 1e9))   # max(w, h) in input p
 INPUT_W, INPUT_H = 512, 288
 CENTRE_RADIUS = 2.5
 NAME = "twdet-s"
-VERSION = "0.3.0"
+VERSION = "0.2.1"   # the shipped checkpoint; the v0.3 fine-tune was not shipped
 
 
 # ----------------------------------------------------------------------------------- network
@@ -264,9 +264,10 @@ def to_tensor(images_bgr: np.ndarray):
     return x.permute(0, 3, 1, 2).float() / 255.0
 
 
-AUGMENT = ("flip, zoom-crop 1-2x (p 0.5), zoom-out 0.6-1x (p 0.15), hue rotation + saturation "
-           "0.6-1.4 (p 0.4), grey (p 0.1), down-up resampling 1.5-2.5x (p 0.15), JPEG q 25-85 "
-           "(p 0.25), gain/bias, per-channel tint, noise, blur")
+AUGMENT = "flip, zoom-crop 1-2x (p 0.5), gain/bias, per-channel tint, noise, blur"
+AUGMENT_APPEARANCE = ("flip, zoom-crop 1-2x (p 0.5), zoom-out 0.6-1x (p 0.15), hue rotation + "
+                      "saturation 0.6-1.4 (p 0.4), grey (p 0.1), down-up resampling 1.5-2.5x (p 0.15), "
+                      "JPEG q 25-85 (p 0.25), gain/bias, per-channel tint, noise, blur")
 MIN_KEEP = 0.2           # a zoom crop keeps a box only if this share of its area stays in view
 
 
@@ -330,7 +331,7 @@ def appearance(img, rng):
     return img
 
 
-def batch(fs, idx, rng, augment=True):
+def batch(fs, idx, rng, augment=True, randomise_appearance=False):
     imgs = fs.images[idx].copy()
     tg = []
     for k, i in enumerate(idx):
@@ -343,9 +344,9 @@ def batch(fs, idx, rng, augment=True):
                 if len(bx) else bx
         if augment and rng.random() < 0.5:
             imgs[k], t = zoom_crop(imgs[k], t, rng)
-        elif augment and rng.random() < 0.3:
+        elif augment and randomise_appearance and rng.random() < 0.3:
             imgs[k], t = zoom_out(imgs[k], t, rng)
-        if augment:
+        if augment and randomise_appearance:
             imgs[k] = appearance(imgs[k], rng)
         if augment and rng.random() < 0.15:
             imgs[k] = cv2.GaussianBlur(imgs[k], (3, 3), 0)
@@ -511,7 +512,8 @@ def default_config(a) -> dict:
     return {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H],
             "data": str(a.data), "train_split": "train", "heldout_split": "heldout",
             "batch": a.batch, "lr": a.lr, "weight_decay": 0.05, "seed": a.seed,
-            "threads": a.threads, "total_steps": a.steps, "warmup": 50, "augment": AUGMENT}
+            "threads": a.threads, "total_steps": a.steps, "warmup": 50,
+            "augment": AUGMENT_APPEARANCE if a.appearance else AUGMENT}
 
 
 def train(a) -> dict:
@@ -550,7 +552,7 @@ def train(a) -> dict:
             cfg["train_frames"] = len(fs)
             print(f"reloaded: {len(fs)} train frames", flush=True)
         idx = rng.integers(0, len(fs), cfg["batch"])
-        x, tg = batch(fs, idx, rng)
+        x, tg = batch(fs, idx, rng, randomise_appearance=cfg["augment"] == AUGMENT_APPEARANCE)
         loss, parts = detection_loss(net.forward_raw(x), anchors, strides, tg)
         if not run.update(loss, parts, clip=10.0):
             break
@@ -589,6 +591,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reload-every", type=int, default=100,
                     help="re-read the train folder every N steps if scenes were added")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--appearance", action="store_true",
+                    help="also randomise appearance (hue, grey, resampling, JPEG, zoom-out)")
     ap.add_argument("--init-from", default=None,
                     help="start a new run from this checkpoint's weights (fine-tune)")
     ap.add_argument("--eval-only", action="store_true")
