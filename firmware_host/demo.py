@@ -65,7 +65,7 @@ realtime = false
 
 [models]
 detector = "{'' if oracle else (MODELS / 'twdet-s.int8.json').resolve()}"
-depth = "{'' if oracle else (MODELS / 'twdepth-s.int8.json').resolve()}"
+depth = "{'' if oracle else (MODELS / 'twdepth-s.fp32.json').resolve()}"
 
 [links.zenoh]
 enabled = true

@@ -65,7 +65,7 @@ def test_bench_json_without_depth_uses_the_anchored_model_depth(recordings, caps
     _, no_depth = recordings
     r = _bench_json(no_depth, capsys)
     _check_figures(r)
-    assert r["inputs"].startswith("bundled models (twdet-s.int8.json, twdepth-s.int8.json")
+    assert r["inputs"].startswith("bundled models (twdet-s.int8.json, twdepth-s.fp32.json")
     assert r["baseline"]["depth_input"] == "depth model, anchored"
     assert r["baseline"]["frames"] > 0 and r["baseline"]["fps"] > 0
     assert r["speedup_vs_baseline"] > 0
@@ -94,7 +94,7 @@ def test_no_models_and_no_depth_is_reported_not_a_crash(recordings, tmp_path):
     from firmware_host.commands.config import DEFAULT_CONFIG
     text = DEFAULT_CONFIG.read_text()
     text = text.replace('detector = "../models/twdet-s.int8.json"', 'detector = ""')
-    text = text.replace('depth = "../models/twdepth-s.int8.json"', 'depth = ""')
+    text = text.replace('depth = "../models/twdepth-s.fp32.json"', 'depth = ""')
     assert 'detector = ""' in text and 'depth = ""' in text
     cfg.write_text(text)
     # the bundled config refers to files next to it; keep only keys that need none
