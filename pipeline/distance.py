@@ -375,6 +375,28 @@ class _PlanarConductor:
         return np.sqrt(w2 + lo2) - self.slack, np.sqrt(w2 + up2) + self.slack
 
 
+def _prism_fields(edges, q: np.ndarray):
+    """Per point of q (N, 3) and prism of ``edges`` (a _PackedSolid or _SolidIndex: footprint
+    edges a, e, e2, inv_slope, prism starts, z_lo, z_hi): the distance (0 inside), and the edge
+    parameters t, squared edge distances and footprint insideness it came from. The same
+    operations as ``Prism.distance``, so the same figures."""
+    a, e = edges.a, edges.e
+    rx = q[:, None, 0] - a[:, 0]
+    ry = q[:, None, 1] - a[:, 1]
+    t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / edges.e2, 0.0, 1.0)
+    dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
+    d2 = dx * dx + dy * dy
+    straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
+    with np.errstate(invalid="ignore"):
+        x_cross = a[:, 0] + ry * edges.inv_slope
+    crossing = straddle & (q[:, None, 0] < x_cross)
+    inside = (np.add.reduceat(crossing.astype(np.int32), edges.starts, axis=1) % 2) == 1
+    dh = np.where(inside, 0.0, np.sqrt(np.minimum.reduceat(d2, edges.starts, axis=1)))
+    z = q[:, 2:3]
+    dz = np.maximum(np.maximum(edges.z_lo - z, z - edges.z_hi), 0.0)
+    return np.hypot(dh, dz), t, d2, inside
+
+
 class _PackedSolid:
     """A tower's or keep-out's prisms as one array of footprint edges, for a vectorised distance
     over all prisms at once: the same formula as ``Prism.distance`` (the same operations, so the
@@ -401,33 +423,12 @@ class _PackedSolid:
         with np.errstate(divide="ignore", invalid="ignore"):
             self.inv_slope = self.e[:, 0] / self.e[:, 1]
 
-    def _edges(self, q: np.ndarray):
-        a, e = self.a, self.e
-        rx = q[:, None, 0] - a[:, 0]
-        ry = q[:, None, 1] - a[:, 1]
-        t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / self.e2, 0.0, 1.0)
-        dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
-        d2 = dx * dx + dy * dy
-        straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
-        with np.errstate(invalid="ignore"):
-            x_cross = a[:, 0] + ry * self.inv_slope
-        crossing = straddle & (q[:, None, 0] < x_cross)
-        inside = (np.add.reduceat(crossing.astype(np.int32), self.starts, axis=1) % 2) == 1
-        return t, d2, inside
-
-    def _per_prism(self, q: np.ndarray):
-        t, d2, inside = self._edges(q)
-        dh = np.where(inside, 0.0, np.sqrt(np.minimum.reduceat(d2, self.starts, axis=1)))
-        z = q[:, 2:3]
-        dz = np.maximum(np.maximum(self.z_lo - z, z - self.z_hi), 0.0)
-        return np.hypot(dh, dz), t, d2, inside
-
     def _distance(self, p: np.ndarray) -> np.ndarray:
         """Distance (N,) to the nearest prism (0 inside)."""
         out = np.empty(len(p))
         chunk = max(1, _SOLID_CHUNK // len(self.a))
         for c in range(0, len(p), chunk):
-            out[c:c + chunk] = self._per_prism(p[c:c + chunk])[0].min(axis=1)
+            out[c:c + chunk] = _prism_fields(self, p[c:c + chunk])[0].min(axis=1)
         return out
 
     def _closest(self, p: np.ndarray) -> tuple[float, np.ndarray]:
@@ -436,7 +437,7 @@ class _PackedSolid:
 
     def _closest_many(self, p: np.ndarray) -> list[tuple[float, np.ndarray]]:
         """``_closest`` of each row of p (m, 3): the figures are per point."""
-        d, t, d2, inside = self._per_prism(p)
+        d, t, d2, inside = _prism_fields(self, p)
         out = []
         for r in range(len(p)):
             j = int(np.argmin(d[r]))
@@ -821,21 +822,7 @@ class _SolidIndex:
         self.hi = np.array([p.hi for p in packed])
 
     def _distance(self, q: np.ndarray) -> np.ndarray:
-        a, e = self.a, self.e
-        rx = q[:, None, 0] - a[:, 0]
-        ry = q[:, None, 1] - a[:, 1]
-        t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / self.e2, 0.0, 1.0)
-        dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
-        d2 = np.minimum.reduceat(dx * dx + dy * dy, self.starts, axis=1)
-        straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
-        with np.errstate(invalid="ignore"):
-            x_cross = a[:, 0] + ry * self.inv_slope
-        crossing = straddle & (q[:, None, 0] < x_cross)
-        inside = (np.add.reduceat(crossing.astype(np.int32), self.starts, axis=1) % 2) == 1
-        dh = np.where(inside, 0.0, np.sqrt(d2))
-        z = q[:, 2:3]
-        dz = np.maximum(np.maximum(self.z_lo - z, z - self.z_hi), 0.0)
-        return np.minimum.reduceat(np.hypot(dh, dz), self.elem_starts, axis=1)
+        return np.minimum.reduceat(_prism_fields(self, q)[0], self.elem_starts, axis=1)
 
     def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
         # a point farther from an element's bounding box than the best point found near it
@@ -868,7 +855,7 @@ class _SolidIndex:
         # per element
         E = len(self.packed)
         rows = arg.reshape(-1)
-        t, d2, inside, d = self._per_prism(q[rows])
+        d, t, d2, inside = _prism_fields(self, q[rows])
         out: list[list[tuple[int, float, np.ndarray]]] = [[] for _ in range(G)]
         n_prisms = len(self.z_lo)
         for r, row in enumerate(rows.tolist()):
@@ -888,24 +875,6 @@ class _SolidIndex:
             out[g].append((row - int(starts[g]), float(d[r, j]), np.array([cxy[0], cxy[1], cz])))
         return out
 
-    def _per_prism(self, q: np.ndarray):
-        """Per point and prism of every element: the edge parameters t and squared distances,
-        whether the point's footprint is inside, and the distance (as _PackedSolid._per_prism)."""
-        a, e = self.a, self.e
-        rx = q[:, None, 0] - a[:, 0]
-        ry = q[:, None, 1] - a[:, 1]
-        t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / self.e2, 0.0, 1.0)
-        dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
-        d2 = dx * dx + dy * dy
-        straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
-        with np.errstate(invalid="ignore"):
-            x_cross = a[:, 0] + ry * self.inv_slope
-        crossing = straddle & (q[:, None, 0] < x_cross)
-        inside = (np.add.reduceat(crossing.astype(np.int32), self.starts, axis=1) % 2) == 1
-        dh = np.where(inside, 0.0, np.sqrt(np.minimum.reduceat(d2, self.starts, axis=1)))
-        z = q[:, 2:3]
-        dz = np.maximum(np.maximum(self.z_lo - z, z - self.z_hi), 0.0)
-        return t, d2, inside, np.hypot(dh, dz)
 
 def _same_plane(band, origin: np.ndarray, u: np.ndarray) -> bool:
     """Whether a sheet's extreme curves start at ``origin`` and run along ``u`` (to 1 µm over

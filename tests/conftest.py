@@ -32,3 +32,26 @@ def wait_for(pred, timeout: float, step: float = 0.01):
             return value
         time.sleep(step)
     return pred()
+
+
+def random_span_distances(rng):
+    """A random span for the distance tests: one planar conductor with a random envelope (and sag
+    band when it has one), a non-planar wiggly wire, a tower and a keep-out. Returns
+    (SiteDistances, p1, p2, envelope polylines, wiggly wire)."""
+    import numpy as np
+
+    from pipeline.catenary import Catenary
+    from pipeline.distance import SiteDistances, conductor_envelope_polylines
+    from pipeline.structures import KeepOut, Prism, Tower
+
+    p1 = rng.uniform([-50, -50, 20], [50, 50, 60])
+    p2 = p1 + np.r_[rng.uniform(-300, 300, 2), rng.uniform(-15, 15)]
+    c1, c2 = sorted(rng.uniform(300, 3000, 2))
+    polys = conductor_envelope_polylines(p1, p2, c1, c2, n_curves=int(rng.integers(1, 6)))
+    band = (Catenary(p1, p2, c1), Catenary(p1, p2, c2)) if c1 < c2 and len(polys) > 1 else None
+    tower = Tower.default_body("T", p1 - [0, 0, p1[2]], p1[2] + 2.0, heading_deg=float(rng.uniform(0, 90)))
+    keep = KeepOut("K", Prism(np.array([[0, 0], [12, 1], [14, 9], [5, 14], [-2, 8]]) + p2[:2], 0.0, 8.0))
+    wiggly = np.column_stack([np.linspace(0, 50, 40), 5 * np.sin(np.linspace(0, 6, 40)),
+                              np.full(40, 30.0)]) + p1 * [1, 1, 0]
+    sd = SiteDistances(conductors=[("A", polys, band), ("W", wiggly)], towers=[tower], keepouts=[keep])
+    return sd, p1, p2, polys, wiggly

@@ -4,6 +4,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from conftest import random_span_distances
 from pipeline.catenary import Catenary
 from pipeline.distance import (DistanceReport, ElementDistance, SiteDistances,
                                conductor_envelope_polylines, point_segment_distance,
@@ -415,16 +416,7 @@ def test_culled_query_keeps_the_sag_envelope_worst_case():
 def test_culled_query_on_random_sites_and_non_planar_fallback():
     rng = np.random.default_rng(3)
     for trial in range(12):
-        p1 = rng.uniform([-50, -50, 20], [50, 50, 60])
-        p2 = p1 + np.r_[rng.uniform(-300, 300, 2), rng.uniform(-15, 15)]
-        c1, c2 = sorted(rng.uniform(300, 3000, 2))
-        polys = conductor_envelope_polylines(p1, p2, c1, c2, n_curves=int(rng.integers(1, 6)))
-        band = (Catenary(p1, p2, c1), Catenary(p1, p2, c2)) if c1 < c2 and len(polys) > 1 else None
-        tower = Tower.default_body("T", p1 - [0, 0, p1[2]], p1[2] + 2.0, heading_deg=float(rng.uniform(0, 90)))
-        keep = KeepOut("K", Prism(np.array([[0, 0], [12, 1], [14, 9], [5, 14], [-2, 8]]) + p2[:2], 0.0, 8.0))
-        wiggly = np.column_stack([np.linspace(0, 50, 40), 5 * np.sin(np.linspace(0, 6, 40)),
-                                  np.full(40, 30.0)]) + p1 * [1, 1, 0]
-        sd = SiteDistances(conductors=[("A", polys, band), ("W", wiggly)], towers=[tower], keepouts=[keep])
+        sd, p1, p2, polys, wiggly = random_span_distances(rng)
         assert "W" not in sd._fast        # not in one vertical plane: the exact search as before
         assert {"A", "T", "K"} <= set(sd._fast)
         lo = np.minimum(p1, p2) - [40, 40, 30]

@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 
 import pipeline.distance as distance_mod
-from pipeline.catenary import Catenary
-from pipeline.distance import DistanceReport, SiteDistances, conductor_envelope_polylines
+from conftest import random_span_distances
+from pipeline.distance import DistanceReport, SiteDistances
 from pipeline.hazard import HazardMeasurement, MeasureRequest, measure, measure_many
 from pipeline.site import load_site_text
-from pipeline.structures import KeepOut, Prism, Tower
 
 SITES = Path(__file__).resolve().parents[1] / "config" / "sites"
 
@@ -73,16 +72,7 @@ def test_query_many_on_random_sites_with_fallbacks(monkeypatch):
     search for that group only): still one query's figures per set."""
     rng = np.random.default_rng(7)
     for trial in range(6):
-        p1 = rng.uniform([-50, -50, 20], [50, 50, 60])
-        p2 = p1 + np.r_[rng.uniform(-300, 300, 2), rng.uniform(-15, 15)]
-        c1, c2 = sorted(rng.uniform(300, 3000, 2))
-        polys = conductor_envelope_polylines(p1, p2, c1, c2, n_curves=int(rng.integers(1, 6)))
-        band = (Catenary(p1, p2, c1), Catenary(p1, p2, c2)) if c1 < c2 and len(polys) > 1 else None
-        tower = Tower.default_body("T", p1 - [0, 0, p1[2]], p1[2] + 2.0, heading_deg=float(rng.uniform(0, 90)))
-        keep = KeepOut("K", Prism(np.array([[0, 0], [12, 1], [14, 9], [5, 14], [-2, 8]]) + p2[:2], 0.0, 8.0))
-        wiggly = np.column_stack([np.linspace(0, 50, 40), 5 * np.sin(np.linspace(0, 6, 40)),
-                                  np.full(40, 30.0)]) + p1 * [1, 1, 0]
-        sd = SiteDistances(conductors=[("A", polys, band), ("W", wiggly)], towers=[tower], keepouts=[keep])
+        sd, p1, p2, polys, wiggly = random_span_distances(rng)
         lo = np.minimum(p1, p2) - [40, 40, 30]
         hi = np.maximum(p1, p2) + [40, 40, 20]
         near = np.vstack([polys[0], wiggly])

@@ -8,7 +8,7 @@ import platform
 from pathlib import Path
 
 from .common import MODELS_DIR
-from .data import CLASSES, FOCUS_SEED, HELDOUT_SEED, NAMED_HELDOUT, NAMED_SEED, TRAIN_SEED
+from .data import CLASSES, HELDOUT_SEED, NAMED_HELDOUT, NAMED_SEED, TRAIN_SEED
 
 def prelim(r: dict, what: str = "frames") -> str:
     """The warning every card opens with, with this model's own training size."""
@@ -118,24 +118,6 @@ def pct(x) -> str:
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f} %"
 
 
-def detector_finetune_text(r: dict) -> str:
-    c, init = r["config"], r["config"]["init_from"]
-    return (f"512×288, 4 frames per scene. **This version is a fine-tune** of v{init.get('version')} "
-            f"(`checkpoints/{init['checkpoint']}`, {init['step']} steps on 10 000 frames of seed "
-            f"{TRAIN_SEED} with flips, zoom-crops and photometric jitter only): a fresh AdamW and "
-            f"schedule (lr {c.get('lr')}, {c.get('total_steps')} steps) on the scenes `{c.get('scenes')}` "
-            f"(seed:count) = **{c.get('train_frames')} frames**: the first scenes of seed {TRAIN_SEED}, "
-            f"so it keeps what it knew, and scenes of seed {FOCUS_SEED} drawn from "
-            "`sim.dataset.FOCUS_MIX` (tower cranes, pump trucks, people, kites, balloons and birds "
-            "three times as often as excavators, and generated spans with poles of 4–35 m whose "
-            "camera looks down at the span), with the appearance randomisation above (hue rotation, "
-            "grey, resampling, JPEG, zoom-out), so that a machine is learned by its shape rather "
-            f"than the twin's paint. It ran **{r.get('step')} steps** in "
-            f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on one thread of {cpu()} "
-            "(shared with other work). `make models` runs both stages "
-            "(`models.train.all` stages `detector`, `detector_ft`).\n")
-
-
 def detector_card(r: dict, e2e: dict | None = None) -> str:
     c = r["config"]
     L = [f"# twdet-s — bundled detector (v{version(r)})\n", prelim(r),
@@ -158,12 +140,11 @@ def detector_card(r: dict, e2e: dict | None = None) -> str:
          f"{TRAIN_SEED} (`sim.dataset.random_scenario`: both bundled spans with jittered camera "
          "pose, random scenery, 1–4 actors of all 10 classes at 10–120 m, random day / dusk / "
          "night-IR, haze, rain, noise, blur, JPEG quality), 4 frames per scene 1.5 s apart, "
-         + (detector_finetune_text(r) if c.get("init_from") else
-            f"512×288: **{c.get('train_frames')} frames**. v0.1 trained 2 992 steps on 800 of these "
-            "frames with flips and gain only; this version resumed it on all of them with the "
-            f"augmentation above. Training ran **{r.get('step')} steps** in all "
-            f"(schedule length {c.get('total_steps')}) in **{f((r.get('train_seconds') or 0) / 60, 1)} "
-            f"min** on one thread of {cpu()} (shared with other work).\n"),
+         f"512×288: **{c.get('train_frames')} frames**. v0.1 trained 2 992 steps on 800 of these "
+         "frames with flips and gain only; this version resumed it on all of them with the "
+         f"augmentation above. Training ran **{r.get('step')} steps** in all "
+         f"(schedule length {c.get('total_steps')}) in **{f((r.get('train_seconds') or 0) / 60, 1)} "
+         f"min** on one thread of {cpu()} (shared with other work).\n",
          "## Held-out scores (through the pipeline's Detector runner, score threshold 0.05)\n"
          f"`heldout`: random scenes of seed {HELDOUT_SEED} (never trained on); `named`: the "
          f"bundled scenarios {', '.join(NAMED_HELDOUT)} rendered with seed {NAMED_SEED}, 6 "
