@@ -252,6 +252,27 @@ class StageTimer:
         return self.ms
 
 
+Fork = Callable[[Callable[[], Any]], Callable[[], Any]]
+"""Starts a call elsewhere and returns the function that waits for its value (Perception.infer)."""
+
+
+@dataclass
+class Inference:
+    """What the models made of one frame (Perception.infer), all Perception.finish needs.
+
+    ``stage_ms``: "detect" and "depth", each its own call's time, and "inference", the wall time
+    of the whole model stage (less than their sum when they ran side by side)."""
+
+    frame: Frame
+    boxes: list[DetectionInput]
+    oracle_boxes: bool
+    capped: bool
+    depth: Any | None
+    """The depth model's output (``values``, ``kind``), None without a model or with oracle depth."""
+    oracle_depth: np.ndarray | None
+    stage_ms: dict[str, float]
+
+
 class DetectorRunner(Protocol):
     """What Perception needs of a detector (pipeline.detector.Detector, or a test's fake): each
     detection has ``box``, ``class_name``, ``hazard``, ``score``, ``height_m`` and
@@ -330,16 +351,73 @@ class Perception:
     def process(self, frame: Frame, *, boxes: list[DetectionInput] | None = None,
                 depth: np.ndarray | None = None) -> FrameResult:
         """Run every stage on ``frame``. ``boxes`` / ``depth`` (metric, planar, NaN unknown)
-        replace the detector / depth model (oracle evaluation)."""
+        replace the detector / depth model (oracle evaluation). The same as
+        ``finish(infer(frame, ...))``, the two halves a pipelined loop runs apart."""
+        return self.finish(self.infer(frame, boxes=boxes, depth=depth))
+
+    def infer(self, frame: Frame, *, boxes: list[DetectionInput] | None = None,
+              depth: np.ndarray | None = None, fork: Fork | None = None) -> Inference:
+        """The model stages of ``frame``: the detector (unless ``boxes``) and the depth network
+        (unless ``depth``). They read the image only and touch no state of this object, so the
+        inference of one frame may run while ``finish`` runs on the frame before it.
+
+        ``fork``: a function that starts a call elsewhere and returns the function that waits for
+        its value (or raises its exception). Given one, the depth network runs through it beside
+        the detector; without it the two run one after the other. pipeline/ starts no thread of
+        its own. Should the detector fail, the depth call is still waited for, so no model call of
+        this frame is left running."""
+        clock = self.clock
+        t_start = clock()
+        image = frame.image
+        ms: dict[str, float] = {}
+        run_detector = boxes is None and self.detector is not None
+        run_depth = depth is None and self.depth_model is not None
+
+        def depth_call() -> Any:
+            t0 = clock()
+            out = self.depth_model.predict(image)
+            ms["depth"] = (clock() - t0) * 1e3
+            return out
+
+        join = fork(depth_call) if fork is not None and run_depth and run_detector else None
+        detections, capped = boxes, False
+        try:
+            if boxes is None:
+                t0 = clock()
+                detections = self._detect(image) if self.detector is not None else []
+                capped = bool(getattr(self.detector, "capped", 0))   # more than models.max_objects
+                ms["detect"] = (clock() - t0) * 1e3
+        except BaseException:
+            if join is not None:
+                try:
+                    join()
+                except BaseException:   # noqa: BLE001 - the detector's failure is the one raised
+                    pass
+            raise
+        depth_output = None
+        if join is not None:
+            depth_output = join()
+        elif run_depth:
+            depth_output = depth_call()
+        ordered = {k: ms[k] for k in ("detect", "depth") if k in ms}
+        ordered["inference"] = (clock() - t_start) * 1e3
+        return Inference(frame, detections, boxes is not None, capped, depth_output,
+                         None if depth is None else depth, ordered)
+
+    def finish(self, inference: Inference) -> FrameResult:
+        """Every stage after the models, on ``inference`` (``infer``'s, of this Perception):
+        site structures, anchoring, the camera-motion check, the objects and the tracks. Frames
+        must be finished in capture order: the tracker and the motion check carry state."""
         timer = StageTimer(self.clock)
         faults: list[str] = []
+        frame = inference.frame
         image = frame.image
+        boxes = inference.boxes
+        depth = inference.oracle_depth
 
         suppressed: list[dict[str, Any]] = []
-        if boxes is None:
-            boxes = self._detect(image) if self.detector is not None else []
-            timer.lap("detect")
-            if getattr(self.detector, "capped", 0):   # more than models.max_objects this frame
+        if not inference.oracle_boxes:
+            if inference.capped:
                 faults.append("DETECTIONS_CAPPED")
             boxes, suppressed = self._site_structures(boxes)
         timer.reset()
@@ -348,9 +426,8 @@ class Perception:
         anchor_result = None
         if depth is not None:
             metric = np.asarray(depth, dtype=np.float64)
-        elif self.depth_model is not None:
-            out = self.depth_model.predict(image)
-            timer.lap("depth")
+        elif inference.depth is not None:
+            out = inference.depth
             anchor_result = anchor(out.values, self.background, [b.box for b in boxes],
                                    metric=(out.kind == "metric"),
                                    min_inlier_fraction=self.settings.min_anchor_inliers)
@@ -390,7 +467,9 @@ class Perception:
             if tr.measured and tr.detection is not None:
                 objects[index[tr.detection]].track_id = tr.track_id
         timer.lap("track")
-        stage = timer.total()
+        finished = timer.total()
+        stage = {**inference.stage_ms, **finished}
+        stage["total"] = inference.stage_ms.get("inference", 0.0) + finished["total"]
         self._frames += 1
         return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults,
                            suppressed)

@@ -14,7 +14,8 @@ from .alarm_policy import AlarmPolicy
 from .clearance import Thresholds
 from .events import AlarmEvent, Level
 from .frame import Frame
-from .perception import FrameResult, HazardClass, Perception, PerceptionSettings, alarm_inputs, truth_detections
+from .perception import (Fork, FrameResult, HazardClass, Inference, Perception, PerceptionSettings, alarm_inputs,
+                         truth_detections)
 from .unit_config import AlarmSection
 
 
@@ -59,6 +60,14 @@ class UnitStep:
         self.perception.settings = PerceptionSettings(k_sigma=alarm.k_sigma)
 
     def step(self, frame: Frame) -> StepOutput:
+        """The whole step of one frame: ``finish(infer(frame))``."""
+        return self.finish(self.infer(frame))
+
+    def infer(self, frame: Frame, fork: Fork | None = None) -> Inference:
+        """The model half of a frame's step (Perception.infer; ``fork`` lets the depth network
+        run beside the detector). It touches no state that ``finish`` uses, except on the very
+        first frame, whose image becomes the camera-motion reference before anything else runs,
+        so a pipelined loop may run it for frame N+1 while ``finish`` runs for frame N."""
         if not self._reference_set:
             self.perception.set_motion_reference(frame.image)
             self._reference_set = True
@@ -66,7 +75,13 @@ class UnitStep:
         depth = frame.depth if self.oracle_depth else None
         if self.oracle_depth and depth is None:
             raise ValueError(f"frame {frame.seq}: --oracle-depth needs a recording with depth/")
-        result = self.perception.process(frame, boxes=boxes, depth=depth)
+        return self.perception.infer(frame, boxes=boxes, depth=depth, fork=fork)
+
+    def finish(self, inference: Inference) -> StepOutput:
+        """The rest of the frame's step: perception after the models, then the alarm policy.
+        Frames must be finished in capture order."""
+        frame = inference.frame
+        result = self.perception.finish(inference)
         # Alarmability is the tracker's: a track once measured as an alarmable hazard stays so
         # until it leaves the view, whatever its votes drift to (docs/alarms.md, class drift).
         conditions = [c for c, fault in UNIT_CONDITION_FAULTS if fault in result.faults]
