@@ -381,7 +381,7 @@ def test_a_model_that_fails_at_run_time_is_model_failed_and_warning_on_modbus(tm
         return None if rr.isError() else rr.registers[0]
 
     perception = daemon.processor.perception
-    working = perception.process
+    working = perception.infer
     try:
         assert wait_for(lambda: daemon.state()["source"]["frames"] > 5, 20)
         assert read(level_reg) == 0
@@ -389,18 +389,46 @@ def test_a_model_that_fails_at_run_time_is_model_failed_and_warning_on_modbus(tm
         def broken(*a, **kw):
             raise RuntimeError("onnxruntime: invalid output shape")
 
-        perception.process = broken
+        perception.infer = broken   # raises on the daemon's model worker
         assert wait_for(lambda: read(level_reg) == int(Level.WARNING), 15), "WARNING on Modbus 30003"
         assert wait_for(lambda: (read(status_reg) or 0) & (1 << rm.StatusBit.MODEL_FAILED), 10)
         st = daemon.state()
         assert "MODEL_FAILED" in st["faults"] and st["unit_level_name"] == "WARNING"
-        perception.process = working
+        perception.infer = working
         assert wait_for(lambda: read(level_reg) == 0, 20), "cleared clear_s after frames resume"
         assert wait_for(lambda: not (read(status_reg) or 0) & (1 << rm.StatusBit.MODEL_FAILED), 10)
         assert runner.is_alive()
     finally:
-        perception.process = working
+        perception.infer = working
         client.close()
         daemon.stop_event.set()
         runner.join(timeout=10)
     assert not runner.is_alive()
+
+
+def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_unit(tmp_path, short_recording):
+    """The two-stage loop (firmware_host/unit/pipelined.py) in the daemon: a recording replayed
+    as fast as it goes reaches the end with every frame processed once, in capture order (the
+    objects messages), and stopping ends the model workers."""
+    import threading
+
+    from comms.config_store import ConfigStore
+    from firmware_host.unit.daemon import Daemon
+
+    cfg = unit_toml(tmp_path, short_recording)
+    daemon = Daemon(ConfigStore(cfg), oracle_boxes=True, oracle_depth=True, notify=lambda *a: True)
+    assert daemon.overlap
+    seen = []
+    publish = daemon.bus.publish
+
+    def spy(topic, payload, **kw):
+        if topic == "objects":
+            seen.append(payload["seq"])
+        return publish(topic, payload, **kw)
+
+    daemon.bus.publish = spy
+    daemon.exit_at_end = True
+    assert daemon.run() == 0
+    assert seen == list(range(1, 61))
+    assert daemon.health.snapshot()["frames"] == 60
+    assert not [t for t in threading.enumerate() if t.name.startswith("towerwatch-") and t.is_alive()]

@@ -14,6 +14,7 @@ import numpy as np
 
 from comms.config_store import ConfigStore
 from firmware_host.unit.annotate import annotate, distance_chart
+from firmware_host.unit.pipelined import PipelinedStep
 from firmware_host.unit.processing import UnitProcessor, load_models
 from pipeline.schema import ConfigError
 from pipeline.site import load_site_text
@@ -74,17 +75,22 @@ def run(args: argparse.Namespace) -> int:
 
 
 def replay(rec: Recording, proc: UnitProcessor, out: Path, *, max_frames: int | None = None,
-           video: bool = True, progress=None) -> dict:
-    """``progress(i, n)``: called after each frame (i done of n)."""
+           video: bool = True, progress=None, overlap: bool = True) -> dict:
+    """``progress(i, n)``: called after each frame (i done of n). The frames go through the
+    daemon's two-stage loop (firmware_host/unit/pipelined.py; ``overlap=False``: one at a time),
+    which gives the serial step's results in the serial order; a frame whose step raises stops
+    the replay with that error, as it always has."""
     writer = None
     total = min(len(rec.frame_index), max_frames) if max_frames else len(rec.frame_index)
     times, dist, sigma, true_d = [], [], [], []
     n_frames, n_events = 0, 0
     levels_seen: dict[str, int] = {}
     t_start = time.perf_counter()
-    with open(out / "results.jsonl", "w") as rf, open(out / "events.jsonl", "w") as ef:
-        for frame in rec.frames(with_depth=proc.oracle_depth, with_truth=True, stop=max_frames):
-            step = proc.step(frame)
+    with open(out / "results.jsonl", "w") as rf, open(out / "events.jsonl", "w") as ef, \
+            PipelinedStep(proc, overlap=overlap) as pipe:
+        frames = rec.frames(with_depth=proc.oracle_depth, with_truth=True, stop=max_frames)
+        for stepped in _stepped(pipe, frames):
+            frame, step = stepped.frame, stepped.value()
             r = step.result
             row = r.as_dict()
             row["unit_level"] = step.unit_level.name
@@ -124,6 +130,13 @@ def replay(rec: Recording, proc: UnitProcessor, out: Path, *, max_frames: int | 
             "files": {k: str(out / v) for k, v in (("results", "results.jsonl"), ("events", "events.jsonl"),
                                                   ("video", "annotated.mp4"), ("chart", "distance.png"))
                       if (out / v).exists()}}
+
+
+def _stepped(pipe: PipelinedStep, frames):
+    """Every frame of ``frames`` through ``pipe``, in order (one in flight at a time)."""
+    for frame in frames:
+        yield from pipe.push(frame)
+    yield from pipe.drain()
 
 
 def _true_nearest(truth: dict | None) -> float:

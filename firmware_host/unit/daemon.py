@@ -1,7 +1,9 @@
 """The unit's host process (docs/architecture.md §2); `towerwatch run` (commands/run.py) starts it.
 
 capture thread (the source) → bounded queue → this loop: perception + alarm policy → bus (outbox
-first for events, then Zenoh / Modbus) and the IO board. Faults are states that go out on every
+first for events, then Zenoh / Modbus) and the IO board. The loop runs the step as two stages
+(pipelined.py): the models of the next frame on a worker while this thread finishes the frame
+before it, frames and alarms in capture order. Faults are states that go out on every
 link; the loop keeps alarming on whatever still works. systemd: READY=1 once models and links
 are up, WATCHDOG=1 from this loop only, STATUS= with fps and state, STOPPING=1 on the way out.
 """
@@ -27,6 +29,7 @@ from pipeline.unit_config import UnitConfig
 from . import sdnotify
 from .annotate import annotate
 from .health import Health, status_line
+from .pipelined import CLOSE_TIMEOUT_S, PipelinedStep, Stepped
 from .processing import UnitProcessor, load_models
 from .sources import make_source
 
@@ -57,7 +60,7 @@ class Daemon:
     def __init__(self, store: ConfigStore, *, source_uri: str | None = None, fast: bool = False,
                  oracle_boxes: bool = False, oracle_depth: bool = False,
                  dai_factory: Callable[[], Any] | None = None,
-                 notify: Callable[..., bool] = sdnotify.notify):
+                 notify: Callable[..., bool] = sdnotify.notify, overlap: bool = True):
         self.store = store
         self.notify = notify
         cfg = store.config
@@ -93,6 +96,8 @@ class Daemon:
         self._last_event: tuple[int | None, float | None] = (None, None)
         self._snapshots = store.state_dir / "snapshots"
         self.exit_at_end = False
+        self.overlap = overlap   # the two-stage loop (pipelined.py); False: one frame at a time
+        self.pipeline: PipelinedStep | None = None
         # what _on_config_change would refuse is refused before the save (issue 15): the policy's
         # thresholds for every class it may meet, the detector manifest's classes included
         store.add_check(self._check_config, "alarm policy")
@@ -182,30 +187,44 @@ class Daemon:
         for q in self.store.quarantined():
             log.warning("CONFIG_QUARANTINED: %s (clear: towerwatch config clear-quarantine)", q.reason)
         last_status = 0.0
+        self.pipeline = pipe = PipelinedStep(self.processor, overlap=self.overlap)
         try:
             while not self.stop_event.is_set():
                 self.watchdog.kick()
-                frame = self.source.read(timeout=0.5)
-                t_read = time.monotonic()
+                # with a frame in flight, only a frame already waiting is taken: the one in
+                # flight never waits for its successor to arrive
+                frame = self.source.read(timeout=0.0 if pipe.pending else 0.5)
                 if frame is None:
+                    for done in pipe.drain():
+                        self._process(done)
                     if self.source.status().ended and self.exit_at_end:
                         break
                     continue
-                self._process(frame, t_read)
+                for done in pipe.push(frame, time.monotonic()):
+                    self._process(done)
                 if time.monotonic() - last_status > 2.0:
                     last_status = time.monotonic()
                     self.notify(f"STATUS={status_line(self.health.snapshot(), tuple(sorted(self.unit_faults())))}")
         finally:
-            self.shutdown()
+            try:   # the frame still in flight goes out too, unless its models hang
+                for done in pipe.drain(timeout=CLOSE_TIMEOUT_S):
+                    self._process(done)
+            except Exception:  # noqa: BLE001 - shutting down whatever happens
+                log.exception("finishing the last frame failed")
+            finally:
+                pipe.close(CLOSE_TIMEOUT_S)
+                self.shutdown()
         return 0
 
-    def _process(self, frame, t_read: float) -> None:
+    def _process(self, done: Stepped) -> None:
+        frame, t_read = done.frame, done.tag
         blind = False
-        try:
-            step = self.processor.step(frame)
+        if done.error is None:
+            step = done.output
             self.faults.discard(Fault.MODEL_FAILED)
-        except Exception:  # a model that fails at run time is a fault, not a crash
-            log.exception("processing frame %d failed", frame.seq)
+        else:  # a model that fails at run time is a fault, not a crash
+            err = done.error
+            log.error("processing frame %d failed", frame.seq, exc_info=(type(err), err, err.__traceback__))
             self.faults.add(Fault.MODEL_FAILED)
             try:   # blind: every level held, the unit at least WARNING (docs/alarms.md §2.10)
                 step, blind = self.processor.blind(frame), True
