@@ -59,6 +59,15 @@ def _check_figures(r: dict) -> None:
     lat = r["latency_ms"]
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p99"] >= lat["p50"] > 0
     assert r["peak_rss_mb"] > 0
+    # the overlapped loop's figures on top, the serial loop's beside them, every pass with its load
+    ser = r["serial"]
+    for k in ("fps", "outside_inference_share", "stages_ms", "speedup_vs_baseline", "latency_ms"):
+        assert k in ser, k
+    assert ser["fps"] > 0 and 0.0 <= ser["outside_inference_share"] <= 1.0
+    assert {"objects", "total"} <= set(ser["stages_ms"])
+    assert [p["mode"] for p in r["passes"]] == ["serial", "overlapped"]
+    assert all(p["frames"] == r["frames"] for p in r["passes"])
+    assert r["identical_to_serial"] is True, "the overlapped loop's results differ from the serial loop's"
 
 
 def test_bench_json_without_depth_uses_the_anchored_model_depth(recordings, capsys):
@@ -98,8 +107,10 @@ def test_no_models_and_no_depth_is_reported_not_a_crash(recordings, tmp_path):
     assert 'detector = ""' in text and 'depth = ""' in text
     cfg.write_text(text)
     # the bundled config refers to files next to it; keep only keys that need none
-    r = pipeline_figures(str(no_depth), 6, str(cfg), latency=False)
+    r = pipeline_figures(str(no_depth), 6, str(cfg), latency=False, rounds=2)
     assert r["frames"] > 0
+    assert [p["mode"] for p in r["passes"]] == ["serial", "overlapped", "serial", "overlapped"]
+    assert r["identical_to_serial"] is True
     assert "no depth" in r["inputs"] and "bundled" not in r["inputs"]
     assert r["baseline"]["fps"] is None and r["speedup_vs_baseline"] is None
 

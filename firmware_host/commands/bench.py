@@ -28,6 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recording", help="recording to run the pipeline on (default: render "
                                        "crane_breach at 640x360 into a temporary folder)")
     p.add_argument("--frames", type=int, default=150, help="pipeline frames to time")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="alternating passes: serial, overlapped, repeated this many times (pooled)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="ONNX Runtime intra-op threads per model (default: the config's)")
+    p.add_argument("--latency-speed", type=float, default=1.0,
+                   help="release the frames at this multiple of their recorded rate for the latency figure")
     p.add_argument("--config", default=None, help="unit config whose models to use (default: bundled)")
     p.add_argument("--geometry-only", action="store_true", help="skip the pipeline figures")
     p.add_argument("--soak-frames", type=int, default=0,
@@ -80,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.geometry_only:
         from .bench_pipeline import pipeline_figures
 
-        result.update(pipeline_figures(args.recording, args.frames, args.config))
+        result.update(pipeline_figures(args.recording, args.frames, args.config, rounds=args.rounds,
+                                       threads=args.threads, latency_speed=args.latency_speed))
     if args.soak_frames:
         from .bench_pipeline import soak
 
@@ -95,22 +102,39 @@ def run(args: argparse.Namespace) -> int:
             continue
         print(f"  {name:<36} median {fig['median']:9.2f} ms   p90 {fig['p90']:9.2f} ms")
     if "fps" in result:
-        print(f"pipeline on {result['recording']} ({result['frames']} frames, {result['inputs']})")
+        print(f"pipeline on {result['recording']} ({result['frames']} frames, {result['inputs']}; "
+              f"{result['intra_op_threads']} intra-op thread(s) per model)")
+        ser = result["serial"]
+        print(f"  {'':<36} {'overlapped':>22}   {'serial':>22}")
         for name, fig in result["stages_ms"].items():
-            print(f"  {name:<36} median {fig['median']:9.2f} ms   p90 {fig['p90']:9.2f} ms")
-        print(f"  frames/s {result['fps']:.1f}; outside inference {100 * result['outside_inference_share']:.0f} % "
-              f"of frame time")
+            s_fig = ser["stages_ms"].get(name, {"median": float("nan"), "p90": float("nan")})
+            print(f"  {name:<36} {fig['median']:9.2f} / {fig['p90']:7.2f} ms   "
+                  f"{s_fig['median']:9.2f} / {s_fig['p90']:7.2f} ms   (median / p90)")
+        for name in ser["stages_ms"]:
+            if name not in result["stages_ms"]:
+                s_fig = ser["stages_ms"][name]
+                print(f"  {name:<36} {'':>22}   {s_fig['median']:9.2f} / {s_fig['p90']:7.2f} ms")
+        print(f"  frames/s {result['fps']:.1f} overlapped, {ser['fps']:.1f} serial; outside inference "
+              f"{100 * result['outside_inference_share']:.0f} % / {100 * ser['outside_inference_share']:.0f} % "
+              f"of the frame period; results identical to serial: {result['identical_to_serial']}")
         b = result["baseline"]
         if b["fps"]:
             print(f"  baseline {b['name']} ({b['depth_input']}): {b['fps']:.1f} frames/s with its depth stages, "
                   f"{b['geometry_only_fps']:.1f} geometry only; speed-up {result['speedup_vs_baseline']:.1f}x "
-                  f"({result['speedup_vs_baseline_geometry_only']:.1f}x geometry only)")
+                  f"overlapped, {ser['speedup_vs_baseline']:.1f}x serial")
         else:
             print(f"  baseline {b['name']}: no usable depth, not measured")
-        lat = result.get("latency_ms")
-        if lat and lat["n"]:
-            print(f"  capture -> bus: p50 {lat['p50']:.0f} ms, p99 {lat['p99']:.0f} ms over {lat['n']} frames "
-                  f"({lat['dropped']} dropped; {lat['clock']})")
+        for label, fig in (("overlapped", result), ("serial", ser)):
+            lat = fig.get("latency_ms")
+            if lat and lat["n"]:
+                print(f"  capture -> bus ({label}): p50 {lat['p50']:.0f} ms, p99 {lat['p99']:.0f} ms over "
+                      f"{lat['n']} frames ({lat['dropped']} dropped; {lat['clock']})")
+        for ps in result["passes"]:
+            la = " ".join(f"{v:.2f}" for v in (ps["loadavg"][0] or [])[:1] + (ps["loadavg"][1] or [])[:1])
+            st = ps["stages_ms_median"]
+            print(f"  pass {ps['round']} {ps['mode']:<10} load {la:<10} {ps['fps']:5.1f} frames/s, outside "
+                  f"inference {100 * (ps['outside_inference_share'] or 0):3.0f} %, objects "
+                  f"{st.get('objects', float('nan')):5.1f} ms, identical {ps['identical_to_serial']}")
     if "soak" in result:
         sk = result["soak"]
         print(f"soak: {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "

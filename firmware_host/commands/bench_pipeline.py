@@ -1,14 +1,31 @@
 """Pipeline figures of `towerwatch bench`: per-stage times, frames/s, the share of frame time
 outside model inference, the naive full-frame pseudo-LiDAR baseline for the speed ratio, and the
-capture-to-alarm latency through a real comms Bus."""
+capture-to-alarm latency through a real comms Bus.
+
+Each figure is measured for the unit's two-stage loop ("overlapped": firmware_host/unit/
+pipelined.py, the models of frame N+1 running while frame N finishes) and for the serial loop
+(one frame at a time, models one after the other) in the same process, in alternating passes
+over the same frames (serial, overlapped, serial, ... ``rounds`` times), with the load average
+noted at each pass, because these machines are shared and noisy. Every pass starts a fresh unit
+on the same models and checks that its results and alarm events equal the first serial pass's.
+
+Definitions (README, performance): a pass steps the frames back to back; its frame period is the
+loop's time per frame handed out, not counting fetching the frame from the recording (a live
+source decodes on its own thread); ``fps`` = 1000 / median period; ``outside_inference_share`` =
+1 − median inference wall time / median period, the part of the frame period that the models do
+not cover (serial: ≈ everything after the models; overlapped: the time the model worker waits
+for the rest of the loop)."""
 from __future__ import annotations
 
 import gc
+import hashlib
+import json
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +37,7 @@ from comms.config_store import ConfigStore
 from comms.link import Link
 from comms.messages import ObjectsMessage
 from comms.outbox import Outbox
+from firmware_host.unit.pipelined import PipelinedStep
 from firmware_host.unit.processing import UnitProcessor, load_models
 from pipeline.camera import Camera
 from pipeline.site import Site, load_site_text
@@ -28,7 +46,7 @@ from storage.recording import Recording
 
 from .config import DEFAULT_CONFIG
 
-INFERENCE_STAGES = ("detect", "depth")
+MODES = ("serial", "overlapped")
 BASELINE_FRAMES = 20
 BASELINE_MAX_RANGE_M = 600.0   # a pseudo-LiDAR keeps what a LiDAR would see; the anchored fit
                                # puts sky pixels kilometres away
@@ -64,13 +82,18 @@ def _recording(path: str | None, tmp: Path) -> Path:
 class _Processors:
     """Builds UnitProcessors with the same models for the timed run and the latency run."""
 
-    def __init__(self, rec: Recording, rec_path: Path, config: str | None, state_dir: Path):
+    def __init__(self, rec: Recording, rec_path: Path, config: str | None, state_dir: Path,
+                 threads: int | None = None):
         self.config_path = Path(config or DEFAULT_CONFIG).resolve()
         self.store = ConfigStore(self.config_path, state_dir=state_dir)
         self.site = load_site_text(rec.site_text, str(rec_path / "site.toml"))
         self.rec = rec
+        section = self.store.config.models
+        if threads:
+            section = replace(section, intra_op_threads=threads)
+        self.threads = section.intra_op_threads
         try:
-            models = load_models(self.store.config.models, self.store.resolve)
+            models = load_models(section, self.store.resolve)
         except Exception as exc:  # noqa: BLE001 - reported, the bench goes on with oracle inputs
             models, self.why = None, str(exc)
         else:
@@ -102,58 +125,168 @@ class _Processors:
 
 
 def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
-                     latency: bool = True) -> dict:
+                     latency: bool = True, rounds: int = 1, threads: int | None = None,
+                     latency_speed: float = 1.0) -> dict:
+    """The overlapped loop's figures at the top level, the serial loop's under ``serial``, and
+    every pass under ``passes`` (mode, round, load average, its own figures)."""
     with tempfile.TemporaryDirectory(prefix="towerwatch-bench-") as tmp:
         rec_path = _recording(recording, Path(tmp))
         rec = Recording(rec_path)
-        procs = _Processors(rec, rec_path, config, Path(tmp) / "state")
-        proc = procs.make()
-        site = procs.site
+        procs = _Processors(rec, rec_path, config, Path(tmp) / "state", threads)
         # the part of the recording with the hazard in view and working, where the work is
         seqs = [e.seq for e in rec.frame_index]
         busy = [q for q in seqs if any(o.get("visible") for o in rec.truth_by_seq.get(q, {}).get("objects", []))]
         picked = (busy or seqs)[-frames:]
-        wanted = set(picked)
-        stages: dict[str, list[float]] = {}
-        wall = []
-        baseline = _Baseline(site, rec.size)
-        n_picked = 0
+        baseline = _Baseline(procs.site, rec.size)
+        passes: list[dict[str, Any]] = []
+        reference = None
+        for rnd in range(max(1, rounds)):
+            for mode in MODES:
+                load_before = _loadavg()
+                proc = procs.make()
+                run = _timed_pass(rec, proc, set(picked), mode == "overlapped",
+                                  baseline if mode == "serial" and rnd == 0 else None)
+                del proc
+                gc.collect()
+                if reference is None:
+                    reference = run["digest"]
+                run["identical_to_serial"] = run["digest"] == reference
+                if latency:
+                    run["latency"] = capture_to_bus_latency(rec, procs.make(), picked,
+                                                            Path(tmp) / f"latency-{rnd}-{mode}",
+                                                            speed=latency_speed, overlap=mode == "overlapped")
+                    gc.collect()
+                run.update(mode=mode, round=rnd + 1, loadavg=[load_before, _loadavg()])
+                passes.append(run)
+        base = baseline.figures()
+        figures = {mode: _mode_figures([r for r in passes if r["mode"] == mode], base, latency) for mode in MODES}
+        result = {
+            "recording": str(rec_path) if recording else "crane_breach (rendered, 640x360)",
+            "frames": figures["overlapped"]["frames"],
+            "inputs": procs.inputs,
+            "intra_op_threads": procs.threads,
+            "loop": "overlapped (two-stage: models of frame N+1 while frame N finishes; depth beside the detector)",
+            **{k: v for k, v in figures["overlapped"].items() if k != "frames"},
+            "baseline": base,
+            "serial": figures["serial"],
+            "identical_to_serial": all(r["identical_to_serial"] for r in passes),
+            "passes": [_pass_summary(r, base) for r in passes],
+            "definitions": {
+                "fps": "1000 / median frame period, frames back to back (fetching the frame not counted)",
+                "outside_inference_share": "1 - median model-stage wall time / median frame period",
+                "latency_ms": f"capture -> last message handed to the links, frames released at {latency_speed:g}x "
+                              "their recorded times, newest taken, older dropped",
+            },
+        }
+        return result
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except (OSError, ValueError):
+        return None
+
+
+def _digest_update(h, out) -> None:
+    """A frame's result (every field but the timings) and its alarm events into ``h``."""
+    row = out.result.as_dict()
+    row.pop("stage_ms", None)
+    row["unit_level"] = out.unit_level.name
+    h.update(json.dumps(row, sort_keys=True).encode())
+    for ev in out.events:
+        h.update(json.dumps(ev.to_dict(), sort_keys=True).encode())
+
+
+def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: bool,
+                baseline: "_Baseline | None") -> dict[str, Any]:
+    """The wanted frames back to back through the loop (``overlap``: the two-stage one). Each
+    frame's period is the time the loop spent until it was handed out, the frame's fetch from
+    the recording excluded; the bookkeeping here runs outside the periods."""
+    period: list[float] = []
+    stages: dict[str, list[float]] = {}
+    h = hashlib.sha256()
+    n = 0
+
+    def take(done_list, ms: float) -> None:
+        nonlocal n
+        for i, done in enumerate(done_list):
+            out = done.value()
+            n += 1
+            period.append(ms if i == 0 else 0.0)
+            for k, v in out.result.stage_ms.items():
+                stages.setdefault(k, []).append(v)
+            if not overlap:
+                stages.setdefault("policy+glue", []).append(ms - out.result.stage_ms.get("total", 0.0))
+            _digest_update(h, out)
+            if baseline is not None and baseline.n < BASELINE_FRAMES:
+                baseline.frame(done.frame, out, proc.oracle_depth)
+
+    with PipelinedStep(proc, overlap=overlap) as pipe:
         # streamed: the bench must not hold frames in memory
         for f in rec.frames(with_depth=proc.oracle_depth):
             if f.seq not in wanted:
                 continue
-            n_picked += 1
             t0 = time.perf_counter()
-            out = proc.step(f)
-            wall.append((time.perf_counter() - t0) * 1e3)
-            for k, v in out.result.stage_ms.items():
-                stages.setdefault(k, []).append(v)
-            if baseline.n < BASELINE_FRAMES:
-                baseline.frame(f, out, proc.oracle_depth)
-            del f, out
-        stages["policy+glue"] = [w - t for w, t in zip(wall, stages.get("total", []))]
-        total = statistics.median(wall) if wall else float("nan")
-        inference = sum(statistics.median(stages[k]) for k in INFERENCE_STAGES if k in stages)
-        fps = 1000.0 / total if wall else 0.0
-        base = baseline.figures()
-        result = {
-            "recording": str(rec_path) if recording else "crane_breach (rendered, 640x360)",
-            "frames": n_picked,
-            "inputs": procs.inputs,
-            "fps": fps,
-            "frame_ms": _stats(wall),
-            "stages_ms": {k: _stats(v) for k, v in stages.items()},
-            "outside_inference_share": (total - inference) / total if wall and total > 0 else None,
-            "baseline": base,
-            "speedup_vs_baseline": fps / base["fps"] if base["fps"] else None,
-            "speedup_vs_baseline_geometry_only": (fps / base["geometry_only_fps"]
-                                                  if base["geometry_only_fps"] else None),
-        }
-        if latency:
-            del proc, baseline          # the latency run gets a fresh unit; free the timed one's state
-            gc.collect()
-            result["latency_ms"] = capture_to_bus_latency(rec, procs.make(), picked, Path(tmp) / "latency")
-        return result
+            done = pipe.push(f)
+            ms = (time.perf_counter() - t0) * 1e3
+            del f
+            take(done, ms)
+            del done
+        t0 = time.perf_counter()
+        done = pipe.drain()
+        take(done, (time.perf_counter() - t0) * 1e3)
+    return {"period_ms": period, "stages": stages, "frames": n, "digest": h.hexdigest()}
+
+
+def _mode_figures(runs: list[dict[str, Any]], base: dict[str, Any], latency: bool) -> dict[str, Any]:
+    """One mode's figures over all its passes (their frames pooled)."""
+    period = [v for r in runs for v in r["period_ms"]]
+    stages: dict[str, list[float]] = {}
+    for r in runs:
+        for k, v in r["stages"].items():
+            stages.setdefault(k, []).extend(v)
+    fig = _frame_figures(period, stages, base)
+    fig["frames"] = sum(r["frames"] for r in runs) // max(1, len(runs))
+    fig["passes"] = len(runs)
+    fig["stages_ms"] = {k: _stats(v) for k, v in stages.items()}
+    if latency:
+        lat = [v for r in runs for v in r["latency"]["values"]]
+        alarm = [v for r in runs for v in r["latency"]["alarm_values"]]
+        fig["latency_ms"] = {**_percentiles(lat), "alarm": _percentiles(alarm),
+                             "frames": sum(r["latency"]["frames"] for r in runs),
+                             "dropped": sum(r["latency"]["dropped"] for r in runs),
+                             "clock": runs[0]["latency"]["clock"]}
+    return fig
+
+
+def _frame_figures(period: list[float], stages: dict[str, list[float]], base: dict[str, Any]) -> dict[str, Any]:
+    total = statistics.median(period) if period else float("nan")
+    inference = statistics.median(stages["inference"]) if stages.get("inference") else 0.0
+    fps = 1000.0 / total if period and total > 0 else 0.0
+    return {
+        "fps": fps,
+        "frame_ms": _stats(period),
+        "outside_inference_share": (max(0.0, total - inference) / total if period and total > 0 else None),
+        "speedup_vs_baseline": fps / base["fps"] if base["fps"] else None,
+        "speedup_vs_baseline_geometry_only": (fps / base["geometry_only_fps"]
+                                              if base["geometry_only_fps"] else None),
+    }
+
+
+def _pass_summary(r: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+    fig = _frame_figures(r["period_ms"], r["stages"], base)
+    med = {k: statistics.median(v) for k, v in r["stages"].items() if v}
+    out = {"mode": r["mode"], "round": r["round"], "loadavg": r["loadavg"], "frames": r["frames"],
+           "fps": fig["fps"], "frame_ms_median": fig["frame_ms"]["median"],
+           "outside_inference_share": fig["outside_inference_share"],
+           "speedup_vs_baseline": fig["speedup_vs_baseline"],
+           "stages_ms_median": {k: med[k] for k in ("detect", "depth", "inference", "anchor", "motion",
+                                                    "objects", "track") if k in med},
+           "identical_to_serial": r["identical_to_serial"]}
+    if "latency" in r:
+        out["latency_ms"] = {k: r["latency"][k] for k in ("p50", "p99", "n", "dropped")}
+    return out
 
 
 class _Baseline:
@@ -258,14 +391,16 @@ class _InProcessLink(Link):
 
 
 def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int], state_dir: Path,
-                           speed: float = 1.0) -> dict[str, Any]:
+                           speed: float = 1.0, overlap: bool = True) -> dict[str, Any]:
     """Capture → alarm on the bus, as a live unit sees it. Frame i is "captured" at its
-    recorded time on a wall clock started with the run (t_i − t_first); the loop takes the newest
-    captured frame (older ones are dropped, as the live sources drop), reads it, runs the real
-    processing step, and hands its alarm events, objects and unit state to a real ``comms.Bus``
-    (SQLite outbox, store-before-send) with an in-process link. Latency = when the link got the
-    frame's last message − the frame's capture instant; ``alarm`` is the same for the frames
-    that raised an alarm event."""
+    recorded time on a wall clock started with the run (t_i − t_first); the loop works as the
+    daemon's does (daemon.py, pipelined.py): with no frame in flight it waits for the next
+    capture; with one in flight it takes a frame only if one is already captured (the newest;
+    older ones are dropped, as the live sources drop) and otherwise finishes the one in flight.
+    Each frame's alarm events, objects and unit state go to a real ``comms.Bus`` (SQLite outbox,
+    store-before-send) with an in-process link. Latency = when the link got the frame's last
+    message − the frame's capture instant; ``alarm`` is the same for the frames that raised an
+    alarm event. ``overlap=False``: the serial loop."""
     state_dir.mkdir(parents=True, exist_ok=True)
     link = _InProcessLink()
     bus = Bus([link], Outbox(state_dir / "outbox.sqlite"), tick_s=None)
@@ -273,50 +408,69 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
     entries = {e.seq: e for e in rec.frame_index}
     seqs = [q for q in seqs if q in entries]
     lat, alarm_lat, dropped = [], [], 0
+
+    def publish(done) -> None:
+        frame, t_cap = done.frame, done.tag
+        step = done.value()
+        for ev in step.events:
+            bus.publish("alarm", ev.to_dict())
+        r = step.result
+        bus.publish("objects", ObjectsMessage(frame.seq, frame.t_capture, r.as_dict()["tracks"]).to_dict())
+        d, s, _ = nearest_distance(r)
+        bus.publish("state", {"unit_level": step.unit_level.name, "nearest_m": d, "sigma_m": s})
+        ms = (link.handed[-1][1] - t_cap) * 1e3
+        lat.append(ms)
+        if any(ev.level.name == "ALARM" for ev in step.events):
+            alarm_lat.append(ms)
+        link.handed.clear()
+
+    pipe = PipelinedStep(proc, overlap=overlap)
     try:
         if not seqs:
-            return {**_percentiles([]), "alarm": _percentiles([]), "frames": 0, "dropped": 0}
+            return {**_percentiles([]), "alarm": _percentiles([]), "frames": 0, "dropped": 0,
+                    "values": [], "alarm_values": []}
         t_first = entries[seqs[0]].t
         captured_at = [(entries[q].t - t_first) / speed for q in seqs]
         # warm-up outside the clock: the first step sets the motion reference and warms caches
         first = rec.read_frame(seqs[0], with_depth=proc.oracle_depth)
         if first is not None:
-            proc.step(first)
+            pipe.push(first)
+            for done in pipe.drain():
+                done.value()
+        del first
         start = time.perf_counter()
         i = 1
-        while i < len(seqs):
+        while i < len(seqs) or pipe.pending:
             now = time.perf_counter() - start
-            if captured_at[i] > now:
-                time.sleep(captured_at[i] - now)
-                now = captured_at[i]
-            newest = i
-            while newest + 1 < len(seqs) and captured_at[newest + 1] <= now:
-                newest += 1
-            dropped += newest - i
-            i = newest
-            frame = rec.read_frame(seqs[i], with_depth=proc.oracle_depth)
-            t_cap = start + captured_at[i]
-            i += 1
-            if frame is None:
-                continue
-            step = proc.step(frame)
-            for ev in step.events:
-                bus.publish("alarm", ev.to_dict())
-            r = step.result
-            bus.publish("objects", ObjectsMessage(frame.seq, frame.t_capture, r.as_dict()["tracks"]).to_dict())
-            d, s, _ = nearest_distance(r)
-            bus.publish("state", {"unit_level": step.unit_level.name, "nearest_m": d, "sigma_m": s})
-            ms = (link.handed[-1][1] - t_cap) * 1e3
-            lat.append(ms)
-            if any(ev.level.name == "ALARM" for ev in step.events):
-                alarm_lat.append(ms)
-            link.handed.clear()
-            del frame, step, r
+            if i < len(seqs) and (captured_at[i] <= now or not pipe.pending):
+                if captured_at[i] > now:
+                    time.sleep(captured_at[i] - now)
+                    now = captured_at[i]
+                newest = i
+                while newest + 1 < len(seqs) and captured_at[newest + 1] <= now:
+                    newest += 1
+                dropped += newest - i
+                i = newest
+                frame = rec.read_frame(seqs[i], with_depth=proc.oracle_depth)
+                t_cap = start + captured_at[i]
+                i += 1
+                if frame is None:
+                    continue
+                for done in pipe.push(frame, t_cap):
+                    publish(done)
+                del frame
+            else:
+                for done in pipe.drain():
+                    publish(done)
     finally:
+        pipe.close()
         bus.stop()
         bus.outbox.close()
     return {**_percentiles(lat), "alarm": _percentiles(alarm_lat), "frames": len(lat), "dropped": dropped,
-            "clock": f"recorded frame times at {speed:g}x, newest frame taken, older dropped"}
+            "clock": f"recorded frame times at {speed:g}x, newest frame taken, older dropped",
+            "values": lat, "alarm_values": alarm_lat}
+
+
 def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500) -> dict:
     """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
     as it goes, so a leak shows as a slope (memory must stay flat over a long replay)."""
