@@ -26,7 +26,8 @@ from .finite import finite_or_none
 
 SQRT2 = math.sqrt(2.0)
 PIXEL_SIGMA = 1.5
-"""Default σ (px) of one box edge: labelled or well-trained detector boxes."""
+"""σ (px) of one edge of a labelled box (truth boxes, oracle runs): the mask's pixel quantisation
+and anti-aliasing. A detector's edges err by more; its manifest says by how much (BoxEdgeSigma)."""
 MIN_BOX_PX = 4.0
 """Boxes shorter than this carry no usable height cue (one pixel is a quarter of the height)."""
 MIN_ANY_BOX_PX = 1.0
@@ -138,6 +139,32 @@ class DistanceSensitivity:
 
 
 DEFAULT_DSF = DistanceSensitivity()
+
+
+@dataclass(frozen=True)
+class BoxEdgeSigma:
+    """σ (px) of one box edge: √(floor_px² + (per_height · box height)²).
+
+    A detector's box edges are off by about a pixel on small objects and by a few per cent of the
+    height on large ones (a loose box around a crane's outriggers, a bottom edge in the grass
+    below the tracks). The ground cue turns one pixel at the bottom edge into metres of depth,
+    so its σ must carry the detector's real edge error, measured on recordings it was not
+    trained on (the detector manifest's ``box_edge_sigma``, docs/evaluation.md)."""
+
+    floor_px: float = PIXEL_SIGMA
+    per_height: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.floor_px) and self.floor_px > 0):
+            raise ValueError(f"box edge σ floor must be > 0 px, got {self.floor_px}")
+        if not (math.isfinite(self.per_height) and self.per_height >= 0):
+            raise ValueError(f"box edge σ per_height must be >= 0, got {self.per_height}")
+
+    def px(self, box_height_px: float) -> float:
+        return math.hypot(self.floor_px, self.per_height * max(0.0, float(box_height_px)))
+
+
+LABEL_EDGE_SIGMA = BoxEdgeSigma()
 
 
 def truncated_sides(box, image_size: tuple[int, int], border_px: float = BORDER_PX) -> tuple[str, ...]:
@@ -416,14 +443,15 @@ def fuse(cues: Iterable[Cue] | Mapping[str, Cue], *, reject_sigma: float = REJEC
 def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
            height_head: tuple[float, float] | None = None, fg_depth=None,
            anchor_residual: float = 0.05, bottom_occluded: bool = False,
-           dsf: DistanceSensitivity = DEFAULT_DSF, pixel_sigma: float = PIXEL_SIGMA,
+           dsf: DistanceSensitivity = DEFAULT_DSF, edge_sigma: BoxEdgeSigma = LABEL_EDGE_SIGMA,
            ground_sigma_m: float = 0.05, reject_sigma: float = REJECT_SIGMA,
            network_rel_floor: float = 0.02) -> GcdrResult:
     """All three cues of one detection and their fusion.
 
     ``height_head`` = (H, log σ_H²) from a detector's 3D-height head takes precedence over the
     class height; ``fg_depth`` are the foreground metric depths from lifting (None: no depth
-    model). A box that is unusable as such gives z = NaN with the reason."""
+    model); ``edge_sigma``: the σ of the box's edges (the detector's, or a labelled box's). A box
+    that is unusable as such gives z = NaN with the reason."""
     prior = prior or ClassPrior()
     k = camera.intrinsics
     why = check_box(box, (k.width, k.height), MIN_ANY_BOX_PX)
@@ -431,6 +459,8 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
         cues = {n: invalid(n, why) for n in ("height", "ground", "network")}
         return GcdrResult(math.nan, math.nan, cues, [], {n: why for n in cues},
                           f"object skipped: {why}")
+    x1, y1, x2, y2 = _box(box)
+    pixel_sigma = edge_sigma.px(y2 - y1)
     if height_head is not None:
         h = height_cue(box, camera, height_head[0], log_var=height_head[1],
                        enabled=prior.height_prior, pixel_sigma=pixel_sigma)

@@ -60,6 +60,11 @@ Schema (JSON; every key listed is read, any other key is refused as a typo)::
                         overlapping a better-scoring one of another class by more than this
                         (one machine read as both a crane and a pump truck is one object)
       max_detections  integer >= 1, default 100
+      box_edge_sigma  table, optional: σ (px) of one box edge of this detector, measured on
+                      recordings it was not trained on: √(floor_px² + (per_height · box height)²)
+        floor_px        number > 0, required
+        per_height      number >= 0, required: the part that grows with the box
+                      (absent: 1.5 px, the σ of a labelled box, pipeline/gcdr.py)
       height_head     table, optional: a second output regressing each object's 3D height
         output          text, required: the output's name
         layout          "channels_first" ([1, 2, N]) | "channels_last" ([1, N, 2]); N as in the
@@ -72,6 +77,11 @@ Schema (JSON; every key listed is read, any other key is refused as a typo)::
         name            text, required: e.g. "depth"; shape [1, 1, h, w], [1, h, w] or [h, w]
         kind            "relative_inverse" (MiDaS / Depth Anything) | "metric" (metres), required
         scale           number > 0, default 1: multiplies the raw output (e.g. 0.001 for mm)
+      dsf             table, optional: the distance-sensitivity table of this network's object
+                      depth (pipeline/gcdr.py DistanceSensitivity), measured on recordings
+        edges_m         list of numbers > 0, strictly increasing
+        factors         list of numbers > 0, one more than edges_m
+                      (absent: the placeholder table of pipeline/gcdr.py)
 
     kind "ppcdo"
       points          integer >= 1, required: N, points per object
@@ -183,6 +193,8 @@ class DetectorManifest(_Common):
     max_detections: int
     height_head: HeightHead | None
     agnostic_nms_iou: float | None = None
+    box_edge_sigma: tuple[float, float] | None = None
+    """(floor_px, per_height) of the detector's box-edge σ, or None for the labelled-box default."""
 
 
 @dataclass(frozen=True)
@@ -191,6 +203,8 @@ class DepthManifest(_Common):
     output_name: str
     output_kind: str
     output_scale: float
+    dsf: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    """(edges_m, factors) of the network's distance-sensitivity table, or None for the default."""
 
 
 @dataclass(frozen=True)
@@ -344,6 +358,14 @@ def _detector(root: Node, common: dict[str, Any]) -> DetectorManifest | None:
     iou = root.number("nms_iou", 0.45, min=0, max=1, exclusive_min=True)
     agnostic = root.number("agnostic_nms_iou", None, min=0, max=1, exclusive_min=True)
     max_det = root.integer("max_detections", 100, min=1)
+    edge_ok, edge = True, None
+    enode = root.table("box_edge_sigma", required=False)
+    if enode is not None:
+        floor = enode.number("floor_px", min=0, exclusive_min=True)
+        per = enode.number("per_height", min=0)
+        enode.finish()
+        edge_ok = None not in (floor, per)
+        edge = (float(floor), float(per)) if edge_ok else None
     head: HeightHead | None = None
     head_ok = True
     hnode = root.table("height_head", required=False)
@@ -359,11 +381,11 @@ def _detector(root: Node, common: dict[str, Any]) -> DetectorManifest | None:
             hnode.problems.add(hnode.key_path("output"),
                                f"{h_out!r} is the detections output (output.name); the height "
                                "head must be a separate output")
-    if None in (inp, output, score, iou, max_det) or not head_ok:
+    if None in (inp, output, score, iou, max_det) or not head_ok or not edge_ok:
         return None
     return DetectorManifest(**common, input=inp, output=output, classes=tuple(classes),
                             score_threshold=score, nms_iou=iou, max_detections=max_det,
-                            height_head=head, agnostic_nms_iou=agnostic)
+                            height_head=head, agnostic_nms_iou=agnostic, box_edge_sigma=edge)
 
 
 def _depth(root: Node, common: dict[str, Any]) -> DepthManifest | None:
@@ -373,10 +395,36 @@ def _depth(root: Node, common: dict[str, Any]) -> DepthManifest | None:
     okind = out.string("kind", choices=DEPTH_KINDS)
     scale = out.number("scale", 1.0, min=0, exclusive_min=True)
     out.finish()
-    if None in (inp, name, okind, scale):
+    dsf, dsf_ok = None, True
+    dnode = root.table("dsf", required=False)
+    if dnode is not None:
+        edges = dnode.vector("edges_m", unit="m", min_length=0)
+        factors = dnode.vector("factors", unit="")
+        dnode.finish()
+        dsf_ok = _dsf_ok(dnode, edges, factors)
+        dsf = (tuple(edges), tuple(factors)) if dsf_ok else None
+    if None in (inp, name, okind, scale) or not dsf_ok:
         return None
     return DepthManifest(**common, input=inp, output_name=name, output_kind=okind,
-                         output_scale=scale)
+                         output_scale=scale, dsf=dsf)
+
+
+def _dsf_ok(node: Node, edges: list[float] | None, factors: list[float] | None) -> bool:
+    """The DSF table's own rules (pipeline/gcdr.py DistanceSensitivity), named by key."""
+    if edges is None or factors is None:
+        return False
+    ok = True
+    if any(not e > 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
+        node.problems.add(node.key_path("edges_m"), f"expected positive, strictly increasing depths, got {edges}")
+        ok = False
+    if any(not f > 0 for f in factors):
+        node.problems.add(node.key_path("factors"), f"expected positive factors, got {factors}")
+        ok = False
+    if len(factors) != len(edges) + 1:
+        node.problems.add(node.key_path("factors"),
+                          f"expected {len(edges) + 1} factors (one more than edges_m), got {len(factors)}")
+        ok = False
+    return ok
 
 
 def _ppcdo(root: Node, common: dict[str, Any]) -> PpcdoManifest | None:

@@ -20,8 +20,8 @@ from .camera import Camera
 from .finite import finite_or_none
 from .frame import Frame
 from .events import Level
-from .gcdr import (DEFAULT_DSF, RIGID_EXTENT_FACTOR, ClassPrior, DistanceSensitivity, GcdrResult,
-                   bound_rigid_depth, gate_far_tail, refine,
+from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior,
+                   DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, refine,
                    rescale_points)
 from .distance import DistanceReport
 from .hazard import HazardMeasurement, MeasureRequest, measure_many
@@ -569,7 +569,8 @@ class Perception:
             head = (det.height_m, 2.0 * det.height_log_sigma)
         g = refine(det.box, self.camera, prior=prior, ground=self.site.ground, height_head=head,
                    fg_depth=lifted.depth if lifted is not None and lifted.ok else None,
-                   anchor_residual=residual, dsf=ORACLE_DSF if oracle_depth else DEFAULT_DSF,
+                   anchor_residual=residual, dsf=ORACLE_DSF if oracle_depth else model_dsf(self.depth_model),
+                   edge_sigma=LABEL_EDGE_SIGMA if det.truth_id is not None else detector_edge_sigma(self.detector),
                    network_rel_floor=ORACLE_DEPTH_RESIDUAL if oracle_depth else 0.02)
         res.gcdr = g
         if not g.ok:
@@ -624,6 +625,18 @@ class Perception:
         us, vs = np.meshgrid(np.linspace(x1, x2, FALLBACK_GRID), np.linspace(y1, y2, FALLBACK_GRID))
         uv = np.column_stack([us.ravel(), vs.ravel()])
         return self.camera.unproject(uv, np.full(len(uv), z))
+
+
+def detector_edge_sigma(detector: Any) -> BoxEdgeSigma:
+    """The box-edge σ its manifest states for ``detector``; a labelled box's without one."""
+    spec = getattr(getattr(detector, "manifest", None), "box_edge_sigma", None)
+    return BoxEdgeSigma(*spec) if spec else LABEL_EDGE_SIGMA
+
+
+def model_dsf(depth_model: Any) -> DistanceSensitivity:
+    """The DSF table its manifest states for ``depth_model``; the placeholder without one."""
+    spec = getattr(getattr(depth_model, "manifest", None), "dsf", None)
+    return DistanceSensitivity(*spec) if spec else DEFAULT_DSF
 
 
 def alarm_inputs(result: FrameResult) -> list[TrackMeasurement]:

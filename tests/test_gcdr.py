@@ -332,3 +332,24 @@ def test_a_rigid_object_is_never_deeper_than_its_size():
     assert moved == int(np.sum(np.abs(depth - 78.0) > 2.25))
     same, none = bound_rigid_depth(pts, float("nan"), 2.25, CAM)
     assert none == 0 and np.array_equal(same, pts)
+
+
+def test_box_edge_sigma_grows_with_the_box_and_widens_the_ground_cue_only_by_its_pixels():
+    from pipeline.gcdr import LABEL_EDGE_SIGMA, PIXEL_SIGMA, BoxEdgeSigma
+    assert LABEL_EDGE_SIGMA.px(10.0) == PIXEL_SIGMA == LABEL_EDGE_SIGMA.px(400.0)
+    loose = BoxEdgeSigma(1.0, 0.05)
+    assert loose.px(0.0) == 1.0 and loose.px(100.0) == pytest.approx(math.hypot(1.0, 5.0))
+    with pytest.raises(ValueError):
+        BoxEdgeSigma(0.0, 0.1)
+    with pytest.raises(ValueError):
+        BoxEdgeSigma(1.0, -0.1)
+    box = standing_box(60.0)
+    label = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 63.0), anchor_residual=0.03)
+    det = refine(box, CAM, prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 63.0), anchor_residual=0.03,
+                 edge_sigma=BoxEdgeSigma(3.0, 0.05))
+    assert det.cues["ground"].z == pytest.approx(label.cues["ground"].z)
+    assert det.cues["ground"].sigma > 1.9 * label.cues["ground"].sigma
+    assert det.cues["height"].sigma > label.cues["height"].sigma
+    assert det.cues["network"].sigma == pytest.approx(label.cues["network"].sigma)
+    # the looser the box, the more the fused depth leans on the network's 63 m
+    assert label.z < det.z < 63.0

@@ -129,3 +129,28 @@ def test_unknown_kind_and_not_a_table() -> None:
     assert any(p.startswith("kind: expected one of") for p in problems_of(detector(kind="seg")))
     with pytest.raises(ConfigError, match="expected a table"):
         load_manifest([1, 2], "x.json")
+
+
+def test_measured_sigmas_load_and_bad_ones_are_named() -> None:
+    m = load_manifest(detector(box_edge_sigma={"floor_px": 1.2, "per_height": 0.05}), "models/det.json")
+    assert m.box_edge_sigma == (1.2, 0.05)
+    assert load_manifest(DETECTOR, "models/det.json").box_edge_sigma is None
+    probs = problems_of(detector(box_edge_sigma={"floor_px": 0, "per_heigth": 0.05}))
+    assert any(p.startswith("box_edge_sigma.floor_px:") for p in probs)
+    assert any(p.startswith("box_edge_sigma.per_height:") for p in probs)     # missing
+    assert any(p.startswith("box_edge_sigma.per_heigth: unknown key") for p in probs)
+
+    depth = {"name": "d", "version": "1", "kind": "depth", "file": "d.onnx",
+             "input": {"name": "image", "width": 256, "height": 256, "colour": "rgb", "scale": 1 / 255,
+                       "letterbox": False},
+             "output": {"name": "depth", "kind": "relative_inverse"},
+             "dsf": {"edges_m": [40.0, 80.0], "factors": [1.0, 2.0, 4.0]}}
+    assert load_manifest(depth, "d.json").dsf == ((40.0, 80.0), (1.0, 2.0, 4.0))
+    flat = dict(depth, dsf={"edges_m": [], "factors": [1.5]})
+    assert load_manifest(flat, "d.json").dsf == ((), (1.5,))
+    for dsf, key in (({"edges_m": [80.0, 40.0], "factors": [1, 2, 3]}, "dsf.edges_m:"),
+                     ({"edges_m": [40.0], "factors": [1, 2, 3]}, "dsf.factors:"),
+                     ({"edges_m": [40.0], "factors": [1, -2]}, "dsf.factors:")):
+        with pytest.raises(ConfigError) as err:
+            load_manifest(dict(depth, dsf=dsf), "d.json")
+        assert any(p.startswith(key) for p in err.value.problems), err.value.problems

@@ -123,3 +123,36 @@ def test_a_hazard_that_cannot_be_ranged_is_a_fault_not_a_silent_safe(one_frame):
     assert not result.objects[0].ok and "HAZARD_UNMEASURED" in result.faults
     bird = [DetectionInput((0, 0, 60, frame.image.shape[0]), "bird", "animal")]
     assert "HAZARD_UNMEASURED" not in perception.process(frame, boxes=bird, depth=nan).faults
+
+
+def test_detector_boxes_carry_the_detectors_edge_sigma_and_truth_boxes_a_labels(one_frame):
+    """The same box from a detector whose manifest states a loose edge σ, and as a truth box:
+    the detector's ground cue is wider; a runner without a manifest keeps the labelled σ."""
+    from types import SimpleNamespace
+
+    from pipeline.gcdr import DEFAULT_DSF, LABEL_EDGE_SIGMA, BoxEdgeSigma
+    from pipeline.perception import detector_edge_sigma, model_dsf
+    perception, frame = one_frame
+    truth = truth_detections(frame.truth, CLASSES)[0]
+
+    class Runner:
+        manifest = SimpleNamespace(box_edge_sigma=(3.0, 0.05))
+
+        def detect(self, image):
+            return [SimpleNamespace(box=truth.box, class_name=truth.class_name, hazard=truth.hazard,
+                                    score=0.9, height_m=None, height_log_sigma=None)]
+
+    assert detector_edge_sigma(Runner()) == BoxEdgeSigma(3.0, 0.05)
+    assert detector_edge_sigma(None) is LABEL_EDGE_SIGMA and detector_edge_sigma(object()) is LABEL_EDGE_SIGMA
+    assert model_dsf(None) is DEFAULT_DSF
+    assert model_dsf(SimpleNamespace(manifest=SimpleNamespace(dsf=((50.0,), (1.0, 2.0))))).factor(60.0) == 2.0
+    oracle = perception.process(frame, boxes=[truth]).objects[0]
+    perception.detector = Runner()
+    try:
+        detected = perception.process(frame).objects[0]
+    finally:
+        perception.detector = None      # the fixture is shared by the module's tests
+    assert detected.detection.truth_id is None
+    g_det, g_truth = detected.gcdr.cues["ground"], oracle.gcdr.cues["ground"]
+    assert g_det.valid and g_truth.valid and g_det.z == pytest.approx(g_truth.z)
+    assert g_det.sigma > 1.5 * g_truth.sigma
