@@ -115,8 +115,9 @@ class DistanceSensitivity:
 
     The default follows the trend monocular depth networks show (and the paper's Eq. 9 encodes):
     relative error is flat at close range and grows with range bin, roughly ×1.3 per doubling
-    beyond 10 m. Replace it with a table measured for a model on twin recordings
-    (``towerwatch eval --oracle-boxes``, error by range band)."""
+    beyond 10 m. A depth manifest may state its network's own table (``dsf``, measured with
+    ``python -m models.train.sigmas`` on tuning recordings; docs/evaluation.md says why the
+    bundled network's does not)."""
 
     edges: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0, 160.0)
     factors: tuple[float, ...] = (1.0, 1.2, 1.5, 2.0, 2.6, 3.4)
@@ -522,23 +523,27 @@ def rescale_points(points, fused_depth: float, camera: Camera | None = None
 
 FAR_TAIL_SPAN = 3.0
 """How far behind the fused depth an object's points may lie, in units of the object's larger
-box side at that depth (plus 3 σ): a boom leaning away from the camera reaches about as deep as
+box side at that depth: a boom leaning away from the camera reaches about as deep as
 it rises, so real points stay inside; pixels of thin parts seen against the sky, which a depth
 network pulls towards the sky by tens to hundreds of metres, do not. Chosen on crane_breach
 frames 180-460 with the v0.2 models: at 1.5, 20 % of matched frames read more than 50 % too far
 from the wire (real boom points pulled in); at 3.0 none do, 7 % read 20-50 % too far, median
-error 53 %; without the gate 3 % read more than 50 % too far and the median error is 73 %."""
+error 53 %; without the gate 3 % read more than 50 % too far and the median error is 73 %. (The bound
+then also added 3σ of the fused depth; that term went when σ was measured, docs/evaluation.md.)"""
 
 
 NEAR_TAIL_SPAN: float | None = None
 """The same bound in front of the fused depth (None: the near side is not gated)."""
 
 
-def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,
+def gate_far_tail(points, fused_depth: float, box, camera: Camera,
                   span: float = FAR_TAIL_SPAN, near_span: float | None = NEAR_TAIL_SPAN) -> tuple[np.ndarray, int]:
     """Site-frame ``points`` whose planar depth lies more than ``span`` × (the box's larger side
-    in metres at ``fused_depth``) + 3 ``sigma`` behind ``fused_depth`` are moved along their rays
-    to ``fused_depth``: their pixel is the object's, their depth is not. Only the far side is
+    in metres at ``fused_depth``) behind ``fused_depth`` are moved along their rays to
+    ``fused_depth``: their pixel is the object's, their depth is not. The points have already
+    been scaled so that their median depth is ``fused_depth`` (rescale_points), so how far they may
+    reach behind it is the object's extent, not the fused depth's σ: with σ in the bound, an honest
+    (larger) σ let the network's smear back in. Only the far side is
     gated: that is where a depth network smears thin parts (towards the sky), while a boom
     pointing at the camera is real structure in front; gating the near side as well changed
     crane_breach's error by 2 points only. Returns the points and how many were moved."""
@@ -549,11 +554,11 @@ def gate_far_tail(points, fused_depth: float, sigma: float, box, camera: Camera,
     x1, y1, x2, y2 = (float(v) for v in box)
     k = camera.intrinsics
     side = max((x2 - x1) / k.fx, (y2 - y1) / k.fy) * z
-    limit = z + span * side + 3.0 * (sigma if math.isfinite(sigma) else 0.0)
+    limit = z + span * side
     depth = _planar_depth(camera, p)
     far = np.isfinite(depth) & (depth > limit)
     if near_span is not None:
-        near_limit = z - near_span * side - 3.0 * (sigma if math.isfinite(sigma) else 0.0)
+        near_limit = z - near_span * side
         far |= np.isfinite(depth) & (depth > 0) & (depth < near_limit)
     if far.any():
         origin = camera.pose.centre

@@ -578,7 +578,7 @@ class Perception:
             return res, None, None
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
-            points, res.n_gated = gate_far_tail(points, g.z, g.sigma, det.box, self.camera)
+            points, res.n_gated = gate_far_tail(points, g.z, det.box, self.camera)
             if rigid:
                 points, n = bound_rigid_depth(points, g.z, RIGID_EXTENT_FACTOR * prior.height_m, self.camera)
                 res.n_gated += n

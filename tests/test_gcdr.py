@@ -276,7 +276,7 @@ def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
     depth[30:45] = rng.uniform(400.0, 1400.0, 15)          # a smear towards the sky
     pts = CAM.unproject(uv, depth)
     side = max(40 / INTR.fx, 60 / INTR.fy) * z
-    out, moved = gate_far_tail(pts, z, 1.0, box, CAM)
+    out, moved = gate_far_tail(pts, z, box, CAM)
     assert moved == 15
     back, _ = CAM.project(out)
     assert np.allclose(back, uv, atol=1e-6)                # same pixels
@@ -284,9 +284,11 @@ def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
     assert np.allclose(new_depth[30:45], z)
     assert np.allclose(out[:30], pts[:30]) and np.allclose(out[45:], pts[45:])
     # a point just inside the allowed span is real relief and stays
-    edge = CAM.unproject(uv[:1], np.array([z + FAR_TAIL_SPAN * side + 2.9]))
-    assert gate_far_tail(edge, z, 1.0, box, CAM)[1] == 0
-    assert gate_far_tail(pts, math.nan, 1.0, box, CAM)[1] == 0
+    edge = CAM.unproject(uv[:1], np.array([z + FAR_TAIL_SPAN * side - 0.1]))
+    assert gate_far_tail(edge, z, box, CAM)[1] == 0
+    beyond = CAM.unproject(uv[:1], np.array([z + FAR_TAIL_SPAN * side + 0.1]))
+    assert gate_far_tail(beyond, z, box, CAM)[1] == 1          # the object's extent, whatever its σ
+    assert gate_far_tail(pts, math.nan, box, CAM)[1] == 0
 
 
 # -- issue 13: truncated boxes and cues that disagree beyond reason ------------------------------
