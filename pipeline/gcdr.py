@@ -116,7 +116,7 @@ class DistanceSensitivity:
     The default follows the trend monocular depth networks show (and the paper's Eq. 9 encodes):
     relative error is flat at close range and grows with range bin, roughly ×1.3 per doubling
     beyond 10 m. A depth manifest may state its network's own table (``dsf``, measured with
-    ``python -m models.train.sigmas`` on tuning recordings; docs/evaluation.md says why the
+    ``towerwatch models sigmas`` on tuning recordings; docs/evaluation.md says why the
     bundled network's does not)."""
 
     edges: tuple[float, ...] = (10.0, 20.0, 40.0, 80.0, 160.0)
@@ -537,10 +537,15 @@ NEAR_TAIL_SPAN: float | None = None
 
 
 def gate_far_tail(points, fused_depth: float, box, camera: Camera,
-                  span: float = FAR_TAIL_SPAN, near_span: float | None = NEAR_TAIL_SPAN) -> tuple[np.ndarray, int]:
+                  span: float = FAR_TAIL_SPAN, near_span: float | None = NEAR_TAIL_SPAN,
+                  max_behind_m: float = math.inf) -> tuple[np.ndarray, int]:
     """Site-frame ``points`` whose planar depth lies more than ``span`` × (the box's larger side
-    in metres at ``fused_depth``) behind ``fused_depth`` are moved along their rays to
-    ``fused_depth``: their pixel is the object's, their depth is not. The points have already
+    in metres at ``fused_depth``), or more than ``max_behind_m``, behind ``fused_depth`` are moved
+    along their rays to ``fused_depth``: their pixel is the object's, their depth is not.
+    ``max_behind_m`` is what the class can physically reach behind its visible surface (an
+    articulated machine: its reach from the pivot and its footprint); a tall box alone would
+    allow a crane's boom pixels to lie 50 m behind it, where the network's smear of a boom seen
+    against the sky puts them, and the line the camera looks along comes near. The points have already
     been scaled so that their median depth is ``fused_depth`` (rescale_points), so how far they may
     reach behind it is the object's extent, not the fused depth's σ: with σ in the bound, an honest
     (larger) σ let the network's smear back in. Only the far side is
@@ -554,7 +559,7 @@ def gate_far_tail(points, fused_depth: float, box, camera: Camera,
     x1, y1, x2, y2 = (float(v) for v in box)
     k = camera.intrinsics
     side = max((x2 - x1) / k.fx, (y2 - y1) / k.fy) * z
-    limit = z + span * side
+    limit = z + min(span * side, float(max_behind_m))
     depth = _planar_depth(camera, p)
     far = np.isfinite(depth) & (depth > limit)
     if near_span is not None:

@@ -578,7 +578,8 @@ class Perception:
             return res, None, None
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
-            points, res.n_gated = gate_far_tail(points, g.z, det.box, self.camera)
+            points, res.n_gated = gate_far_tail(points, g.z, det.box, self.camera,
+                                                max_behind_m=_reach_behind(prior))
             if rigid:
                 points, n = bound_rigid_depth(points, g.z, RIGID_EXTENT_FACTOR * prior.height_m, self.camera)
                 res.n_gated += n
@@ -625,6 +626,15 @@ class Perception:
         us, vs = np.meshgrid(np.linspace(x1, x2, FALLBACK_GRID), np.linspace(y1, y2, FALLBACK_GRID))
         uv = np.column_stack([us.ravel(), vs.ravel()])
         return self.camera.unproject(uv, np.full(len(uv), z))
+
+
+def _reach_behind(prior: ClassPrior) -> float:
+    """How far behind its visible surface a class can reach (m): an articulated machine's reach
+    from its pivot, the pivot up to the footprint's far side (twice the contact offset, which
+    measures to the centre) behind that surface; unbounded for a class without a reach."""
+    if not math.isfinite(prior.reach_m):
+        return math.inf
+    return prior.reach_m + 2.0 * prior.contact_offset_m
 
 
 def detector_edge_sigma(detector: Any) -> BoxEdgeSigma:

@@ -289,6 +289,11 @@ def test_far_tail_points_come_back_to_the_object_and_keep_their_pixels():
     beyond = CAM.unproject(uv[:1], np.array([z + FAR_TAIL_SPAN * side + 0.1]))
     assert gate_far_tail(beyond, z, box, CAM)[1] == 1          # the object's extent, whatever its σ
     assert gate_far_tail(pts, math.nan, box, CAM)[1] == 0
+    # a class that cannot reach that far behind itself is bounded by its reach instead
+    reach = 0.5 * FAR_TAIL_SPAN * side
+    within = CAM.unproject(uv[:2], np.array([z + reach - 0.1, z + reach + 0.1]))
+    out, moved = gate_far_tail(within, z, box, CAM, max_behind_m=reach)
+    assert moved == 1 and np.allclose(out[0], within[0])
 
 
 # -- issue 13: truncated boxes and cues that disagree beyond reason ------------------------------

@@ -156,3 +156,11 @@ def test_detector_boxes_carry_the_detectors_edge_sigma_and_truth_boxes_a_labels(
     g_det, g_truth = detected.gcdr.cues["ground"], oracle.gcdr.cues["ground"]
     assert g_det.valid and g_truth.valid and g_det.z == pytest.approx(g_truth.z)
     assert g_det.sigma > 1.5 * g_truth.sigma
+
+
+def test_an_articulated_class_reaches_behind_itself_by_its_reach_and_footprint_only():
+    from pipeline.perception import _reach_behind
+    crane, car = CLASSES["mobile_crane"].prior, CLASSES["car"].prior
+    assert math.isfinite(crane.reach_m)
+    assert _reach_behind(crane) == pytest.approx(crane.reach_m + 2 * crane.contact_offset_m)
+    assert _reach_behind(car) == math.inf        # no reach: the box's extent bounds it
