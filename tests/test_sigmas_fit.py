@@ -1,4 +1,4 @@
-"""models.train.sigmas: the σ fits recover what synthetic errors were drawn with."""
+"""towerwatch models sigmas: the σ fits recover what synthetic errors were drawn with."""
 from __future__ import annotations
 
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from models.train.sigmas import fit_dsf, fit_edge_sigma
+from firmware_host.commands.sigmas import fit_dsf, fit_edge_sigma
 from pipeline.gcdr import DEFAULT_DSF
 
 
@@ -41,3 +41,10 @@ def test_dsf_fit_measures_filled_bins_keeps_the_placeholder_elsewhere_and_never_
     assert fit["factors"] == sorted(fit["factors"])              # non-decreasing with range
     assert fit["factors"][4] == fit["factors"][3]                # the dip is lifted to the bin before
     assert fit["factors"][5] >= fit["factors"][4]
+
+
+def test_the_command_names_a_missing_folder_and_writes_nothing(tmp_path, capsys):
+    from firmware_host import cli
+    out = tmp_path / "fit.json"
+    assert cli.main(["models", "sigmas", "--work", str(tmp_path / "none"), "--json", str(out)]) == 2
+    assert "none" in capsys.readouterr().err and not out.exists()

@@ -176,4 +176,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="7-bit weights (x86 without VNNI; default: auto from /proc/cpuinfo)")
     rr.add_argument("--no-reduce-range", dest="reduce_range", action="store_false")
     q.set_defaults(func=run_quantize)
+    from .sigmas import add_parser as add_sigmas
+    add_sigmas(s)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])

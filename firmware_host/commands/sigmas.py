@@ -5,7 +5,8 @@ geometry, and were placeholders: the σ of a detector box's edge (the ground cue
 the bottom edge into metres) and the network depth's distance-sensitivity table (DSF). This
 module measures both on an evaluation suite's product-path results (`towerwatch eval --suite
 config/eval/tuning_fit.toml --work DIR`), which must be tuning seeds, never the held-out suite
-(docs/evaluation.md):
+(docs/evaluation.md). Replay with manifests that state neither σ (the placeholders): the DSF fit
+divides out the placeholder table.
 
 * box edge: each detector box matched to a visible, untruncated truth box at IoU >= 0.5 gives
   the error of its bottom edge against the truth box's; binned by box height, the Laplace σ of
@@ -23,7 +24,10 @@ config/eval/tuning_fit.toml --work DIR`), which must be tuning seeds, never the 
   |error| / σ over ln 2 / √2; it is measured on results produced with the measured cue σ
   (a second replay of the same suite) and only where a set has MIN_PER_BIN objects.
 
-    python -m models.train.sigmas --work out/fit [--tag product] [--json out/fit/sigmas.json]
+    towerwatch models sigmas --work out/fit [--tag product] [--json out/fit/sigmas.json]
+
+It lives with the commands, not in models/, because it reads replays through the scorer's own
+matching (firmware_host.commands.scoring), which models/ may not import (tests/test_layering.py).
 """
 from __future__ import annotations
 
@@ -35,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from storage.atomic_file import atomic_write_text
+
 LAPLACE_MEDIAN = math.log(2.0) / math.sqrt(2.0)
 """median |x| / σ of a Laplace variable: σ = median |x| / 0.490."""
 HEIGHT_BINS = (0.0, 15.0, 25.0, 40.0, 60.0, 90.0, math.inf)
@@ -44,7 +50,7 @@ MATCH_IOU = 0.5
 
 def _rows(work: Path, tag: str):
     """(box pairs, network cues) over every run of ``work``/results/``tag``."""
-    from firmware_host.commands.scoring import associate, iou
+    from .scoring import associate, iou
     from pipeline.gcdr import DEFAULT_DSF
     from pipeline.site import load_site_text
 
@@ -146,25 +152,25 @@ def fit_fused_scale(fused: list[tuple[str, float]]) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--work", required=True, help="the eval --work folder (rec/ and results/)")
-    ap.add_argument("--tag", default="product", help="results/<tag>: product, oracle-b, ...")
-    ap.add_argument("--json", help="write the fit here")
-    args = ap.parse_args(argv)
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sigmas", help="measure a detector's box-edge σ and a depth network's DSF "
+                                      "from product-path replays of a tuning suite")
+    p.add_argument("--work", required=True, help="the eval --work folder (rec/ and results/)")
+    p.add_argument("--tag", default="product", help="results/<tag>: product, oracle-b, ...")
+    p.add_argument("--json", help="write the fit here too")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         edges, net, fused = _rows(Path(args.work), args.tag)
         fit = {"work": args.work, "tag": args.tag, "box_edge_sigma": fit_edge_sigma(edges), "dsf": fit_dsf(net),
                "fused_sigma_scale": fit_fused_scale(fused)}
     except (OSError, ValueError) as exc:
-        print(f"sigmas: {exc}", file=sys.stderr)
+        print(f"models sigmas: {exc}", file=sys.stderr)
         return 2
     text = json.dumps(fit, indent=1)
     if args.json:
-        Path(args.json).write_text(text + "\n")
+        atomic_write_text(args.json, text + "\n", mode=0o644)
     print(text)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
