@@ -48,6 +48,7 @@ class ModelsSection:
     intra_op_threads: int = 2
     score_threshold: float = 0.35
     max_objects: int = 16     # per-frame bound on detections (best score first): DETECTIONS_CAPPED
+    overlap: bool = True      # two-stage loop (firmware_host/unit/pipelined.py); false: one frame at a time
 
 
 @dataclass(frozen=True)
@@ -312,6 +313,7 @@ def _models(node: Node | None) -> ModelsSection:
         "intra_op_threads": lambda n: n.integer("intra_op_threads", d.intra_op_threads, min=1, max=64),
         "score_threshold": lambda n: n.number("score_threshold", d.score_threshold, min=0.01, max=0.99),
         "max_objects": lambda n: n.integer("max_objects", d.max_objects, min=1, max=256),
+        "overlap": lambda n: n.boolean("overlap", d.overlap),
     })
 
 

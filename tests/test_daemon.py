@@ -406,18 +406,23 @@ def test_a_model_that_fails_at_run_time_is_model_failed_and_warning_on_modbus(tm
     assert not runner.is_alive()
 
 
-def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_unit(tmp_path, short_recording):
-    """The two-stage loop (firmware_host/unit/pipelined.py) in the daemon: a recording replayed
-    as fast as it goes reaches the end with every frame processed once, in capture order (the
-    objects messages), and stopping ends the model workers."""
+@pytest.mark.parametrize("overlap", [True, False])
+def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_unit(tmp_path, short_recording,
+                                                                                    overlap):
+    """The two-stage loop (firmware_host/unit/pipelined.py) in the daemon, or the serial one when
+    the operator's file says ``[models] overlap = false``: a recording replayed as fast as it goes
+    reaches the end with every frame processed once, in capture order (the objects messages), and
+    stopping ends the model workers."""
     import threading
 
     from comms.config_store import ConfigStore
     from firmware_host.unit.daemon import Daemon
 
     cfg = unit_toml(tmp_path, short_recording)
+    if not overlap:
+        cfg.write_text(cfg.read_text().replace('depth = ""\n', 'depth = ""\noverlap = false\n', 1))
     daemon = Daemon(ConfigStore(cfg), oracle_boxes=True, oracle_depth=True, notify=lambda *a: True)
-    assert daemon.overlap
+    assert daemon.overlap is overlap
     seen = []
     publish = daemon.bus.publish
 
@@ -429,6 +434,7 @@ def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_u
     daemon.bus.publish = spy
     daemon.exit_at_end = True
     assert daemon.run() == 0
+    assert daemon.pipeline is not None and daemon.pipeline.overlap is overlap
     assert seen == list(range(1, 61))
     assert daemon.health.snapshot()["frames"] == 60
     assert not [t for t in threading.enumerate() if t.name.startswith("towerwatch-") and t.is_alive()]

@@ -60,7 +60,7 @@ class Daemon:
     def __init__(self, store: ConfigStore, *, source_uri: str | None = None, fast: bool = False,
                  oracle_boxes: bool = False, oracle_depth: bool = False,
                  dai_factory: Callable[[], Any] | None = None,
-                 notify: Callable[..., bool] = sdnotify.notify, overlap: bool = True):
+                 notify: Callable[..., bool] = sdnotify.notify, overlap: bool | None = None):
         self.store = store
         self.notify = notify
         cfg = store.config
@@ -96,7 +96,9 @@ class Daemon:
         self._last_event: tuple[int | None, float | None] = (None, None)
         self._snapshots = store.state_dir / "snapshots"
         self.exit_at_end = False
-        self.overlap = overlap   # the two-stage loop (pipelined.py); False: one frame at a time
+        # the two-stage loop (pipelined.py) unless [models] overlap = false (or the caller) says
+        # one frame at a time
+        self.overlap = cfg.models.overlap if overlap is None else overlap
         self.pipeline: PipelinedStep | None = None
         # what _on_config_change would refuse is refused before the save (issue 15): the policy's
         # thresholds for every class it may meet, the detector manifest's classes included
