@@ -15,6 +15,10 @@ Design notes (zenoh 1.10.2, see reference/libraries.md §1):
 * No Python callbacks are handed to zenoh: queryables and the transport-events listener use FIFO
   channels read by our own daemon threads. A session left open with Python callbacks hangs the
   interpreter at exit; with channels it cannot, and ``stop()`` still closes everything.
+* A link still running when the interpreter exits is stopped by an ``atexit`` hook. Without it,
+  a worker woken in a channel's ``recv`` while the interpreter finalises is ended by
+  ``pthread_exit`` inside zenoh's Rust frames, and the process aborts ("FATAL: exception not
+  rethrown", exit status -6; seen in about 1 run of 6 of the test that exits without ``stop``).
 * A client whose router is not up cannot open a session at all (``zenoh.open`` raises even with
   ``exit_on_failure: false``), so the session is opened again in the background until it works.
   Once open, zenoh reconnects by itself.
@@ -29,6 +33,7 @@ Design notes (zenoh 1.10.2, see reference/libraries.md §1):
 """
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import threading
@@ -174,6 +179,7 @@ class ZenohLink(Link):
         for f in self._cert_files:
             if f and not Path(f).is_file():
                 log.error("zenoh: TLS file %s not found; the link will not connect until it exists", f)
+        atexit.register(self.stop)
         self._open_session()
         self._monitor = threading.Thread(target=self._monitor_loop, name="zenoh-monitor", daemon=True)
         self._monitor.start()
@@ -319,6 +325,7 @@ class ZenohLink(Link):
                 return
             self._stopped = True
             self._stop_evt.set()
+        atexit.unregister(self.stop)
         if self._monitor is not None:
             self._monitor.join(5.0)
         with self._lock:
