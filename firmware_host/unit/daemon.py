@@ -184,8 +184,8 @@ class Daemon:
             self.ioboard.start()
         self.source.start()
         self.notify("READY=1", f"STATUS=running: {self.site.site_id}/{self.site.unit_id}")
-        log.info("unit %s/%s running: %d link(s), source %s", self.site.site_id, self.site.unit_id,
-                 len(self.links), self.source_cfg.kind)
+        log.info("unit %s/%s running: %d link(s), source %s, %s loop", self.site.site_id, self.site.unit_id,
+                 len(self.links), self.source_cfg.kind, "two-stage" if self.overlap else "serial")
         for q in self.store.quarantined():
             log.warning("CONFIG_QUARANTINED: %s (clear: towerwatch config clear-quarantine)", q.reason)
         last_status = 0.0
