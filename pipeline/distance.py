@@ -370,6 +370,24 @@ class _PlanarConductor:
             box = np.hypot(np.maximum(np.maximum(a - s, s - b), 0.0),
                            np.maximum(np.maximum(zmin - z, z - zmax), 0.0))
             lb = np.where(inside, np.maximum(gap * k, box), box)
+            beyond = ~inside
+            if beyond.any():
+                # beyond an end the graph lies in the wedge |z' − z_end| ≤ m·|s' − s_end| that
+                # opens from the end vertex into the span (m: its steepest slope), and the end
+                # vertex itself is on it: the distance to the wedge bounds from below, the
+                # distance to the vertex from above (a point behind the vertex: both are equal)
+                left = s[beyond] < a
+                ds = np.where(left, s[beyond] - a, b - s[beyond])      # < 0: outside, along s
+                dz = z[beyond] - np.where(left, zc[0], zc[-1])
+                m = math.sqrt(1.0 / (k * k) - 1.0)
+                wedge = np.full(ds.shape, np.inf)
+                for sign in (1.0, -1.0):
+                    t = np.maximum((ds + sign * m * dz) * k, 0.0)      # along the edge (1, ±m)/√(1+m²)
+                    wedge = np.minimum(wedge, np.hypot(ds - t * k, dz - sign * m * t * k))
+                lb[beyond] = np.maximum(lb[beyond], wedge)
+                up = np.full(len(q), np.inf)
+                up[beyond] = ds * ds + dz * dz
+                np.minimum(up2, up, out=up2)
             np.minimum(lo2, lb * lb, out=lo2)
             np.minimum(up2, np.where(inside, gap * gap, np.inf), out=up2)
         return np.sqrt(w2 + lo2) - self.slack, np.sqrt(w2 + up2) + self.slack

@@ -447,3 +447,34 @@ def test_culled_query_ignores_non_finite_points_like_exact():
     fast, exact = site.distances.query(pts), site.distances.query_exact(pts)
     _assert_same(fast, exact)
     assert all(e.point_index == 1 for e in fast.elements)
+
+
+def test_planar_bounds_hold_beyond_the_span_and_are_tight_behind_an_end():
+    """Beyond either end of the span no curve point lies above or below a point; the bounds
+    there come from the wedge the curves lie in and from the end vertex. They must hold (lower
+    ≤ exact ≤ upper) everywhere out there, be finite, and meet behind an end vertex, where the
+    vertex is the nearest point (a car parked behind the tower: without them every point went
+    through the exact search)."""
+    from pipeline.distance import _PlanarConductor
+
+    polys = conductor_envelope_polylines(P1, P2, 500.0, 900.0, n_curves=3)
+    planar = _PlanarConductor.build(polys)
+    assert planar is not None
+    sd = SiteDistances(conductors=[("A", polys)], fast=False)
+    u = (P2 - P1)[:2] / np.linalg.norm((P2 - P1)[:2])
+    normal = np.array([-u[1], u[0], 0.0])
+    span = float(np.linalg.norm((P2 - P1)[:2]))
+    rng = np.random.default_rng(7)
+    along = np.concatenate([rng.uniform(-80.0, -0.01, 400), rng.uniform(span + 0.01, span + 80.0, 400)])
+    pts = (P1 + along[:, None] * np.append(u, 0.0) + rng.uniform(-40, 40, (800, 1)) * normal
+           + rng.uniform(-40.0, 40.0, (800, 1)) * np.array([0.0, 0.0, 1.0]))
+    lo, up = planar.bounds(pts)
+    exact = np.array([sd.query_exact(p[None]).elements[0].distance for p in pts])
+    assert np.all(np.isfinite(up))
+    assert np.all(lo <= exact + 1e-9) and np.all(exact <= up + 1e-9)
+    # behind the first tower and below its attachment: the end vertex is nearest, both bounds meet
+    behind = P1 + np.array([*(-18.0 * u + 26.0 * normal[:2]), -31.0])
+    lo1, up1 = planar.bounds(behind[None])
+    d1 = sd.query_exact(behind[None]).elements[0].distance
+    assert d1 == pytest.approx(np.linalg.norm(behind - P1), abs=1e-9)
+    assert up1[0] - lo1[0] <= 2 * planar.slack + 1e-9
