@@ -515,6 +515,7 @@ class _ConductorIndex:
         F = np.empty((C, _GRID, K))
         self.dev = np.zeros((C, K))
         self.k = np.empty((C, K))
+        self.ends = np.empty((C, K, 4))     # per curve: first s, its z, last s, its z
         self.zmin = np.empty((C, K))
         self.zmax = np.empty((C, K))
         keys, seg_a, seg_ab = [], [], []
@@ -533,6 +534,7 @@ class _ConductorIndex:
                 self.dev[c, j] = float(np.max(np.abs(np.interp(at, grid, F[c, :, j]) - np.interp(at, sp, z)),
                                               initial=0.0)) + 1e-9
                 self.k[c, j], self.zmin[c, j], self.zmax[c, j] = kk, zmin, zmax
+                self.ends[c, j] = sp[0], z[0], sp[-1], z[-1]
                 if j < len(pc.curves):
                     self.curve_of[c, j] = gid
                     keys.append(sp + gid * _KEY_STRIDE)
@@ -617,6 +619,41 @@ class _ConductorIndex:
         lb = np.where(out_s > 0, box, np.maximum(gap * self.k_env, box))
         return np.sqrt(w2 + lb * lb) - self.slack, s, w, w2
 
+    def _survivors(self, q: np.ndarray, rows: np.ndarray, cs: np.ndarray, best: np.ndarray,
+                   s: np.ndarray, w2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (point, conductor) pairs (rows, cs) that passed the first bound, less those beyond
+        the table's ends that the wedge bound (``_wedge``, too dear to run on every point) puts
+        farther than their conductor's best upper bound ``best``."""
+        beyond = np.flatnonzero((s[rows, cs] < self.a[cs]) | (s[rows, cs] > self.b[cs]))
+        if beyond.size == 0:
+            return rows, cs
+        r, c = rows[beyond], cs[beyond]
+        lo = np.sqrt(w2[r, c] + self._wedge(s[r, c], q[r, 2], c)[0] ** 2) - self.slack[c]
+        keep = np.ones(len(rows), dtype=bool)
+        keep[beyond[lo > best[beyond]]] = False
+        return rows[keep], cs[keep]
+
+    def _wedge(self, s: np.ndarray, z: np.ndarray, cs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For in-plane points (s, z) beyond the table's ends of conductors cs: (lower, upper)
+        bounds on the in-plane distance to its curves. Beyond its end vertex a curve lies in the
+        wedge its steepest slope m opens from the vertex into the span (_PlanarConductor.bounds);
+        the vertex is on it. A point over a curve's own first or last stretch (between that
+        curve's end and the table's) gets no lower bound from it."""
+        e = self.ends[cs]                                          # (n, K, 4)
+        left = (s < self.a[cs])[:, None]
+        s_end = np.where(left, e[..., 0], e[..., 2])
+        z_end = np.where(left, e[..., 1], e[..., 3])
+        ds = np.where(left, s[:, None] - s_end, s_end - s[:, None])      # < 0: beyond the vertex
+        dz = z[:, None] - z_end
+        k = self.k[cs]
+        m = np.sqrt(np.maximum(1.0 / (k * k) - 1.0, 0.0))
+        wedge = np.full(ds.shape, np.inf)
+        for sign in (1.0, -1.0):
+            t = np.maximum((ds + sign * m * dz) * k, 0.0)
+            wedge = np.minimum(wedge, np.hypot(ds - t * k, dz - sign * m * t * k))
+        wedge = np.where(ds < 0, wedge, 0.0)
+        return wedge.min(axis=1), np.sqrt(ds * ds + dz * dz).min(axis=1)
+
     def _sheet(self, q: np.ndarray, s: np.ndarray, w: np.ndarray, reach: np.ndarray):
         """The exact sheet distance (inf outside it, as band_distance measures it) for the
         pairs whose offset from the sheet's plane, a lower bound, is within ``reach``; and the
@@ -648,6 +685,10 @@ class _ConductorIndex:
         f = f0 + fr * (self.F[c, i + 1] - f0)
         gap = (np.abs(q[rows, 2][..., None] - f) + self.dev).min(axis=-1)
         up = np.where(inside, np.sqrt(ww + gap * gap), np.inf) + self.slack
+        beyond = np.nonzero(~inside)
+        if beyond[0].size:
+            cb = c[beyond]
+            up[beyond] = np.sqrt(ww[beyond] + self._wedge(ss[beyond], q[rows[beyond], 2], cb)[1] ** 2) + self.slack[cb]
         return up.min(axis=-2)
 
     def query(self, q: np.ndarray):
@@ -663,6 +704,7 @@ class _ConductorIndex:
         d_band, sc = self._sheet(q, s, w, best)
         best = np.minimum(best, d_band.min(axis=0))
         rows, cs = np.nonzero(lo <= best)
+        rows, cs = self._survivors(q, rows, cs, best[cs], s, w2)
         pr, first, counts = self._windows(q, rows, cs, best[cs], s, w2)
         total = int(counts.sum())
         if total > _REFINE_PAIRS:
@@ -775,6 +817,7 @@ class _ConductorIndex:
         d_band, sc = self._sheet(q, s, w, best[gid])
         best = np.minimum(best, np.minimum.reduceat(d_band, starts, axis=0))
         rows, cs = np.nonzero(lo <= best[gid])
+        rows, cs = self._survivors(q, rows, cs, best[gid[rows], cs], s, w2)
         rg = gid[rows]
         pr, first, counts = self._windows(q, rows, cs, best[rg, cs], s, w2)
         failed = np.bincount(rg[pr], weights=counts, minlength=G) > _REFINE_PAIRS

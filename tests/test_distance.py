@@ -478,3 +478,25 @@ def test_planar_bounds_hold_beyond_the_span_and_are_tight_behind_an_end():
     d1 = sd.query_exact(behind[None]).elements[0].distance
     assert d1 == pytest.approx(np.linalg.norm(behind - P1), abs=1e-9)
     assert up1[0] - lo1[0] <= 2 * planar.slack + 1e-9
+
+
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_an_object_beyond_the_span_is_measured_by_the_index_not_the_fallback(site_file):
+    """A car parked behind the first tower, off the line's axis (people_under_line's car): the
+    start-up index measures it, with the exact query's figures, instead of giving up and
+    sending every point through the per-element search."""
+    site = load_site_text((SITES / site_file).read_text(), site_file)
+    rng = np.random.default_rng(5)
+    for distances in (site.distances, site.nominal_distances):
+        wires, index = distances._wire_index
+        c = site.conductors[0]
+        first = np.concatenate(c.envelope_polylines())
+        p1 = first[np.argmin(np.linalg.norm(first[:, :2] - first[0, :2], axis=1))]
+        far = first[np.argmax(np.linalg.norm(first[:, :2] - first[0, :2], axis=1))]
+        u = (far - p1)[:2] / np.linalg.norm((far - p1)[:2])
+        normal = np.array([-u[1], u[0]])
+        centre = p1[:2] - 18.0 * u + 22.0 * normal
+        car = np.column_stack([centre[0] + rng.uniform(-2, 2, 300), centre[1] + rng.uniform(-1, 1, 300),
+                               rng.uniform(0.2, 1.5, 300)])
+        assert index.query(car) is not None
+        _assert_same(distances.query(car), distances.query_exact(car))
