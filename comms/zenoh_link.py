@@ -18,7 +18,8 @@ Design notes (zenoh 1.10.2, see reference/libraries.md §1):
 * A link still running when the interpreter exits is stopped by an ``atexit`` hook. Without it,
   a worker woken in a channel's ``recv`` while the interpreter finalises is ended by
   ``pthread_exit`` inside zenoh's Rust frames, and the process aborts ("FATAL: exception not
-  rethrown", exit status -6; seen in about 1 run of 6 of the test that exits without ``stop``).
+  rethrown", exit status -6: 22 of 30 runs of the test that exits without ``stop``, with both
+  cores busy; 0 of 30 with the hook).
 * A client whose router is not up cannot open a session at all (``zenoh.open`` raises even with
   ``exit_on_failure: false``), so the session is opened again in the background until it works.
   Once open, zenoh reconnects by itself.

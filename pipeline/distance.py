@@ -309,6 +309,19 @@ _PLANE_TOL = 1e-4      # m: how far off its vertical plane a conductor vertex ma
 _SOLID_CHUNK = 1 << 18
 
 
+def _wedge_distance(ds, dz, k):
+    """In-plane distance from points (ds, dz) behind a curve's end vertex (ds < 0, measured from
+    the vertex, positive into the span) to the wedge |dz'| ≤ m·ds' that holds the curve, whose
+    steepest slope m gives k = 1/√(1 + m²): a lower bound on the distance to the curve. The
+    vertex is on the curve, so √(ds² + dz²) bounds from above; behind the vertex the two meet."""
+    m = np.sqrt(np.maximum(1.0 / (k * k) - 1.0, 0.0))
+    out = np.full(np.broadcast(ds, dz, k).shape, np.inf)
+    for sign in (1.0, -1.0):
+        t = np.maximum((ds + sign * m * dz) * k, 0.0)            # along the edge (1, ±m)·k
+        out = np.minimum(out, np.hypot(ds - t * k, dz - sign * m * t * k))
+    return out
+
+
 class _PlanarConductor:
     """Bounds on the distance to a conductor's polylines when all of them lie in one vertical
     plane as graphs z(s) over the horizontal coordinate s along the span.
@@ -370,26 +383,17 @@ class _PlanarConductor:
             box = np.hypot(np.maximum(np.maximum(a - s, s - b), 0.0),
                            np.maximum(np.maximum(zmin - z, z - zmax), 0.0))
             lb = np.where(inside, np.maximum(gap * k, box), box)
+            up = np.where(inside, gap * gap, np.inf)
             beyond = ~inside
             if beyond.any():
-                # beyond an end the graph lies in the wedge |z' − z_end| ≤ m·|s' − s_end| that
-                # opens from the end vertex into the span (m: its steepest slope), and the end
-                # vertex itself is on it: the distance to the wedge bounds from below, the
-                # distance to the vertex from above (a point behind the vertex: both are equal)
+                # beyond an end: the wedge from below, the end vertex from above (_wedge_distance)
                 left = s[beyond] < a
                 ds = np.where(left, s[beyond] - a, b - s[beyond])      # < 0: outside, along s
                 dz = z[beyond] - np.where(left, zc[0], zc[-1])
-                m = math.sqrt(1.0 / (k * k) - 1.0)
-                wedge = np.full(ds.shape, np.inf)
-                for sign in (1.0, -1.0):
-                    t = np.maximum((ds + sign * m * dz) * k, 0.0)      # along the edge (1, ±m)/√(1+m²)
-                    wedge = np.minimum(wedge, np.hypot(ds - t * k, dz - sign * m * t * k))
-                lb[beyond] = np.maximum(lb[beyond], wedge)
-                up = np.full(len(q), np.inf)
+                lb[beyond] = np.maximum(lb[beyond], _wedge_distance(ds, dz, k))
                 up[beyond] = ds * ds + dz * dz
-                np.minimum(up2, up, out=up2)
             np.minimum(lo2, lb * lb, out=lo2)
-            np.minimum(up2, np.where(inside, gap * gap, np.inf), out=up2)
+            np.minimum(up2, up, out=up2)
         return np.sqrt(w2 + lo2) - self.slack, np.sqrt(w2 + up2) + self.slack
 
 
@@ -645,13 +649,7 @@ class _ConductorIndex:
         z_end = np.where(left, e[..., 1], e[..., 3])
         ds = np.where(left, s[:, None] - s_end, s_end - s[:, None])      # < 0: beyond the vertex
         dz = z[:, None] - z_end
-        k = self.k[cs]
-        m = np.sqrt(np.maximum(1.0 / (k * k) - 1.0, 0.0))
-        wedge = np.full(ds.shape, np.inf)
-        for sign in (1.0, -1.0):
-            t = np.maximum((ds + sign * m * dz) * k, 0.0)
-            wedge = np.minimum(wedge, np.hypot(ds - t * k, dz - sign * m * t * k))
-        wedge = np.where(ds < 0, wedge, 0.0)
+        wedge = np.where(ds < 0, _wedge_distance(ds, dz, self.k[cs]), 0.0)
         return wedge.min(axis=1), np.sqrt(ds * ds + dz * dz).min(axis=1)
 
     def _sheet(self, q: np.ndarray, s: np.ndarray, w: np.ndarray, reach: np.ndarray):
