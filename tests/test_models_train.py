@@ -67,7 +67,7 @@ def test_depth_loss_falls_over_a_few_steps(frames) -> None:
     torch.manual_seed(0)
     net = M.TwDepth()
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3)
-    imgs, disp = M.prepare(frames)
+    imgs, disp, _ = M.prepare(frames)
     x, t = M.to_tensor(imgs[:2]), torch.from_numpy(disp[:2].astype(np.float32))[:, None]
     losses = []
     for _ in range(10):
@@ -89,6 +89,40 @@ def test_ssi_alignment_recovers_scale_and_shift() -> None:
     z = rng.uniform(5, 100, (16, 16)).astype(np.float32)
     assert M.absrel_aligned(2.0 / z + 0.1, z) < 1e-6
     assert M.absrel_aligned(-2.0 / z + 1.0, z) == 1.0                # inverted scores worst
+
+
+def test_foreground_weight_counts_the_box_pixels_more() -> None:
+    """A uniform weight is the plain loss; an error confined to the weighted box costs more
+    than the same error outside it."""
+    from models.train import depth as M
+    rng = np.random.default_rng(1)
+    t = torch.from_numpy(rng.uniform(0.1, 1, (1, 1, 16, 16)).astype(np.float32))
+    pred = 2.0 * t + 0.3
+    pred_in, pred_out = pred.clone(), pred.clone()
+    pred_in[..., 4:8, 4:8] += 1.0
+    pred_out[..., 10:14, 10:14] += 1.0
+    fg = torch.zeros_like(t)
+    fg[..., 3:9, 3:9] = 1.0
+    w = 1.0 + 5.0 * fg
+    plain, _ = M.ssi_loss(pred_in, t)
+    uniform, _ = M.ssi_loss(pred_in, t, weight=torch.ones_like(t))
+    assert float(uniform) == pytest.approx(float(plain), rel=1e-6)
+    inside, _ = M.ssi_loss(pred_in, t, weight=w)
+    outside, _ = M.ssi_loss(pred_out, t, weight=w)
+    assert float(inside) > 2.0 * float(outside)
+
+
+def test_foreground_mask_covers_the_scaled_box_and_its_margin() -> None:
+    from models.train import depth as M
+    img = np.zeros((288, 512, 3), np.uint8)
+    d = np.full((288, 512), 50.0, np.float16)
+    _, disp, fg = M.prepare_frame(img, d, [(128.0, 144.0, 256.0, 216.0)])
+    assert fg.shape == disp.shape == (M.INPUT_H, M.INPUT_W)
+    sx, sy = M.INPUT_W / 512, M.INPUT_H / 288
+    r0, c0 = int(144 * sy) - M.FG_MARGIN_PX, int(128 * sx) - M.FG_MARGIN_PX
+    r1, c1 = int(np.ceil(216 * sy)) + M.FG_MARGIN_PX, int(np.ceil(256 * sx)) + M.FG_MARGIN_PX
+    assert fg[r0:r1, c0:c1].all() and fg.sum() == (r1 - r0) * (c1 - c0)
+    assert not M.prepare_frame(img, d)[2].any()
 
 
 def test_map_of_perfect_and_empty_detections() -> None:

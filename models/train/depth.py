@@ -45,6 +45,8 @@ NAME = "twdepth-s"
 VERSION = "0.2.1"
 AUGMENT = "flip, gain, per-channel tint, noise"
 EVAL_MIN_M, EVAL_MAX_M = 1.0, 400.0
+FG_MARGIN_PX = 2        # the foreground mask's margin around a box at the input size: the edge
+                        # where a thin boom's depth bleeds into the sky behind it
 
 
 class TwDepth(nn.Module):
@@ -75,26 +77,35 @@ class TwDepth(nn.Module):
 
 
 # ----------------------------------------------------------------------------------- data
-def prepare_frame(img, d):
-    """One frame resized to the network input (uint8 BGR) and its target disparity 1/z
-    (float16: sky 0, unknown NaN) at the network's input size."""
+def prepare_frame(img, d, boxes=()):
+    """One frame resized to the network input (uint8 BGR), its target disparity 1/z (float16:
+    sky 0, unknown NaN) and its foreground mask (bool: inside an object's box grown by
+    FG_MARGIN_PX), all at the network's input size. ``boxes`` are x1, y1, x2, y2 in the
+    frame's pixels."""
     z = d.astype(np.float32)
     inv = np.where(np.isposinf(z), 0.0, np.where(np.isfinite(z) & (z > 0), 1.0 / np.maximum(z, 1e-3), np.nan))
     known = np.isfinite(inv).astype(np.float32)
     inv0 = np.nan_to_num(inv, nan=0.0).astype(np.float32)
     num = cv2.resize(inv0, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
     den = cv2.resize(known, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
+    fg = np.zeros((INPUT_H, INPUT_W), bool)
+    sx, sy = INPUT_W / img.shape[1], INPUT_H / img.shape[0]
+    for x1, y1, x2, y2 in np.asarray(boxes, np.float64).reshape(-1, 4):
+        c0, r0 = max(0, int(x1 * sx) - FG_MARGIN_PX), max(0, int(y1 * sy) - FG_MARGIN_PX)
+        c1, r1 = int(math.ceil(x2 * sx)) + FG_MARGIN_PX, int(math.ceil(y2 * sy)) + FG_MARGIN_PX
+        fg[r0:r1, c0:c1] = True
     return (cv2.resize(img, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA),
-            np.where(den > 0.99, num / np.maximum(den, 1e-6), np.nan).astype(np.float16))
+            np.where(den > 0.99, num / np.maximum(den, 1e-6), np.nan).astype(np.float16), fg)
 
 
 def prepare(frames):
-    """Stacked network inputs and target disparities of (image, depth) pairs: a FrameSet or
-    ``data.iter_frames`` (which streams, so the full-size frames are never all in memory)."""
-    pairs = zip(frames.images, frames.depth) if hasattr(frames, "images") else \
-        ((f[0], f[1]) for f in frames)
-    imgs, disp = zip(*(prepare_frame(img, d) for img, d in pairs))
-    return np.stack(imgs), np.stack(disp)
+    """Stacked network inputs, target disparities and foreground masks of a FrameSet or of
+    ``data.iter_frames``'s tuples (which stream, so the full-size frames are never all in
+    memory)."""
+    triples = zip(frames.images, frames.depth, (t["box"] for t in frames.targets)) \
+        if hasattr(frames, "images") else ((f[0], f[1], f[2]["box"]) for f in frames)
+    imgs, disp, fg = zip(*(prepare_frame(img, d, b) for img, d, b in triples))
+    return np.stack(imgs), np.stack(disp), np.stack(fg)
 
 
 def to_tensor(images_bgr):
@@ -121,18 +132,25 @@ def _normalise(x, mask):
     return out * mask
 
 
-def ssi_loss(pred, target, w_grad=0.5, scales=3):
+def ssi_loss(pred, target, w_grad=0.5, scales=3, weight=None):
+    """MiDaS loss; ``weight`` (B, 1, H, W), where given, weighs each pixel's data and gradient
+    terms (the normalisation stays the whole image's, so the weight moves no scale)."""
     mask = torch.isfinite(target)
     tgt = torch.nan_to_num(target, nan=0.0)
     res = (_normalise(pred, mask) - _normalise(tgt, mask)) * mask
-    l_data = res.abs().sum() / mask.sum().clamp(min=1)
+    m = mask.float()
+    w = m if weight is None else weight * m
+    l_data = (res.abs() * w).sum() / w.sum().clamp(min=1)
     l_grad = pred.new_zeros(())
-    r, m = res, mask.float()
+    r = res
     for _ in range(scales):
-        gx = (r[..., 1:] - r[..., :-1]).abs() * m[..., 1:] * m[..., :-1]
-        gy = (r[..., 1:, :] - r[..., :-1, :]).abs() * m[..., 1:, :] * m[..., :-1, :]
-        l_grad = l_grad + (gx.sum() + gy.sum()) / m.sum().clamp(min=1)
+        wx = 0.5 * (w[..., 1:] + w[..., :-1]) * m[..., 1:] * m[..., :-1]
+        wy = 0.5 * (w[..., 1:, :] + w[..., :-1, :]) * m[..., 1:, :] * m[..., :-1, :]
+        gx = (r[..., 1:] - r[..., :-1]).abs() * wx
+        gy = (r[..., 1:, :] - r[..., :-1, :]).abs() * wy
+        l_grad = l_grad + (gx.sum() + gy.sum()) / w.sum().clamp(min=1)
         r = F.avg_pool2d(r, 2); m = (F.avg_pool2d(m, 2) > 0.99).float()
+        w = F.avg_pool2d(w, 2) * m
     return l_data + w_grad * l_grad, {"data": float(l_data.detach()), "grad": float(l_grad.detach())}
 
 
@@ -202,7 +220,8 @@ def train(a) -> dict:
     step, history = 0, []
     cfg = {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H], "data": str(a.data),
            "train_split": "train", "batch": a.batch, "lr": a.lr, "seed": a.seed,
-           "threads": a.threads, "total_steps": a.steps, "warmup": 30, "augment": AUGMENT}
+           "threads": a.threads, "total_steps": a.steps, "warmup": 30, "augment": AUGMENT,
+           "fg_weight": a.fg_weight}
     if a.init_from:
         st0 = load_checkpoint(a.init_from)
         net.load_state_dict(st0["model"])
@@ -215,7 +234,7 @@ def train(a) -> dict:
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
     folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every)
-    imgs, disp = prepare(iter_frames(folder.folder, limit=a.limit))
+    imgs, disp, fg = prepare(iter_frames(folder.folder, limit=a.limit))
     cfg["train_frames"] = len(imgs)
     rng = np.random.default_rng([cfg["seed"], step, 7])
     print(f"{NAME}: {count_params(net)} params, {len(imgs)} train frames, steps {step}->"
@@ -227,16 +246,19 @@ def train(a) -> dict:
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg)
         if folder.changed(step):
-            imgs, disp = prepare(iter_frames(folder.folder, limit=a.limit))
+            imgs, disp, fg = prepare(iter_frames(folder.folder, limit=a.limit))
             cfg["train_frames"] = len(imgs)
             print(f"reloaded: {len(imgs)} train frames", flush=True)
         idx = rng.integers(0, len(imgs), cfg["batch"])
-        xb, tb = imgs[idx].copy(), disp[idx].copy()
+        xb, tb, fb = imgs[idx].copy(), disp[idx].copy(), fg[idx].copy()
         flip = rng.random(len(idx)) < 0.5
         xb[flip] = xb[flip, :, ::-1]
         tb[flip] = tb[flip, :, ::-1]
+        fb[flip] = fb[flip, :, ::-1]
         x = photometric(to_tensor(xb), rng)
-        loss, parts = ssi_loss(net(x), torch.from_numpy(tb.astype(np.float32))[:, None])
+        weight = None if not cfg["fg_weight"] else \
+            torch.from_numpy(1.0 + cfg["fg_weight"] * fb.astype(np.float32))[:, None]
+        loss, parts = ssi_loss(net(x), torch.from_numpy(tb.astype(np.float32))[:, None], weight=weight)
         if not run.update(loss, parts, clip=5.0):
             break
     run.save()
@@ -260,6 +282,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--fg-weight", type=float, default=0.0,
+                    help="extra loss weight of the pixels in and around object boxes (a new run's "
+                         "choice; a resumed run keeps its own)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--limit", type=int, default=None)
