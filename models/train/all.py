@@ -8,7 +8,9 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
 
 Stages: data, detector (checkpoints/detector.pt, what ships), detector_ft (an experiment, not in
 the default run: the fine-tune of it on the focus scenes with the appearance augmentation,
-checkpoints/detector_ft.pt, scored worse on the tuning suites and not shipped), depth, ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
+checkpoints/detector_ft.pt, scored worse on the tuning suites and not shipped), depth (the base
+run, checkpoints/depth.pt), depth_fg (its fine-tune with the foreground-weighted loss,
+checkpoints/depth_fg.pt, what ships), ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
 unit over the held-out suite config/eval/heldout.toml with the bundled config's models, scored
 frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
@@ -29,13 +31,17 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames
 
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
-STAGES = ("data", "detector", "depth", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
 # not in the default run: the v0.3 detector fine-tune, measured and rejected (docs/models.md)
 EXPERIMENTS = ("detector_ft",)
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
 DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 579 of the focus mix
+# v0.3 depth: the base run fine-tuned with the box pixels weighted 1 + 5 (models/train/depth.py
+# --fg-weight) on the first 1600 train scenes; chosen on the tuning seeds (docs/evaluation.md)
+DEPTH_FG = {"steps": 3000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400}
+DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
 
 
 def calib_recordings(count: int = 48) -> Path:
@@ -129,7 +135,7 @@ def bundle_detector(results: dict) -> None:
 def bundle_depth(results: dict) -> None:
     from . import depth as P
     results["depth"] = _bundle_image_model(
-        P, "depth.pt", DEPTH_STEM, with_depth=True,
+        P, DEPTH_CKPT, DEPTH_STEM, with_depth=True,
         score=lambda dm, fs: P.evaluate_runner(lambda im: dm.predict(im).values, fs),
         run=lambda dm, img: dm.predict(img), quantize_kw=DEPTH_INT8)
 
@@ -190,6 +196,11 @@ def main(argv=None) -> int:
     if "depth" in stages:
         from . import depth
         depth.main(["--steps", "20000"] + common)
+    if "depth_fg" in stages:
+        from . import depth
+        depth.main(["--checkpoint", str(CKPT_DIR / DEPTH_CKPT), "--init-from", str(CKPT_DIR / "depth.pt"),
+                    "--fg-weight", str(DEPTH_FG["fg_weight"]), "--lr", str(DEPTH_FG["lr"]),
+                    "--steps", str(DEPTH_FG["steps"]), "--limit", str(DEPTH_FG["frames"])] + common)
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"

@@ -7,6 +7,7 @@ import math
 import platform
 from pathlib import Path
 
+from .all import DEPTH_CKPT
 from .common import MODELS_DIR
 from .data import CLASSES, HELDOUT_SEED, NAMED_HELDOUT, NAMED_SEED, TRAIN_SEED
 
@@ -14,7 +15,10 @@ def prelim(r: dict, what: str = "frames") -> str:
     """The warning every card opens with, with this model's own training size."""
     mins = (r.get("train_seconds") or 0) / 60
     n = r.get("train_frames") or r.get("train_pairs") or "?"
-    return (f"> **PRELIMINARY.** Trained for {mins:.0f} min on one CPU thread of a shared 2-core "
+    threads = (r.get("config") or {}).get("threads", 1)
+    on = "one CPU thread" if threads == 1 else f"{threads} CPU threads"
+    base = " (this run; a fine-tune of the base run below)" if (r.get("config") or {}).get("init_from") else ""
+    return (f"> **PRELIMINARY.** Trained for {mins:.0f} min{base} on {on} of a shared 2-core "
             f"machine, on {n} twin {what}. It runs and scores; it falls short of the issue's bars "
             "(below). Do not rely on it alone for real alarms.\n")
 
@@ -221,7 +225,7 @@ def depth_card(r: dict, e2e: dict | None = None) -> str:
     d_med = q8["heldout"]["absrel_aligned_median"] - fp["heldout"]["absrel_aligned_median"]
     L = [f"# twdepth-s — bundled relative-depth network (v{version(r)})\n", prelim(r),
          "## Files\n`twdepth-s.fp32.onnx` + `.json`, `twdepth-s.int8.onnx` + `.json`, checkpoint "
-         "`checkpoints/depth.pt`.\n",
+         f"`checkpoints/{DEPTH_CKPT}` (its base run: `checkpoints/depth.pt`).\n",
          "## Architecture\nU-Net: 4 strided encoder stages (24/40/64/96 ch, residual depthwise "
          "blocks) to stride 16, decoder of bilinear upsample + skip concat + conv to stride 2, "
          f"1×1 head, bilinear to the input size, softplus. **{r['params']:,} parameters.** Input "
@@ -234,16 +238,22 @@ def depth_card(r: dict, e2e: dict | None = None) -> str:
          "History: v0 (256×144, 2 500 steps) used a free least-squares scale/shift in the loss; "
          "its scale went negative and it learnt an *inverted* map, which the pipeline's "
          "anchoring refused. v0.1 = v0 with its output conv negated, fine-tuned 1 000 steps "
-         "with the MiDaS loss. This version starts from v0.1's weights"
+         "with the MiDaS loss. v0.2.1 resumed v0.1 at the larger input 384×216 (at 256×144 a "
+         "boom one or two pixels wide smeared into the sky): 5 300 steps on 10 000 frames in "
+         "96.8 min. This version starts from v0.2.1's weights"
          + (f" (`{Path(init['checkpoint']).name}`, step {init.get('step')})" if init else "")
-         + f" at the larger input {w}×{h}: at 256×144 a boom one or two pixels wide smeared "
-         "into the sky. The evaluation scores an inverted frame 1.0 and "
-         "tests/test_models_verify.py checks the sign of every bundled depth model.\n",
+         + " and weighs the pixels in and around every object's box (depth.py `FG_MARGIN_PX` "
+         f"at the input) {1 + float(c.get('fg_weight') or 0):g}× in "
+         "the data and gradient terms: with the plain loss a boom's few pixels count like any sky "
+         "pixel, and v0.2.1's object cue read cranes and pump trucks far. The evaluation scores an "
+         "inverted frame 1.0 and tests/test_models_verify.py checks the sign of every bundled "
+         "depth model.\n",
          "## Training data\nThe same twin frames as the detector (seed "
-         f"{TRAIN_SEED}, generator `{r.get('generator', '?')}`): **{c.get('train_frames')} "
-         f"frames**; **{r.get('step')} steps** (schedule {c.get('total_steps')}), "
-         f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on one thread of {cpu()}, "
-         "shared with the detector's training.\n",
+         f"{TRAIN_SEED}, generator `{r.get('generator', '?')}`): this fine-tune "
+         f"**{c.get('train_frames')} frames** (the first {c.get('train_frames', 0) // 4} scenes); "
+         f"**{r.get('step')} steps** (schedule {c.get('total_steps')}), "
+         f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on {c.get('threads', 1)} thread(s) "
+         f"of {cpu()} (`make models`: stage `depth_fg`).\n",
          "## Held-out scores (through the pipeline's DepthModel runner)\n"
          "AbsRel of depth after a per-frame least-squares scale/shift fit of the predicted "
          "inverse depth to the true inverse depth, over pixels with true depth 1–400 m, at the "
@@ -266,7 +276,7 @@ def depth_card(r: dict, e2e: dict | None = None) -> str:
          "named scenarios, with percentile-99.99 calibration, per-tensor weights and reduce_range "
          f"({json.dumps({k: r['quantize'].get(k) for k in ('method', 'percentile', 'per_channel', 'reduce_range')})}); "
          "MinMax lost 0.014–0.041 (a few outlying activations stretched the 8 bits; docs/models.md), "
-         "but two quantisations of the same network with these settings (from FP32 exports equal "
+         "but two quantisations of v0.2.1 with these settings (from FP32 exports equal "
          "to 2e-6) differ by 1.6 % of the output and gave 58.5 s and 67.6 s of over-alarm on "
          "tuning_quick (FP32: 58.3 s), so the default config keeps the FP32 depth model "
          "(docs/evaluation.md).\n"
@@ -330,9 +340,8 @@ def ppcdo_card(r: dict) -> str:
 
 def main() -> int:
     r = json.loads((MODELS_DIR / "eval.json").read_text())
-    # anchored depth: measured on the seed-7 named recordings (old end_to_end runs or --anchored-depth)
-    anchored = {tag: {"anchored_depth": v.get("anchored_depth", {})} for tag, v in r.get("end_to_end", {}).items()}
-    anchored.update({tag: {"anchored_depth": v.get("scenarios", {})} for tag, v in r.get("anchored_depth", {}).items()})
+    # anchored depth: measured on the seed-7 named recordings (`end_to_end --anchored-depth`)
+    anchored = {tag: {"anchored_depth": v.get("scenarios", {})} for tag, v in r.get("anchored_depth", {}).items()}
     e2e = {"suite": r.get("heldout_suite"), "anchored": anchored}
     for key, fn, name in (("detector", detector_card, "twdet-s.md"),
                           ("depth", depth_card, "twdepth-s.md"),

@@ -42,7 +42,7 @@ from .detector import DWBlock, conv      # noqa: E402
 
 INPUT_W, INPUT_H = 384, 216    # v0.1 ran at 256x144, which smeared booms a pixel or two wide
 NAME = "twdepth-s"
-VERSION = "0.2.1"
+VERSION = "0.3.0"
 AUGMENT = "flip, gain, per-channel tint, noise"
 EVAL_MIN_M, EVAL_MAX_M = 1.0, 400.0
 FG_MARGIN_PX = 2        # the foreground mask's margin around a box at the input size: the edge
