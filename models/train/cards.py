@@ -250,7 +250,7 @@ def depth_card(r: dict, e2e: dict | None = None) -> str:
          "depth model.\n",
          "## Training data\nThe same twin frames as the detector (seed "
          f"{TRAIN_SEED}, generator `{r.get('generator', '?')}`): this fine-tune "
-         f"**{c.get('train_frames')} frames** (the first {c.get('train_frames', 0) // 4} scenes); "
+         f"**{c.get('train_frames')} frames** (the split's first, `--limit`); "
          f"**{r.get('step')} steps** (schedule {c.get('total_steps')}), "
          f"**{f((r.get('train_seconds') or 0) / 60, 1)} min** on {c.get('threads', 1)} thread(s) "
          f"of {cpu()} (`make models`: stage `depth_fg`).\n",
