@@ -5,16 +5,13 @@ search is exact and vectorised, pruned by a tree of bounding boxes over spatiall
 segments so that large point clouds against thousands of segments stay fast and memory-bounded.
 
 ``SiteDistances.query`` does not run that search over every point. The site is static, so at
-start-up each element gets a cheap bound: a conductor whose curves hang in one vertical plane
-(every catenary does) is kept as graphs z(s) over the span, which give, per point, a lower bound
-(the offset from the plane and the vertical gap over the curves' steepest slope) and an upper
-bound (the curve point straight above or below); towers and keep-outs are packed into one array
-of prism edges. Only the points whose lower bound does not exceed the best upper bound are
-measured exactly, so the result is the exact query's (``query_exact``, kept as the reference).
-All conductors, and all solids, are bounded and refined together (``_ConductorIndex``,
-``_SolidIndex``): an object's cloud is small, so per-element call overhead, not arithmetic, was
-the cost. An element the bounds do not fit (a polyline off any vertical plane, a solid of other
-shapes) keeps the exact search.
+start-up each element is packed for a compiled branch-and-bound search (pipeline/distance_kernels.py):
+a conductor whose curves hang in one vertical plane as graphs over the span (every catenary
+does) is kept as its curves' vertices sorted along the span, so a point is measured only against
+the segments within the best distance found so far; towers and keep-outs are packed into one
+array of prism edges with a bounding box per prism. The figures are the exact query's
+(``query_exact``, the tree search, kept as the reference). An element these do not fit (a
+polyline off any vertical plane, a solid of other shapes) keeps the exact search.
 """
 from __future__ import annotations
 
@@ -25,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.catenary import Catenary
+from pipeline.distance_kernels import solids_nearest, wires_nearest
 from pipeline.structures import KeepOut, Tower
 
 _BLOCK = 16
@@ -306,7 +304,6 @@ def _nearest_solid(element, q: np.ndarray) -> tuple[int, float, np.ndarray]:
 
 
 _PLANE_TOL = 1e-4      # m: how far off its vertical plane a conductor vertex may lie for the bound
-_SOLID_CHUNK = 1 << 18
 
 
 def _wedge_distance(ds, dz, k):
@@ -397,32 +394,9 @@ class _PlanarConductor:
         return np.sqrt(w2 + lo2) - self.slack, np.sqrt(w2 + up2) + self.slack
 
 
-def _prism_fields(edges, q: np.ndarray):
-    """Per point of q (N, 3) and prism of ``edges`` (a _PackedSolid or _SolidIndex: footprint
-    edges a, e, e2, inv_slope, prism starts, z_lo, z_hi): the distance (0 inside), and the edge
-    parameters t, squared edge distances and footprint insideness it came from. The same
-    operations as ``Prism.distance``, so the same figures."""
-    a, e = edges.a, edges.e
-    rx = q[:, None, 0] - a[:, 0]
-    ry = q[:, None, 1] - a[:, 1]
-    t = np.clip((rx * e[:, 0] + ry * e[:, 1]) / edges.e2, 0.0, 1.0)
-    dx, dy = rx - t * e[:, 0], ry - t * e[:, 1]
-    d2 = dx * dx + dy * dy
-    straddle = (a[:, 1] > q[:, None, 1]) != (a[:, 1] + e[:, 1] > q[:, None, 1])
-    with np.errstate(invalid="ignore"):
-        x_cross = a[:, 0] + ry * edges.inv_slope
-    crossing = straddle & (q[:, None, 0] < x_cross)
-    inside = (np.add.reduceat(crossing.astype(np.int32), edges.starts, axis=1) % 2) == 1
-    dh = np.where(inside, 0.0, np.sqrt(np.minimum.reduceat(d2, edges.starts, axis=1)))
-    z = q[:, 2:3]
-    dz = np.maximum(np.maximum(edges.z_lo - z, z - edges.z_hi), 0.0)
-    return np.hypot(dh, dz), t, d2, inside
-
-
 class _PackedSolid:
-    """A tower's or keep-out's prisms as one array of footprint edges, for a vectorised distance
-    over all prisms at once: the same formula as ``Prism.distance`` (the same operations, so the
-    same figures), the nearest prism winning ties by its order as ``Tower.distance`` does."""
+    """A tower's or keep-out's prisms as arrays of footprint edges: what ``_SolidIndex`` packs.
+    The nearest prism wins ties by its order, as ``Tower.distance`` takes it."""
 
     def __init__(self, element) -> None:
         prisms = element.body if hasattr(element, "body") else [element.prism]
@@ -438,501 +412,147 @@ class _PackedSolid:
         self.e = np.concatenate(e)
         self.e2 = np.maximum(np.einsum("ij,ij->i", self.e, self.e), 1e-300)
         self.starts = np.asarray(starts, dtype=np.intp)
-        self.z_lo = np.array([pr.z_min for pr in prisms])
-        self.z_hi = np.array([pr.z_max for pr in prisms])
-        self.lo = np.array([self.a[:, 0].min(), self.a[:, 1].min(), self.z_lo.min()])
-        self.hi = np.array([self.a[:, 0].max(), self.a[:, 1].max(), self.z_hi.max()])
+        self.z_lo = np.array([pr.z_min for pr in prisms], dtype=float)
+        self.z_hi = np.array([pr.z_max for pr in prisms], dtype=float)
+        ends = np.append(self.starts[1:], len(self.a))
+        self.p_lo = np.array([[self.a[s:t, 0].min(), self.a[s:t, 1].min(), z]
+                              for s, t, z in zip(self.starts, ends, self.z_lo)])
+        self.p_hi = np.array([[self.a[s:t, 0].max(), self.a[s:t, 1].max(), z]
+                              for s, t, z in zip(self.starts, ends, self.z_hi)])
+        self.lo = self.p_lo.min(axis=0)
+        self.hi = self.p_hi.max(axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
             self.inv_slope = self.e[:, 0] / self.e[:, 1]
 
-    def _distance(self, p: np.ndarray) -> np.ndarray:
-        """Distance (N,) to the nearest prism (0 inside)."""
-        out = np.empty(len(p))
-        chunk = max(1, _SOLID_CHUNK // len(self.a))
-        for c in range(0, len(p), chunk):
-            out[c:c + chunk] = _prism_fields(self, p[c:c + chunk])[0].min(axis=1)
-        return out
 
-    def _closest(self, p: np.ndarray) -> tuple[float, np.ndarray]:
-        """Distance and closest solid point for one point (1, 3), as ``Prism.distance``."""
-        return self._closest_many(p)[0]
-
-    def _closest_many(self, p: np.ndarray) -> list[tuple[float, np.ndarray]]:
-        """``_closest`` of each row of p (m, 3): the figures are per point."""
-        d, t, d2, inside = _prism_fields(self, p)
-        out = []
-        for r in range(len(p)):
-            j = int(np.argmin(d[r]))
-            z = float(p[r, 2])
-            cz = min(max(z, self.z_lo[j]), self.z_hi[j])
-            if inside[r, j]:
-                cxy = p[r, :2]
-            else:
-                lo = self.starts[j]
-                hi = self.starts[j + 1] if j + 1 < len(self.starts) else len(self.a)
-                k = lo + int(np.argmin(d2[r, lo:hi]))
-                cxy = self.a[k] + t[r, k] * self.e[k]
-            out.append((float(d[r, j]), np.array([cxy[0], cxy[1], cz])))
-        return out
-
-    def nearest(self, q: np.ndarray) -> tuple[int, float, np.ndarray]:
-        """(row of q, distance, closest element point) of the point of q nearest the solid."""
-        cand = np.arange(len(q))
-        if len(q) > 64:
-            lb = _aabb_distance(q, self.lo, self.hi)
-            i0 = int(np.argmin(lb))
-            d0 = float(self._distance(q[i0:i0 + 1])[0])
-            cand = np.flatnonzero(lb <= d0 + 1e-9)
-        d = self._distance(q[cand])
-        k = int(cand[int(np.argmin(d))])
-        dist, closest = self._closest(q[k:k + 1])
-        return k, dist, closest
+def _groups(q: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    starts = np.asarray(starts, dtype=np.int64)
+    return q, starts, np.append(starts[1:], len(q)).astype(np.int64)
 
 
-_GRID = 256            # uniform nodes per conductor for the vectorised bounds
-_KEY_STRIDE = 1.0e7    # m: spacing of the curves' keys in one sorted array (spans are km)
-_REFINE_PAIRS = 1 << 17
-_INDEX_CHUNK = 4096
-_UPPER_ROWS = 8        # points per conductor, lowest bound first, whose upper bound is taken
+def _unpack(rows: np.ndarray, d: np.ndarray, p: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
+    return [[(int(r), float(x), pt.copy()) for r, x, pt in zip(rg, dg, pg)]
+            for rg, dg, pg in zip(rows.tolist(), d, p)]
 
 
 class _ConductorIndex:
-    """Every planar conductor of a site at once, so that one query costs a few dozen array
-    operations whatever the number of elements.
-
-    Each curve is also tabulated on a uniform grid of ``_GRID`` nodes over the span, with the
-    largest gap between that table and the polyline (found exactly at the polyline's vertices
-    and the nodes, where two piecewise-linear functions differ most) added to the bounds. The
-    bounds are those of ``_PlanarConductor``; the survivors are then measured exactly, against
-    only the segments that lie within the best distance along the span."""
+    """Every planar conductor of a site for the compiled search (``distance_kernels``): each
+    curve's vertices sorted along the span, its segments, their height ranges, and the
+    envelope's sheet where the conductor has one (measured exactly as ``band_distance``)."""
 
     def __init__(self, planars: list[_PlanarConductor], bands: list) -> None:
         C = len(planars)
-        K = max(len(pc.curves) for pc in planars)
-        self.C, self.K = C, K
-        self.origin = np.array([pc.origin for pc in planars])
-        self.u = np.array([pc.u for pc in planars])
-        self.slack = np.array([pc.slack for pc in planars])
-        self.a = np.empty(C)
-        self.b = np.empty(C)
-        self.step = np.empty(C)
-        F = np.empty((C, _GRID, K))
-        self.dev = np.zeros((C, K))
-        self.k = np.empty((C, K))
-        self.ends = np.empty((C, K, 4))     # per curve: first s, its z, last s, its z
-        self.zmin = np.empty((C, K))
-        self.zmax = np.empty((C, K))
-        keys, seg_a, seg_ab = [], [], []
-        self.curve_of = np.full((C, K), -1, dtype=np.intp)
-        vstart, vend, n_v, gid = [], [], 0, 0
-        for c, pc in enumerate(planars):
-            a = max(cv[0][0] for cv in pc.curves)
-            b = min(cv[0][-1] for cv in pc.curves)
-            self.a[c], self.b[c] = a, b
-            grid = np.linspace(a, b, _GRID)
-            self.step[c] = (b - a) / (_GRID - 1)
-            for j in range(K):
-                sp, z, kk, zmin, zmax, poly = pc.curves[min(j, len(pc.curves) - 1)]
-                F[c, :, j] = np.interp(grid, sp, z)
-                at = sp[(sp >= a) & (sp <= b)]
-                self.dev[c, j] = float(np.max(np.abs(np.interp(at, grid, F[c, :, j]) - np.interp(at, sp, z)),
-                                              initial=0.0)) + 1e-9
-                self.k[c, j], self.zmin[c, j], self.zmax[c, j] = kk, zmin, zmax
-                self.ends[c, j] = sp[0], z[0], sp[-1], z[-1]
-                if j < len(pc.curves):
-                    self.curve_of[c, j] = gid
-                    keys.append(sp + gid * _KEY_STRIDE)
-                    seg_a.append(poly)
-                    seg_ab.append(np.vstack([np.diff(poly, axis=0), np.zeros((1, 3))]))
-                    vstart.append(n_v)
-                    vend.append(n_v + len(sp) - 1)
-                    n_v += len(sp)
-                    gid += 1
-        self.F = F
-        # the curves' lower and upper envelopes on the same grid (a cheaper first bound): the
-        # table of a minimum lies below the minimum of the tables, that of a maximum above
-        self.F_lo, self.F_hi = F.min(axis=2), F.max(axis=2)
-        self.dev_env = self.dev.max(axis=1)
-        self.k_env = self.k.min(axis=1)
-        self.zmin_env, self.zmax_env = self.zmin.min(axis=1), self.zmax.max(axis=1)
-        self.keys = np.concatenate(keys)
-        self.seg_a = np.concatenate(seg_a)
-        self.seg_ab = np.concatenate(seg_ab)
-        # per segment |dz/ds| (0 for each curve's closing dummy), and per curve whether its
-        # slopes only rise along s (a convex graph, as every catenary: the steepest slope over a
-        # stretch is then at one of its ends) and its steepest slope
-        ds = np.diff(self.keys)
-        dz = self.seg_ab[:-1, 2]
-        slope = np.zeros(len(self.keys))
-        real_seg = np.zeros(len(self.keys), dtype=bool)
-        for v0, v1 in zip(vstart, vend):
-            real_seg[v0:v1] = True
-        with np.errstate(divide="ignore", invalid="ignore"):
-            slope[:-1] = np.where(real_seg[:-1], dz / ds, 0.0)
-        self.seg_slope = np.abs(slope)
-        self.convex = np.array([bool(np.all(np.diff(slope[v0:v1]) >= 0.0)) for v0, v1 in zip(vstart, vend)])
-        self.max_slope = np.array([float(self.seg_slope[v0:v1].max(initial=0.0)) for v0, v1 in zip(vstart, vend)])
+        self.C = C
+        self.origin = np.array([pc.origin for pc in planars], dtype=float)
+        self.u = np.array([pc.u for pc in planars], dtype=float)
+        woff, cstart, cend, smin, smax, zmin, zmax, vstart, vend, vs, verts = ([] for _ in range(11))
+        n_c = n_v = 0
+        for pc, o, u in zip(planars, self.origin, self.u):
+            cstart.append(n_c)
+            off = 0.0
+            for sp, z, _, zlo, zhi, poly in pc.curves:
+                rel = poly[:, :2] - o
+                off = max(off, float(np.abs(rel[:, 0] * -u[1] + rel[:, 1] * u[0]).max()))
+                smin.append(sp[0])
+                smax.append(sp[-1])
+                zmin.append(zlo)
+                zmax.append(zhi)
+                vstart.append(n_v)
+                n_v += len(sp)
+                vend.append(n_v)
+                vs.append(sp)
+                verts.append(poly)
+                n_c += 1
+            cend.append(n_c)
+            woff.append(off)
+        i64 = lambda v: np.asarray(v, dtype=np.int64)     # noqa: E731
+        f64 = lambda v: np.asarray(v, dtype=np.float64)   # noqa: E731
+        self.woff, self.smin, self.smax, self.zmin, self.zmax = map(f64, (woff, smin, smax, zmin, zmax))
+        self.curve_start, self.curve_end, self.vstart, self.vend = map(i64, (cstart, cend, vstart, vend))
+        self.vs = np.concatenate(vs)
+        self.seg_a = np.ascontiguousarray(np.concatenate(verts), dtype=float)
+        self.seg_ab = np.zeros_like(self.seg_a)
+        self.seg_ab[:-1] = np.diff(self.seg_a, axis=0)      # across two curves: never used
         self.seg_ab2 = np.maximum(np.einsum("ij,ij->i", self.seg_ab, self.seg_ab), 1e-300)
-        self.vstart = np.asarray(vstart, dtype=np.intp)
-        self.vend = np.asarray(vend, dtype=np.intp)
-        self.cidx = np.arange(C)[None, :]
-        self.perp = np.column_stack([-self.u[:, 1], self.u[:, 0]])
-        self.ou = np.einsum("cj,cj->c", self.origin, self.u)
-        self.operp = np.einsum("cj,cj->c", self.origin, self.perp)
-        # the envelope's sheet, exactly as band_distance measures it
-        self.has_band = np.array([bd is not None for bd in bands])
+        z_next = np.append(self.seg_a[1:, 2], self.seg_a[-1, 2])
+        self.seg_zlo = np.minimum(self.seg_a[:, 2], z_next)
+        self.seg_zhi = np.maximum(self.seg_a[:, 2], z_next)
         ref = [bd if bd is not None else (None, None) for bd in bands]
+        self.has_band = np.array([bd is not None for bd in bands])
         self.b_p1 = np.array([np.asarray(l.p1, float) if l is not None else np.zeros(3) for l, _ in ref])
         bu = []
         for l, _ in ref:
-            if l is None:
-                bu.append(np.array([1.0, 0.0]))
-                continue
-            v = (np.asarray(l.p2, dtype=float) - np.asarray(l.p1, dtype=float))[:2]
+            v = (np.asarray(l.p2, dtype=float) - np.asarray(l.p1, dtype=float))[:2] if l is not None else np.array([1.0, 0.0])
             bu.append(v / np.linalg.norm(v))
         self.b_u = np.array(bu)
-        self.b_span = np.array([l.span if l is not None else 0.0 for l, _ in ref])
-        self.b_C = np.array([[l.C, t.C] if l is not None else [1.0, 1.0] for l, t in ref])
-        self.b_s0 = np.array([[l.s0, t.s0] if l is not None else [0.0, 0.0] for l, t in ref])
-        # the sheet's height range (inf/−inf without one): the loose curve's lowest point to the
-        # higher attachment (both curves are convex, so neither rises above its ends)
-        self.b_zlo = np.array([min(l.z_at(min(max(l.s0, 0.0), l.span)), l.p1[2], l.p2[2]) if l is not None
-                               else np.inf for l, _ in ref])
-        self.b_zhi = np.array([max(l.p1[2], l.p2[2]) if l is not None else -np.inf for l, _ in ref])
+        self.b_span = f64([l.span if l is not None else 0.0 for l, _ in ref])
+        self.b_C = np.array([[l.C, t.C] if l is not None else [1.0, 1.0] for l, t in ref], dtype=float)
+        self.b_s0 = np.array([[l.s0, t.s0] if l is not None else [0.0, 0.0] for l, t in ref], dtype=float)
+        # the sheet's height range: the loose curve's lowest point to the higher attachment
+        # (both curves are convex, so neither rises above its ends)
+        self.b_zlo = f64([min(l.z_at(min(max(l.s0, 0.0), l.span)), l.p1[2], l.p2[2]) if l is not None
+                          else np.inf for l, _ in ref])
+        self.b_zhi = f64([max(l.p1[2], l.p2[2]) if l is not None else -np.inf for l, _ in ref])
 
-    def _z_at(self, s: np.ndarray, which: int) -> np.ndarray:
-        C, s0 = self.b_C[:, which], self.b_s0[:, which]
-        return self.b_p1[:, 2] + 2.0 * C * np.sinh((s / 2.0 - s0) / C) * np.sinh(s / (2.0 * C))
+    def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+        """Per conductor: (row, distance, closest point), the exact query's figures."""
+        return self.query_many(q, np.zeros(1, dtype=np.int64))[0]
 
-    def _bounds(self, q: np.ndarray):
-        """Per (point, conductor): a lower bound on the polyline distance (from the curves'
-        envelopes), s along the span, the offset w from the conductor's vertical plane and w²."""
-        s = q[:, :2] @ self.u.T - self.ou
-        w = q[:, :2] @ self.perp.T - self.operp
-        w2 = w * w
-        z = q[:, 2:3]
-        t = np.clip((s - self.a) / self.step, 0.0, _GRID - 1.000001)
-        i = t.astype(np.intp)
-        fr = t - i
-        lo0 = self.F_lo[self.cidx, i]
-        hi0 = self.F_hi[self.cidx, i]
-        gap = np.maximum(np.maximum(lo0 + fr * (self.F_lo[self.cidx, i + 1] - lo0) - self.dev_env - z,
-                                    z - hi0 - fr * (self.F_hi[self.cidx, i + 1] - hi0) - self.dev_env), 0.0)
-        out_s = np.maximum(np.maximum(self.a - s, s - self.b), 0.0)
-        box = np.hypot(out_s, np.maximum(np.maximum(self.zmin_env - z, z - self.zmax_env), 0.0))
-        lb = np.where(out_s > 0, box, np.maximum(gap * self.k_env, box))
-        return np.sqrt(w2 + lb * lb) - self.slack, s, w, w2
+    def query_many(self, q: np.ndarray, starts: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
+        """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty)."""
+        q, starts, ends = _groups(q, starts)
+        G = len(starts)
+        rows = np.empty((G, self.C), dtype=np.int64)
+        d = np.empty((G, self.C))
+        p = np.empty((G, self.C, 3))
+        wires_nearest(q, starts, ends, self.origin, self.u, self.woff, self.curve_start, self.curve_end,
+                      self.smin, self.smax, self.zmin, self.zmax, self.vstart, self.vend, self.vs,
+                      self.seg_a, self.seg_ab, self.seg_ab2, self.seg_zlo, self.seg_zhi,
+                      self.has_band, self.b_p1, self.b_u, self.b_span, self.b_C, self.b_s0,
+                      self.b_zlo, self.b_zhi, rows, d, p)
+        return _unpack(rows, d, p)
 
-    def _survivors(self, q: np.ndarray, rows: np.ndarray, cs: np.ndarray, best: np.ndarray,
-                   s: np.ndarray, w2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The (point, conductor) pairs (rows, cs) that passed the first bound, less those beyond
-        the table's ends that the wedge bound (``_wedge``, too dear to run on every point) puts
-        farther than their conductor's best upper bound ``best``."""
-        beyond = np.flatnonzero((s[rows, cs] < self.a[cs]) | (s[rows, cs] > self.b[cs]))
-        if beyond.size == 0:
-            return rows, cs
-        r, c = rows[beyond], cs[beyond]
-        lo = np.sqrt(w2[r, c] + self._wedge(s[r, c], q[r, 2], c)[0] ** 2) - self.slack[c]
-        keep = np.ones(len(rows), dtype=bool)
-        keep[beyond[lo > best[beyond]]] = False
-        return rows[keep], cs[keep]
-
-    def _wedge(self, s: np.ndarray, z: np.ndarray, cs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For in-plane points (s, z) beyond the table's ends of conductors cs: (lower, upper)
-        bounds on the in-plane distance to its curves. Beyond its end vertex a curve lies in the
-        wedge its steepest slope m opens from the vertex into the span (_PlanarConductor.bounds);
-        the vertex is on it. A point over a curve's own first or last stretch (between that
-        curve's end and the table's) gets no lower bound from it."""
-        e = self.ends[cs]                                          # (n, K, 4)
-        left = (s < self.a[cs])[:, None]
-        s_end = np.where(left, e[..., 0], e[..., 2])
-        z_end = np.where(left, e[..., 1], e[..., 3])
-        ds = np.where(left, s[:, None] - s_end, s_end - s[:, None])      # < 0: beyond the vertex
-        dz = z[:, None] - z_end
-        wedge = np.where(ds < 0, _wedge_distance(ds, dz, self.k[cs]), 0.0)
-        return wedge.min(axis=1), np.sqrt(ds * ds + dz * dz).min(axis=1)
-
-    def _sheet(self, q: np.ndarray, s: np.ndarray, w: np.ndarray, reach: np.ndarray):
-        """The exact sheet distance (inf outside it, as band_distance measures it) for the
-        pairs whose offset from the sheet's plane, a lower bound, is within ``reach``; and the
-        sheet's closest s. The sheet hangs in the conductor's plane (checked at start-up)."""
-        d_band = np.full(s.shape, np.inf)
-        z = q[:, 2:3]
-        rows, cs = np.nonzero((np.abs(w) <= reach) & (z >= self.b_zlo) & (z <= self.b_zhi))
-        if rows.size:
-            b = s[rows, cs]
-            s_c = np.clip(b, 0.0, self.b_span[cs])
-            z = q[rows, 2]
-            C, s0, z1 = self.b_C[cs], self.b_s0[cs], self.b_p1[cs, 2]
-            z_lo = z1 + 2.0 * C[:, 0] * np.sinh((s_c / 2.0 - s0[:, 0]) / C[:, 0]) * np.sinh(s_c / (2.0 * C[:, 0]))
-            z_hi = z1 + 2.0 * C[:, 1] * np.sinh((s_c / 2.0 - s0[:, 1]) / C[:, 1]) * np.sinh(s_c / (2.0 * C[:, 1]))
-            inside = (b >= 0) & (b <= self.b_span[cs]) & (z >= z_lo) & (z <= z_hi)
-            d_band[rows[inside], cs[inside]] = np.abs(w[rows[inside], cs[inside]])
-        return d_band, np.clip(s, 0.0, self.b_span)
-
-    def _upper(self, q: np.ndarray, rows: np.ndarray, s: np.ndarray, w2: np.ndarray) -> np.ndarray:
-        """Per conductor, an upper bound on the polyline distance of the points rows (m, C), or
-        per group and conductor for rows (G, m, C): the curve points straight above or below them."""
-        c = np.broadcast_to(self.cidx, rows.shape)
-        ss, ww = s[rows, c], w2[rows, c]
-        inside = (ss >= self.a) & (ss <= self.b)
-        t = np.clip((ss - self.a) / self.step, 0.0, _GRID - 1.000001)
-        i = t.astype(np.intp)
-        fr = (t - i)[..., None]
-        f0 = self.F[c, i]
-        f = f0 + fr * (self.F[c, i + 1] - f0)
-        gap = (np.abs(q[rows, 2][..., None] - f) + self.dev).min(axis=-1)
-        up = np.where(inside, np.sqrt(ww + gap * gap), np.inf) + self.slack
-        beyond = np.nonzero(~inside)
-        if beyond[0].size:
-            cb = c[beyond]
-            up[beyond] = np.sqrt(ww[beyond] + self._wedge(ss[beyond], q[rows[beyond], 2], cb)[1] ** 2) + self.slack[cb]
-        return up.min(axis=-2)
-
-    def query(self, q: np.ndarray):
-        """Per conductor: (row, distance, closest point) — the exact query's figures — or None
-        for every conductor when the refinement would be too large (the caller's tree search)."""
-        n = len(q)
-        parts = [self._bounds(q[c0:c0 + _INDEX_CHUNK]) for c0 in range(0, n, _INDEX_CHUNK)]
-        lo, s, w, w2 = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
-                        for i in range(4))
-        m = min(_UPPER_ROWS, n)
-        rows = np.argpartition(lo, m - 1, axis=0)[:m] if m < n else np.broadcast_to(np.arange(n)[:, None], lo.shape)
-        best = self._upper(q, rows, s, w2)
-        d_band, sc = self._sheet(q, s, w, best)
-        best = np.minimum(best, d_band.min(axis=0))
-        rows, cs = np.nonzero(lo <= best)
-        rows, cs = self._survivors(q, rows, cs, best[cs], s, w2)
-        pr, first, counts = self._windows(q, rows, cs, best[cs], s, w2)
-        total = int(counts.sum())
-        if total > _REFINE_PAIRS:
-            return None
-        owner = np.repeat(np.arange(len(pr)), counts)
-        seg = first[owner] + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-        prow = rows[pr][owner]
-        pc = cs[pr][owner]
-        rel = q[prow] - self.seg_a[seg]
-        ab = self.seg_ab[seg]
-        t = np.clip(np.einsum("ij,ij->i", rel, ab) / self.seg_ab2[seg], 0.0, 1.0)
-        rel -= t[:, None] * ab
-        d2 = np.einsum("ij,ij->i", rel, rel)
-        order = np.lexsort((d2, pc))
-        cc, at = np.unique(pc[order], return_index=True)
-        out: list = [None] * self.C
-        for c, k in zip(cc.tolist(), order[at].tolist()):
-            out[c] = (int(prow[k]), math.sqrt(float(d2[k])), self.seg_a[seg[k]] + t[k] * ab[k])
-        jb = np.argmin(d_band, axis=0)
-        for c in range(self.C):
-            j = int(jb[c])
-            db = float(d_band[j, c])
-            if out[c] is None or db < out[c][1]:
-                if not math.isfinite(db):
-                    return None        # nothing measured (cannot happen with finite bounds)
-                u = self.b_u[c]
-                p1 = self.b_p1[c]
-                out[c] = (j, db, np.array([p1[0] + sc[j, c] * u[0], p1[1] + sc[j, c] * u[1], q[j, 2]]))
-        return out
-
-
-    def _windows(self, q: np.ndarray, rows: np.ndarray, cs: np.ndarray, best: np.ndarray,
-                 s: np.ndarray, w2: np.ndarray):
-        """The segments each surviving (point, conductor) pair (rows, cs; ``best``: that pair's
-        upper bound) must be measured against, per curve: (survivor of each window, first segment,
-        segment count). A segment can hold a nearer point only within reach r = best + slack, so
-        within h = √(r² − w²) along the span (w: the offset from the plane); and since the
-        curve's slope is at most m over that stretch (at its ends for a convex curve), a curve
-        g below or above the point at s must come up at that slope: the reach along the span is
-        δ ≤ (g·m + √(g²m² − (1 + m²)(g² − h²))) / (1 + m²), none when the root is imaginary
-        (the curve cannot come within r), and h when g ≤ m·h (it may level with the point)."""
-        r = best + self.slack[cs]
-        half = np.sqrt(np.maximum(r * r - w2[rows, cs], 0.0)) + self.slack[cs]
-        gids = self.curve_of[cs]                                   # (m, K), −1 for padding
-        pr, pj = np.nonzero(gids >= 0)
-        g = gids[pr, pj]
-        c = cs[pr]
-        sp = s[rows[pr], c]
-        h = half[pr]
-        key = g * _KEY_STRIDE
-        lo_v = np.clip(np.searchsorted(self.keys, sp - h + key, side="right") - 1, self.vstart[g], self.vend[g] - 1)
-        hi_v = np.clip(np.searchsorted(self.keys, sp + h + key, side="right") - 1, self.vstart[g], self.vend[g] - 1)
-        m = np.where(self.convex[g], np.maximum(self.seg_slope[lo_v], self.seg_slope[hi_v]), self.max_slope[g])
-        # the curve's height at s, from its table (within dev of the polyline); none off the table
-        inside = (sp >= self.a[c]) & (sp <= self.b[c])
-        t = np.clip((sp - self.a[c]) / self.step[c], 0.0, _GRID - 1.000001)
-        i = t.astype(np.intp)
-        f0 = self.F[c, i, pj]
-        f = f0 + (t - i) * (self.F[c, i + 1, pj] - f0)
-        gap = np.where(inside, np.maximum(np.abs(q[rows[pr], 2] - f) - self.dev[c, pj] - self.slack[c], 0.0), 0.0)
-        m2 = 1.0 + m * m
-        disc = gap * gap * m * m - m2 * (gap * gap - h * h)
-        reach = np.where(gap <= m * h, h, (gap * m + np.sqrt(np.maximum(disc, 0.0))) / m2 + self.slack[c])
-        reach = np.minimum(reach, h)
-        first = np.searchsorted(self.keys, sp - reach + key, side="right") - 1
-        last = np.searchsorted(self.keys, sp + reach + key, side="right") - 1
-        first = np.clip(first, self.vstart[g], self.vend[g] - 1)
-        last = np.clip(last, self.vstart[g], self.vend[g] - 1)
-        counts = np.where((gap > m * h) & (disc < 0.0), 0, np.maximum(last - first + 1, 0))
-        return pr, first, counts
-
-    def _chunked_bounds(self, q: np.ndarray):
-        parts = [self._bounds(q[c0:c0 + _INDEX_CHUNK]) for c0 in range(0, len(q), _INDEX_CHUNK)]
-        return tuple(np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i]
-                     for i in range(4))
-
-    def query_many(self, q: np.ndarray, starts: np.ndarray) -> list:
-        """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty), all in one
-        pass: the same figures as one ``query`` per group, bit for bit. Every step is per point
-        or per (point, segment) pair, or a reduction within a group in the order ``query`` takes
-        it (ties go to the same point); the refinement limit and its fallback are per group."""
-        n, G, C = len(q), len(starts), self.C
-        ends = np.append(starts[1:], n)
-        sizes = ends - starts
-        gid = np.repeat(np.arange(G), sizes)
-        # The bounds of a group as query computes them: numpy's matrix product takes another
-        # path for a lone row, and query slices a large group into chunks, so such groups are
-        # bounded on their own; the rest together (the product is the same row by row).
-        alone = (sizes == 1) | (sizes > _INDEX_CHUNK)
-        if alone.any():
-            parts = [self._chunked_bounds(q[a:b]) for a, b in zip(starts.tolist(), ends.tolist())]
-            if not alone.all():
-                rest = np.flatnonzero(~alone)
-                sel = np.concatenate([np.arange(starts[g], ends[g]) for g in rest])
-                together = self._bounds(q[sel])
-                at = np.concatenate([[0], np.cumsum(sizes[rest])])
-                for j, g in enumerate(rest.tolist()):
-                    parts[g] = tuple(x[at[j]:at[j + 1]] for x in together)
-            lo, s, w, w2 = (np.concatenate([p[i] for p in parts]) for i in range(4))
-        else:
-            lo, s, w, w2 = self._bounds(q)
-        rows = np.empty((G, _UPPER_ROWS, C), dtype=np.intp)
-        for g, (a, m) in enumerate(zip(starts.tolist(), sizes.tolist())):
-            k = min(_UPPER_ROWS, m)
-            sel = (np.argpartition(lo[a:a + m], k - 1, axis=0)[:k] if k < m
-                   else np.broadcast_to(np.arange(m)[:, None], (m, C)))
-            rows[g, :k] = sel + a
-            rows[g, k:] = sel[:1] + a          # padding: a repeated row leaves the minimum alone
-        best = self._upper(q, rows, s, w2)                         # (G, C)
-        d_band, sc = self._sheet(q, s, w, best[gid])
-        best = np.minimum(best, np.minimum.reduceat(d_band, starts, axis=0))
-        rows, cs = np.nonzero(lo <= best[gid])
-        rows, cs = self._survivors(q, rows, cs, best[gid[rows], cs], s, w2)
-        rg = gid[rows]
-        pr, first, counts = self._windows(q, rows, cs, best[rg, cs], s, w2)
-        failed = np.bincount(rg[pr], weights=counts, minlength=G) > _REFINE_PAIRS
-        if failed.any():
-            counts = np.where(failed[rg[pr]], 0, counts)
-        total = int(counts.sum())
-        owner = np.repeat(np.arange(len(pr)), counts)
-        seg = first[owner] + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-        prow = rows[pr][owner]
-        pc = cs[pr][owner]
-        rel = q[prow] - self.seg_a[seg]
-        ab = self.seg_ab[seg]
-        t = np.clip(np.einsum("ij,ij->i", rel, ab) / self.seg_ab2[seg], 0.0, 1.0)
-        rel -= t[:, None] * ab
-        d2 = np.einsum("ij,ij->i", rel, rel)
-        key = gid[prow] * C + pc
-        order = np.lexsort((d2, key))
-        kk, at = np.unique(key[order], return_index=True)
-        out: list = [[None] * C for _ in range(G)]
-        for kc, k in zip(kk.tolist(), order[at].tolist()):
-            gg, c = divmod(kc, C)
-            out[gg][c] = (int(prow[k]) - int(starts[gg]), math.sqrt(float(d2[k])),
-                          self.seg_a[seg[k]] + t[k] * ab[k])
-        for gg, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
-            if failed[gg]:
-                out[gg] = None
-                continue
-            jb = np.argmin(d_band[a:b], axis=0)
-            for c in range(C):
-                j = int(jb[c])
-                db = float(d_band[a + j, c])
-                if out[gg][c] is None or db < out[gg][c][1]:
-                    if not math.isfinite(db):
-                        out[gg] = None
-                        break
-                    u = self.b_u[c]
-                    p1 = self.b_p1[c]
-                    out[gg][c] = (j, db, np.array([p1[0] + sc[a + j, c] * u[0], p1[1] + sc[a + j, c] * u[1],
-                                                   q[a + j, 2]]))
-        return out
 
 class _SolidIndex:
-    """Every packable tower and keep-out at once: one array of footprint edges, reduced to
-    prisms and then to elements."""
+    """Every packable tower and keep-out for the compiled search: one array of footprint edges,
+    prism and element ranges into it, and a bounding box per prism and per element."""
 
     def __init__(self, packed: list[_PackedSolid]) -> None:
         self.packed = packed
-        self.a = np.concatenate([p.a for p in packed])
-        self.e = np.concatenate([p.e for p in packed])
+        self.a = np.ascontiguousarray(np.concatenate([p.a for p in packed]))
+        self.e = np.ascontiguousarray(np.concatenate([p.e for p in packed]))
         self.e2 = np.concatenate([p.e2 for p in packed])
         self.inv_slope = np.concatenate([p.inv_slope for p in packed])
-        starts, elem_starts, n_e, n_p = [], [], 0, 0
+        pstart, estart, n_e, n_p = [], [], 0, 0
         for p in packed:
-            elem_starts.append(n_p)
-            starts.extend((p.starts + n_e).tolist())
+            estart.append(n_p)
+            pstart.extend((p.starts + n_e).tolist())
             n_e += len(p.a)
             n_p += len(p.starts)
-        self.starts = np.asarray(starts, dtype=np.intp)
-        self.elem_starts = np.asarray(elem_starts, dtype=np.intp)
+        self.pstart = np.asarray(pstart + [n_e], dtype=np.int64)
+        self.estart = np.asarray(estart + [n_p], dtype=np.int64)
         self.z_lo = np.concatenate([p.z_lo for p in packed])
         self.z_hi = np.concatenate([p.z_hi for p in packed])
+        self.p_lo = np.concatenate([p.p_lo for p in packed])
+        self.p_hi = np.concatenate([p.p_hi for p in packed])
         self.lo = np.array([p.lo for p in packed])
         self.hi = np.array([p.hi for p in packed])
 
-    def _distance(self, q: np.ndarray) -> np.ndarray:
-        return np.minimum.reduceat(_prism_fields(self, q)[0], self.elem_starts, axis=1)
-
     def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
-        # a point farther from an element's bounding box than the best point found near it
-        # cannot be nearest to that element (query_many, with every point in one group)
-        return self.query_many(q, np.zeros(1, dtype=np.intp))[0]
+        return self.query_many(q, np.zeros(1, dtype=np.int64))[0]
 
     def query_many(self, q: np.ndarray, starts: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
-        """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty) in one pass,
-        the same figures bit for bit: the distances are per point, and each group's nearest row
-        is its first minimum in row order, as ``query`` takes it."""
-        n, G = len(q), len(starts)
-        ends = np.append(starts[1:], n)
-        gid = np.repeat(np.arange(G), ends - starts)
-        gap = np.maximum(np.maximum(self.lo - q[:, None, :], q[:, None, :] - self.hi), 0.0)
-        lb = np.sqrt(np.einsum("nej,nej->ne", gap, gap))
-        firsts = [np.unique(np.argmin(lb[a:b], axis=0)) + a for a, b in zip(starts.tolist(), ends.tolist())]
-        d_first = self._distance(q[np.concatenate(firsts)])
-        at = np.cumsum([0] + [len(f) for f in firsts[:-1]])
-        ub = np.minimum.reduceat(d_first, at, axis=0)               # (G, E)
-        cand = np.flatnonzero(np.any(lb <= ub[gid] + 1e-9, axis=1))
-        chunk = max(1, _SOLID_CHUNK // len(self.a))
-        d = np.concatenate([self._distance(q[cand[c0:c0 + chunk]]) for c0 in range(0, len(cand), chunk)])
-        bounds = np.searchsorted(cand, np.append(starts, n))
-        arg = np.empty((G, len(self.packed)), dtype=np.intp)
-        for g in range(G):
-            a, b = bounds[g], bounds[g + 1]
-            arg[g] = cand[a + np.argmin(d[a:b], axis=0)]
-        # every group's nearest point of every element at once, over all the edges: the same
-        # formulas as _PackedSolid._closest (hence its figures), one array pass instead of one
-        # per element
-        E = len(self.packed)
-        rows = arg.reshape(-1)
-        d, t, d2, inside = _prism_fields(self, q[rows])
-        out: list[list[tuple[int, float, np.ndarray]]] = [[] for _ in range(G)]
-        n_prisms = len(self.z_lo)
-        for r, row in enumerate(rows.tolist()):
-            g, e = divmod(r, E)
-            p0 = int(self.elem_starts[e])
-            p1 = int(self.elem_starts[e + 1]) if e + 1 < E else n_prisms
-            j = p0 + int(np.argmin(d[r, p0:p1]))
-            z = float(q[row, 2])
-            cz = min(max(z, self.z_lo[j]), self.z_hi[j])
-            if inside[r, j]:
-                cxy = q[row, :2]
-            else:
-                lo = self.starts[j]
-                hi = self.starts[j + 1] if j + 1 < n_prisms else len(self.a)
-                k = lo + int(np.argmin(d2[r, lo:hi]))
-                cxy = self.a[k] + t[r, k] * self.e[k]
-            out[g].append((row - int(starts[g]), float(d[r, j]), np.array([cxy[0], cxy[1], cz])))
-        return out
+        """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty): per solid,
+        the group's nearest row (its first minimum in row order), distance and closest point."""
+        q, starts, ends = _groups(q, starts)
+        G, S = len(starts), len(self.packed)
+        rows = np.empty((G, S), dtype=np.int64)
+        d = np.empty((G, S))
+        p = np.empty((G, S, 3))
+        solids_nearest(q, starts, ends, self.a, self.e, self.e2, self.inv_slope, self.pstart, self.z_lo,
+                       self.z_hi, self.p_lo, self.p_hi, self.estart, self.lo, self.hi, rows, d, p)
+        return _unpack(rows, d, p)
 
 
 def _same_plane(band, origin: np.ndarray, u: np.ndarray) -> bool:
@@ -1095,8 +715,6 @@ class SiteDistances:
                     j = int(np.argmin(d_band))
                     if d_band[j] < dist:
                         k, dist, elem = j, float(d_band[j]), closest[j].copy()
-            elif bound is not None:
-                k, dist, elem = bound.nearest(q)
             else:
                 k, dist, elem = _nearest_solid(element, q)
             obj = q[k].copy()

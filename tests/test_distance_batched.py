@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import pipeline.distance as distance_mod
 from conftest import random_span_distances
 from pipeline.distance import DistanceReport, SiteDistances
 from pipeline.hazard import HazardMeasurement, MeasureRequest, measure, measure_many
@@ -67,19 +66,16 @@ def test_query_many_is_query_per_set_on_example_sites(site_file):
     assert site.distances.query_many([]) == []
 
 
-def test_query_many_on_random_sites_with_fallbacks(monkeypatch):
-    """Non-planar wires (their own search), and groups past the refinement limit (the tree
-    search for that group only): still one query's figures per set."""
+def test_query_many_on_random_sites_with_fallbacks():
+    """Non-planar wires (their own search) beside planar ones (the compiled search): still one
+    query's figures per set."""
     rng = np.random.default_rng(7)
     for trial in range(6):
         sd, p1, p2, polys, wiggly = random_span_distances(rng)
         lo = np.minimum(p1, p2) - [40, 40, 30]
         hi = np.maximum(p1, p2) + [40, 40, 20]
         near = np.vstack([polys[0], wiggly])
-        _check_site(sd, lo, hi, near, rng, trials=8)
-        monkeypatch.setattr(distance_mod, "_REFINE_PAIRS", 200)
-        _check_site(sd, lo, hi, near, rng, trials=8)
-        monkeypatch.undo()
+        _check_site(sd, lo, hi, near, rng, trials=12)
 
 
 def _same_measurement(a: HazardMeasurement, b: HazardMeasurement) -> None:
