@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .camera import Camera
 
@@ -165,7 +166,8 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
         return _failed(r.shape, f"only {n} background pixels to fit (need {min_samples})", n)
     x = r.ravel()[idx]
     y = 1.0 / bg.ravel()[idx]
-    spread = float(np.percentile(x, 95) - np.percentile(x, 5))
+    p5, p95 = np.percentile(x, [5, 95])
+    spread = float(p95 - p5)
     if not spread > 1e-9 * max(1.0, float(np.max(np.abs(x)))):
         return _failed(r.shape, "network output is flat over the background: no scale to fit", n)
     a, b = _ransac(x, y, ransac_iterations, inlier_rel, seed)
@@ -175,9 +177,7 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     a, b = _huber(x, y, a, b, inlier_rel)
     if not (math.isfinite(a) and math.isfinite(b) and a > 0):
         return _failed(r.shape, "robust refit degenerated (non-positive slope)", n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = a * r + b
-        depth = np.where(np.isfinite(inv) & (inv > 0), 1.0 / inv, np.nan)
+    depth = _metric_from_inverse(r, a, b)
     return _verdict(a, b, depth, _rel_errors(a * x + b, y), n, inlier_rel, max_residual,
                     min_inlier_fraction)
 
@@ -208,17 +208,33 @@ def _ransac(x, y, iterations: int, tol: float, seed: int) -> tuple[float, float]
     if not keep.any():
         return math.nan, math.nan
     a, b = a[keep], b[keep]
-    best, best_count = 0, -1
-    chunk = max(1, (1 << 22) // len(x))
-    for s in range(0, len(a), chunk):
-        pred = a[s:s + chunk, None] * x[None, :] + b[s:s + chunk, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ok = (pred > 0) & (np.abs(y[None, :] / pred - 1.0) < tol)
-        counts = ok.sum(axis=1)
-        k = int(np.argmax(counts))
-        if counts[k] > best_count:
-            best, best_count = s + k, int(counts[k])
+    best = int(np.argmax(_consensus(a, b, x, y, tol)))
     return float(a[best]), float(b[best])
+
+
+@njit(cache=True, nogil=True)
+def _consensus(a, b, x, y, tol):
+    """Per candidate line (a[k], b[k]): how many samples it predicts within ``tol`` (relative)."""
+    counts = np.zeros(len(a), dtype=np.int64)
+    for k in range(len(a)):
+        n = 0
+        for i in range(len(x)):
+            pred = a[k] * x[i] + b[k]
+            if pred > 0 and abs(y[i] / pred - 1.0) < tol:
+                n += 1
+        counts[k] = n
+    return counts
+
+
+@njit(cache=True, nogil=True)
+def _metric_from_inverse(r, a, b):
+    """Planar depth 1 / (a·r + b), NaN where that is not a finite positive number."""
+    out = np.empty(r.shape)
+    flat, src = out.reshape(-1), r.reshape(-1)
+    for i in range(src.size):
+        inv = a * np.float64(src[i]) + b
+        flat[i] = 1.0 / inv if np.isfinite(inv) and inv > 0 else np.nan
+    return out
 
 
 def _huber(x, y, a, b, tol: float, iterations: int = 10) -> tuple[float, float]:
@@ -228,23 +244,41 @@ def _huber(x, y, a, b, tol: float, iterations: int = 10) -> tuple[float, float]:
     gate = np.abs(e) < 3 * tol
     if gate.sum() < 2:
         return a, b
-    xs, ys = x[gate], y[gate]
-    A = np.stack([xs, np.ones_like(xs)], axis=1) / ys[:, None]
-    t = np.ones_like(ys)
+    a, b = _irls(x[gate], y[gate], float(a), float(b), iterations)
+    return float(a), float(b)
+
+
+@njit(cache=True, nogil=True)
+def _irls(xs, ys, a, b, iterations):
+    """Huber-weighted least squares of (a·x + b)/y ≈ 1 from (a, b): the normal equations of
+    the two unknowns solved in closed form each iteration, the scale from the median residual."""
+    n = len(xs)
+    A0 = xs / ys
+    A1 = 1.0 / ys
+    res = np.empty(n)
     for _ in range(iterations):
-        res = A @ np.array([a, b]) - t
-        scale = max(1.4826 * float(np.median(np.abs(res))), 1e-6)
+        for i in range(n):
+            res[i] = A0[i] * a + A1[i] * b - 1.0
+        scale = max(1.4826 * np.median(np.abs(res)), 1e-6)
         k = 1.345 * scale
-        w = np.where(np.abs(res) <= k, 1.0, k / np.maximum(np.abs(res), 1e-300))
-        Aw = A * w[:, None]
-        M = A.T @ Aw
-        if not abs(np.linalg.det(M)) > 1e-300:
+        m00 = m01 = m11 = r0 = r1 = 0.0
+        for i in range(n):
+            ar = abs(res[i])
+            w = 1.0 if ar <= k else k / max(ar, 1e-300)
+            m00 += A0[i] * A0[i] * w
+            m01 += A0[i] * A1[i] * w
+            m11 += A1[i] * A1[i] * w
+            r0 += A0[i] * w
+            r1 += A1[i] * w
+        det = m00 * m11 - m01 * m01
+        if not abs(det) > 1e-300:
             break
-        sol = np.linalg.solve(M, Aw.T @ t)
-        if not np.all(np.isfinite(sol)):
+        s0 = (r0 * m11 - m01 * r1) / det
+        s1 = (m00 * r1 - m01 * r0) / det
+        if not (np.isfinite(s0) and np.isfinite(s1)):
             break
-        done = abs(sol[0] - a) <= 1e-10 * abs(a) and abs(sol[1] - b) <= 1e-10 * max(abs(b), 1e-12)
-        a, b = float(sol[0]), float(sol[1])
+        done = abs(s0 - a) <= 1e-10 * abs(a) and abs(s1 - b) <= 1e-10 * max(abs(b), 1e-12)
+        a, b = s0, s1
         if done:
             break
     return a, b

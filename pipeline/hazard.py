@@ -192,15 +192,18 @@ def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: in
     once the object moves by its depth σ (a small rigid scaling), so the σ and nominal-curve
     queries need not run over the whole cloud."""
     keep = np.zeros(len(pts), dtype=bool)
-    for e in base.elements:
-        if e.point_index < 0:
-            continue
-        d2 = np.sum((pts - pts[e.point_index]) ** 2, axis=1)
-        close = np.flatnonzero(d2 <= reach_m * reach_m)
+    at = sorted({e.point_index for e in base.elements if e.point_index >= 0})
+    if not at:
+        return pts[keep]
+    # one pass from every distinct nearest point (elements often share one)
+    d2 = np.sum((pts[None, :, :] - pts[at][:, None, :]) ** 2, axis=2)
+    within = d2 <= reach_m * reach_m
+    for row, i in enumerate(at):
+        close = np.flatnonzero(within[row])
         if len(close) > limit:
-            close = close[np.argsort(d2[close])[:limit]]
+            close = close[np.argsort(d2[row, close])[:limit]]
         keep[close] = True
-        keep[e.point_index] = True
+        keep[i] = True
     return pts[keep]
 
 
