@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -59,24 +60,34 @@ class Intrinsics:
     def undistort(self, xd: np.ndarray, yd: np.ndarray, iterations: int = 60,
                   tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
         """Inverse of ``distort`` by fixed-point iteration (converges for lens models of
-        surveillance cameras; stops early once every point moved less than ``tol``)."""
+        surveillance cameras; each point stops once it moved less than ``tol``)."""
         if not self.has_distortion:
             return xd, yd
-        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist_array
-        x, y = xd.copy(), yd.copy()
+        xd, yd = np.broadcast_arrays(np.asarray(xd, dtype=float), np.asarray(yd, dtype=float))
+        x, y = _undistort(np.ascontiguousarray(xd).reshape(-1), np.ascontiguousarray(yd).reshape(-1),
+                          self.dist_array, iterations, tol)
+        return x.reshape(xd.shape), y.reshape(yd.shape)
+
+
+@njit(cache=True, nogil=True)
+def _undistort(xd, yd, dist, iterations, tol):
+    k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
+    x, y = xd.copy(), yd.copy()
+    for i in range(len(xd)):
+        xi, yi = xd[i], yd[i]
         for _ in range(iterations):
-            r2 = x * x + y * y
+            r2 = xi * xi + yi * yi
             radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            x_new = (xd - dx) / radial
-            y_new = (yd - dy) / radial
-            step = max(float(np.max(np.abs(x_new - x), initial=0.0)),
-                       float(np.max(np.abs(y_new - y), initial=0.0)))
-            x, y = x_new, y_new
+            dx = 2 * p1 * xi * yi + p2 * (r2 + 2 * xi * xi)
+            dy = p1 * (r2 + 2 * yi * yi) + 2 * p2 * xi * yi
+            x_new = (xd[i] - dx) / radial
+            y_new = (yd[i] - dy) / radial
+            step = max(abs(x_new - xi), abs(y_new - yi))
+            xi, yi = x_new, y_new
             if step < tol:
                 break
-        return x, y
+        x[i], y[i] = xi, yi
+    return x, y
 
 
 def rotation_from_angles(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
