@@ -329,6 +329,7 @@ class Perception:
         self._last_motion: MotionResult | None = None
         self._frames = 0
         self.structures = SiteStructureFilter(self.site, cam)
+        _compile_loops(self.site)
 
     def set_motion_reference(self, image: np.ndarray) -> None:
         """The commissioning image the camera's pose was calibrated on."""
@@ -626,6 +627,15 @@ class Perception:
         us, vs = np.meshgrid(np.linspace(x1, x2, FALLBACK_GRID), np.linspace(y1, y2, FALLBACK_GRID))
         uv = np.column_stack([us.ravel(), vs.ravel()])
         return self.camera.unproject(uv, np.full(len(uv), z))
+
+
+def _compile_loops(site: Site) -> None:
+    """Run the compiled loops once on tiny inputs, so that numba compiles them (or loads them
+    from its cache) at start-up, before the unit reports ready, not on the first frame under the
+    watchdog. The undistortion loop was compiled by background_depth already."""
+    site.distances.query_many([site.camera.pose.centre[None, :]])
+    bg = np.linspace(20.0, 200.0, 32 * 32).reshape(32, 32)
+    anchor(1.0 / bg, bg)
 
 
 def _reach_behind(prior: ClassPrior) -> float:
