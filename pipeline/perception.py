@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
@@ -329,7 +329,7 @@ class Perception:
         self._last_motion: MotionResult | None = None
         self._frames = 0
         self.structures = SiteStructureFilter(self.site, cam)
-        _compile_loops(self.site)
+        compile_loops(self.site)
 
     def set_motion_reference(self, image: np.ndarray) -> None:
         """The commissioning image the camera's pose was calibrated on."""
@@ -629,13 +629,14 @@ class Perception:
         return self.camera.unproject(uv, np.full(len(uv), z))
 
 
-def _compile_loops(site: Site) -> None:
+def compile_loops(site: Site) -> None:
     """Run the compiled loops once on tiny inputs, so that numba compiles them (or loads them
     from its cache) at start-up, before the unit reports ready, not on the first frame under the
-    watchdog. The undistortion loop was compiled by background_depth already."""
+    watchdog: cold they take 10-45 s on 2 cores, from the cache about 1 s."""
     site.distances.query_many([site.camera.pose.centre[None, :]])
     bg = np.linspace(20.0, 200.0, 32 * 32).reshape(32, 32)
     anchor(1.0 / bg, bg)
+    Camera(replace(site.camera.intrinsics, dist=(1e-3, 0.0, 0.0, 0.0)), site.camera.pose).normalised(np.zeros((1, 2)))
 
 
 def _reach_behind(prior: ClassPrior) -> float:

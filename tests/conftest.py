@@ -16,6 +16,18 @@ def kitti_root() -> Path:
     return Path(env) if env else REPO.parent / "shared" / "data" / "kitti"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_loops():
+    """numba compiles the geometry loops once, here, and caches them beside their source, so a
+    unit started in a subprocess loads them (about 1 s) instead of compiling them (10-45 s) under
+    a test's timeout."""
+    from pipeline.perception import compile_loops
+    from pipeline.site import load_site_text
+
+    path = SITES_DIR / "span_110kv.toml"
+    compile_loops(load_site_text(path.read_text(), str(path)))
+
+
 @pytest.fixture
 def site_110_text() -> str:
     return (SITES_DIR / "span_110kv.toml").read_text()
