@@ -140,23 +140,21 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     of 64 pairs is clean is 0.75⁶⁴ ≈ 1e-8.
     Never raises on bad input: the result says ``ok=False`` with the reason.
     """
-    r = np.asarray(relative, dtype=float)
+    r = np.asarray(relative)
+    if r.dtype != np.float32:       # a network's float32 output is read as it is, not copied
+        r = np.asarray(r, dtype=float)
     bg = np.asarray(background, dtype=float)
     if r.ndim != 2:
         return _failed(np.shape(bg) if bg.ndim == 2 else (0, 0),
                        f"depth output must be 2-D, got shape {r.shape}")
     if bg.shape != r.shape:
         return _failed(r.shape, f"background depth {bg.shape} and network output {r.shape} differ in size")
-    usable = np.isfinite(r) & np.isfinite(bg) & (bg > 0)
-    if metric:
-        usable &= r > 0
-    usable &= ~box_mask(r.shape, exclude_boxes, box_margin_px)
-    idx = np.flatnonzero(usable)
+    idx = _usable(r, bg, box_mask(r.shape, exclude_boxes, box_margin_px), metric)
     if idx.size > max_samples:
         idx = np.sort(np.random.default_rng(seed).choice(idx, size=max_samples, replace=False))
     n = int(idx.size)
     if metric:
-        depth = np.where(np.isfinite(r) & (r > 0), r, np.nan)
+        depth = np.where(np.isfinite(r) & (r > 0), r, np.nan).astype(float)
         if n < min_samples:
             return _failed(r.shape, f"only {n} background pixels to check (need {min_samples})",
                            n, 1.0, 0.0, depth)
@@ -164,7 +162,7 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
         return _verdict(1.0, 0.0, depth, e, n, inlier_rel, max_residual, min_inlier_fraction)
     if n < min_samples:
         return _failed(r.shape, f"only {n} background pixels to fit (need {min_samples})", n)
-    x = r.ravel()[idx]
+    x = r.ravel()[idx].astype(float)
     y = 1.0 / bg.ravel()[idx]
     p5, p95 = np.percentile(x, [5, 95])
     spread = float(p95 - p5)
@@ -210,6 +208,21 @@ def _ransac(x, y, iterations: int, tol: float, seed: int) -> tuple[float, float]
     a, b = a[keep], b[keep]
     best = int(np.argmax(_consensus(a, b, x, y, tol)))
     return float(a[best]), float(b[best])
+
+
+@njit(cache=True, nogil=True)
+def _usable(r, bg, excluded, metric):
+    """Flat indices of the background samples: finite network output (positive for a metric
+    model) over finite positive site depth, outside the excluded pixels, in pixel order."""
+    rf, bf, xf = r.reshape(-1), bg.reshape(-1), excluded.reshape(-1)
+    out = np.empty(rf.size, dtype=np.int64)
+    n = 0
+    for i in range(rf.size):
+        v, b = rf[i], bf[i]
+        if np.isfinite(v) and np.isfinite(b) and b > 0 and not xf[i] and (not metric or v > 0):
+            out[n] = i
+            n += 1
+    return out[:n]
 
 
 @njit(cache=True, nogil=True)

@@ -635,7 +635,9 @@ def compile_loops(site: Site) -> None:
     watchdog: cold they take 10-45 s on 2 cores, from the cache about 1 s."""
     site.distances.query_many([site.camera.pose.centre[None, :]])
     bg = np.linspace(20.0, 200.0, 32 * 32).reshape(32, 32)
-    anchor(1.0 / bg, bg)
+    for dtype in (np.float32, np.float64):     # a network's output, and other arrays
+        anchor((1.0 / bg).astype(dtype), bg)
+    anchor(bg.astype(np.float32), bg, metric=True)
     Camera(replace(site.camera.intrinsics, dist=(1e-3, 0.0, 0.0, 0.0)), site.camera.pose).normalised(np.zeros((1, 2)))
 
 
