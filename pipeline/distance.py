@@ -446,14 +446,14 @@ class _ConductorIndex:
         self.C = C
         self.origin = np.array([pc.origin for pc in planars], dtype=float)
         self.u = np.array([pc.u for pc in planars], dtype=float)
-        woff, cstart, cend, smin, smax, zmin, zmax, vstart, vend, vs, verts = ([] for _ in range(11))
+        # a point's offset from the plane less the slack (twice the vertices' largest offset)
+        # bounds its offset from every segment
+        self.woff = np.array([pc.slack for pc in planars], dtype=float)
+        cstart, cend, smin, smax, zmin, zmax, vstart, vend, vs, verts = ([] for _ in range(10))
         n_c = n_v = 0
-        for pc, o, u in zip(planars, self.origin, self.u):
+        for pc in planars:
             cstart.append(n_c)
-            off = 0.0
             for sp, z, _, zlo, zhi, poly in pc.curves:
-                rel = poly[:, :2] - o
-                off = max(off, float(np.abs(rel[:, 0] * -u[1] + rel[:, 1] * u[0]).max()))
                 smin.append(sp[0])
                 smax.append(sp[-1])
                 zmin.append(zlo)
@@ -465,10 +465,9 @@ class _ConductorIndex:
                 verts.append(poly)
                 n_c += 1
             cend.append(n_c)
-            woff.append(off)
         i64 = lambda v: np.asarray(v, dtype=np.int64)     # noqa: E731
         f64 = lambda v: np.asarray(v, dtype=np.float64)   # noqa: E731
-        self.woff, self.smin, self.smax, self.zmin, self.zmax = map(f64, (woff, smin, smax, zmin, zmax))
+        self.smin, self.smax, self.zmin, self.zmax = map(f64, (smin, smax, zmin, zmax))
         self.curve_start, self.curve_end, self.vstart, self.vend = map(i64, (cstart, cend, vstart, vend))
         self.vs = np.concatenate(vs)
         self.seg_a = np.ascontiguousarray(np.concatenate(verts), dtype=float)

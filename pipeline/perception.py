@@ -632,7 +632,7 @@ class Perception:
 def compile_loops(site: Site) -> None:
     """Run the compiled loops once on tiny inputs, so that numba compiles them (or loads them
     from its cache) at start-up, before the unit reports ready, not on the first frame under the
-    watchdog: cold they take 10-45 s on 2 cores, from the cache about 1 s."""
+    watchdog: cold they took 17 s on an idle 2-core machine and 45 s on a busy one, from the cache about 1 s."""
     site.distances.query_many([site.camera.pose.centre[None, :]])
     bg = np.linspace(20.0, 200.0, 32 * 32).reshape(32, 32)
     for dtype in (np.float32, np.float64):     # a network's output, and other arrays

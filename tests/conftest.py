@@ -19,7 +19,7 @@ def kitti_root() -> Path:
 @pytest.fixture(scope="session", autouse=True)
 def compiled_loops():
     """numba compiles the geometry loops once, here, and caches them beside their source, so a
-    unit started in a subprocess loads them (about 1 s) instead of compiling them (10-45 s) under
+    unit started in a subprocess loads them (about 1 s) instead of compiling them (17-45 s) under
     a test's timeout."""
     from pipeline.perception import compile_loops
     from pipeline.site import load_site_text
