@@ -477,6 +477,7 @@ class _ConductorIndex:
         z_next = np.append(self.seg_a[1:, 2], self.seg_a[-1, 2])
         self.seg_zlo = np.minimum(self.seg_a[:, 2], z_next)
         self.seg_zhi = np.maximum(self.seg_a[:, 2], z_next)
+        self._blocks()
         ref = [bd if bd is not None else (None, None) for bd in bands]
         self.has_band = np.array([bd is not None for bd in bands])
         self.b_p1 = np.array([np.asarray(l.p1, float) if l is not None else np.zeros(3) for l, _ in ref])
@@ -494,6 +495,24 @@ class _ConductorIndex:
                           else np.inf for l, _ in ref])
         self.b_zhi = f64([max(l.p1[2], l.p2[2]) if l is not None else -np.inf for l, _ in ref])
 
+    def _blocks(self) -> None:
+        """Each curve's segments in runs of _BLOCK, with the span and height ranges
+        that bound them, so that the search passes over a run no point of it can win."""
+        first, slo, shi, zlo, zhi, bstart, bend = ([] for _ in range(7))
+        for lo, end in zip(self.vstart.tolist(), self.vend.tolist()):
+            bstart.append(len(first))
+            for b0 in range(lo, end - 1, _BLOCK):
+                b1 = min(b0 + _BLOCK, end - 1)            # segments b0 .. b1 - 1
+                first.append(b0)
+                slo.append(self.vs[b0])
+                shi.append(self.vs[b1])
+                zlo.append(self.seg_zlo[b0:b1].min())
+                zhi.append(self.seg_zhi[b0:b1].max())
+            bend.append(len(first))
+        self.block_start, self.block_end, self.block_seg = (np.asarray(v, dtype=np.int64) for v in (bstart, bend, first))
+        self.block_slo, self.block_shi, self.block_zlo, self.block_zhi = (
+            np.asarray(v, dtype=np.float64) for v in (slo, shi, zlo, zhi))
+
     def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
         """Per conductor: (row, distance, closest point), the exact query's figures."""
         return self.query_many(q, np.zeros(1, dtype=np.int64))[0]
@@ -508,7 +527,8 @@ class _ConductorIndex:
         wires_nearest(q, starts, ends, self.origin, self.u, self.woff, self.curve_start, self.curve_end,
                       self.smin, self.smax, self.zmin, self.zmax, self.vstart, self.vend, self.vs,
                       self.seg_a, self.seg_ab, self.seg_ab2, self.seg_zlo, self.seg_zhi,
-                      self.has_band, self.b_p1, self.b_u, self.b_span, self.b_C, self.b_s0,
+                      self.block_start, self.block_end, self.block_seg, self.block_slo, self.block_shi,
+                      self.block_zlo, self.block_zhi, self.has_band, self.b_p1, self.b_u, self.b_span, self.b_C, self.b_s0,
                       self.b_zlo, self.b_zhi, rows, d, p)
         return _unpack(rows, d, p)
 
@@ -717,7 +737,7 @@ class SiteDistances:
             else:
                 k, dist, elem = _nearest_solid(element, q)
             obj = q[k].copy()
+            (ox, oy, oz), (ex, ey, ez) = obj.tolist(), elem.tolist()
             report.elements.append(ElementDistance(
-                eid, kind, dist, int(idx[k]), obj, elem,
-                float(np.hypot(*(elem[:2] - obj[:2]))), float(elem[2] - obj[2])))
+                eid, kind, dist, int(idx[k]), obj, elem, float(np.hypot(ex - ox, ey - oy)), ez - oz))
         return report

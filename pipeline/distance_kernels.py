@@ -3,9 +3,9 @@
 An object's cloud is a few thousand points; in numpy the per-frame clearance queries cost
 about forty array passes each, and the count of calls, not the arithmetic, set the time. These
 loops measure each point against each element with branch and bound instead: a point goes on to
-a conductor's segments only if its bounding-box distance can beat the best found so far, and
-the scan along a curve stops where the gap along the span alone exceeds it. The distances are
-the exact ones (the same formulas as ``point_segment_distance``, ``band_distance`` and
+a conductor's segments only if its bounding-box distance can beat the best found so far, the
+segments are passed over in blocks whose box cannot, and the scan along a curve stops where the
+gap along the span alone exceeds it. The distances are the exact ones (the same formulas as ``point_segment_distance``, ``band_distance`` and
 ``Prism.distance``); ties go to the first point in row order, as the exact search takes them.
 
 Compiled on first use and cached on disk (``NUMBA_CACHE_DIR``, else beside this file).
@@ -31,12 +31,18 @@ def _catenary_z(z1, C, s0, s):
 @njit(cache=True, nogil=True)
 def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin, smax, zmin, zmax,
                   vstart, vend, vs, seg_a, seg_ab, seg_ab2, seg_zlo, seg_zhi,
+                  block_start, block_end, block_seg, block_slo, block_shi, block_zlo, block_zhi,
                   has_band, b_p1, b_u, b_span, b_C, b_s0, b_zlo, b_zhi,
                   out_row, out_d, out_p):
     """Per group g (rows starts[g]:ends[g] of q) and conductor c: the nearest point's row (in
     the group), its distance and the conductor's closest point, over the conductor's polylines
     (segments v → v + 1 of each curve's vertices, sorted along the span coordinate vs) and its
-    envelope sheet where it has one. Row −1 where the group had no point."""
+    envelope sheet where it has one. Row −1 where the group had no point.
+
+    A curve's segments are scanned in blocks (curve k's blocks block_start[k]:block_end[k], block
+    b's first segment block_seg[b], its span and height ranges): a block whose box cannot beat
+    the best so far is passed over whole, and the scan stops at the first block that the gap
+    along the span alone rules out."""
     G = starts.shape[0]
     C = origin.shape[0]
     for g in range(G):
@@ -67,35 +73,44 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                 wl2 = wl * wl
                 if wl2 > cut:
                     continue
+                # this point's nearest segment (ties to the lowest curve, then segment)
+                pbest2, pcurve, pseg, pt = np.inf, -1, -1, 0.0
                 for k in range(curve_start[c], curve_end[c]):
                     sg = max(smin[k] - s, s - smax[k], 0.0)
                     zg = max(zmin[k] - pz, pz - zmax[k], 0.0)
                     if sg * sg + wl2 + zg * zg > cut:
                         continue
-                    lo, hi = vstart[k], vend[k] - 2          # segments lo..hi
-                    j = lo + np.searchsorted(vs[lo:vend[k]], s, side="right") - 1
-                    j = min(max(j, lo), hi)
+                    lo, hi = block_start[k], block_end[k] - 1          # blocks lo..hi
+                    jb = lo + np.searchsorted(block_slo[lo:hi + 1], s, side="right") - 1
+                    jb = min(max(jb, lo), hi)
                     for direction in (1, -1):
-                        v = j if direction == 1 else j - 1
-                        while lo <= v <= hi:
-                            sg = vs[v] - s if direction == 1 else s - vs[v + 1]
-                            sg = max(sg, 0.0)
+                        b = jb if direction == 1 else jb - 1
+                        while lo <= b <= hi:
+                            sg = max(block_slo[b] - s, s - block_shi[b], 0.0)
                             if sg * sg + wl2 > cut:
                                 break
-                            zg = max(seg_zlo[v] - pz, pz - seg_zhi[v], 0.0)
+                            zg = max(block_zlo[b] - pz, pz - block_zhi[b], 0.0)
                             if sg * sg + wl2 + zg * zg <= cut:
-                                ax, ay, az = px - seg_a[v, 0], py - seg_a[v, 1], pz - seg_a[v, 2]
-                                bx, by, bz = seg_ab[v, 0], seg_ab[v, 1], seg_ab[v, 2]
-                                t = (ax * bx + ay * by + az * bz) / seg_ab2[v]
-                                t = min(max(t, 0.0), 1.0)
-                                ax -= t * bx
-                                ay -= t * by
-                                az -= t * bz
-                                d2 = ax * ax + ay * ay + az * az
-                                if d2 < best2 or (d2 == best2 and i == brow and (k, v) < (bcurve, bseg)):
-                                    best2, brow, bcurve, bseg, bt = d2, i, k, v, t
-                                    cut = min(cut, best2 * (1.0 + _REL) + _ABS)
-                            v += direction
+                                v_end = block_seg[b + 1] if b < hi else vend[k] - 1
+                                for v in range(block_seg[b], v_end):
+                                    sg = max(vs[v] - s, s - vs[v + 1], 0.0)
+                                    zg = max(seg_zlo[v] - pz, pz - seg_zhi[v], 0.0)
+                                    if sg * sg + wl2 + zg * zg > cut:
+                                        continue
+                                    ax, ay, az = px - seg_a[v, 0], py - seg_a[v, 1], pz - seg_a[v, 2]
+                                    bx, by, bz = seg_ab[v, 0], seg_ab[v, 1], seg_ab[v, 2]
+                                    t = (ax * bx + ay * by + az * bz) / seg_ab2[v]
+                                    t = min(max(t, 0.0), 1.0)
+                                    ax -= t * bx
+                                    ay -= t * by
+                                    az -= t * bz
+                                    d2 = ax * ax + ay * ay + az * az
+                                    if d2 < pbest2 or (d2 == pbest2 and (k, v) < (pcurve, pseg)):
+                                        pbest2, pcurve, pseg, pt = d2, k, v, t
+                                        cut = min(cut, pbest2 * (1.0 + _REL) + _ABS)
+                            b += direction
+                if pcurve >= 0 and pbest2 < best2:
+                    best2, brow, bcurve, bseg, bt = pbest2, i, pcurve, pseg, pt
             d = math.sqrt(best2) if brow >= 0 else np.inf
             if band_row >= 0 and band_d < d:
                 out_row[g, c] = band_row - starts[g]

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from .distance import DistanceReport, ElementDistance, SiteDistances
 from .finite import finite_or_none
@@ -196,7 +197,7 @@ def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: in
     if not at:
         return pts[keep]
     # one pass from every distinct nearest point (elements often share one)
-    d2 = np.sum((pts[None, :, :] - pts[at][:, None, :]) ** 2, axis=2)
+    d2 = _squared_distances(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(at, dtype=np.int64))
     within = d2 <= reach_m * reach_m
     for row, i in enumerate(at):
         close = np.flatnonzero(within[row])
@@ -205,6 +206,19 @@ def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: in
         keep[close] = True
         keep[i] = True
     return pts[keep]
+
+
+@njit(cache=True, nogil=True)
+def _squared_distances(pts: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """(len(at), N): squared distance from each point pts[at[r]] to every point, summed in
+    numpy's order (the same figures as the broadcast, without its (len(at), N, 3) temporary)."""
+    out = np.empty((at.shape[0], pts.shape[0]))
+    for r in range(at.shape[0]):
+        ax, ay, az = pts[at[r], 0], pts[at[r], 1], pts[at[r], 2]
+        for j in range(pts.shape[0]):
+            dx, dy, dz = pts[j, 0] - ax, pts[j, 1] - ay, pts[j, 2] - az
+            out[r, j] = dx * dx + dy * dy + dz * dz
+    return out
 
 
 def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan")) -> ElementClearance:

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .camera import Camera
 
@@ -57,25 +58,35 @@ def farthest_point_sampling(points, n: int) -> np.ndarray:
         return np.empty(0, dtype=np.intp)
     if finite.size <= n:
         return finite
-    Q = P[finite]
-    x, y, z = (np.ascontiguousarray(Q[:, k]) for k in range(3))
+    Q = np.ascontiguousarray(P[finite])
     c = Q.mean(axis=0)
-    start = int(np.argmax((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2))
+    start = int(np.argmax((Q[:, 0] - c[0]) ** 2 + (Q[:, 1] - c[1]) ** 2 + (Q[:, 2] - c[2]) ** 2))
+    return finite[_farthest_first(Q, start, n)]
+
+
+@njit(cache=True, nogil=True)
+def _farthest_first(q: np.ndarray, start: int, n: int) -> np.ndarray:
+    """The greedy farthest-point order of the finite points q (N > n) from row ``start``, as one
+    compiled loop: in numpy each of the n picks cost nine array calls over every candidate."""
+    m = q.shape[0]
     chosen = np.empty(n, dtype=np.intp)
     chosen[0] = start
-    d = (x - x[start]) ** 2 + (y - y[start]) ** 2 + (z - z[start]) ** 2
-    t, u = np.empty_like(d), np.empty_like(d)
+    d = np.empty(m)
+    for j in range(m):
+        dx, dy, dz = q[j, 0] - q[start, 0], q[j, 1] - q[start, 1], q[j, 2] - q[start, 2]
+        d[j] = dx * dx + dy * dy + dz * dz
     for k in range(1, n):
-        i = int(d.argmax())
+        i, best = 0, d[0]
+        for j in range(1, m):
+            if d[j] > best:
+                i, best = j, d[j]
         chosen[k] = i
-        np.subtract(x, x[i], out=t)
-        np.multiply(t, t, out=t)
-        for axis in (y, z):
-            np.subtract(axis, axis[i], out=u)
-            np.multiply(u, u, out=u)
-            np.add(t, u, out=t)
-        np.minimum(d, t, out=d)
-    return finite[chosen]
+        for j in range(m):
+            dx, dy, dz = q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2]
+            t = dx * dx + dy * dy + dz * dz
+            if t < d[j]:
+                d[j] = t
+    return chosen
 
 
 MIN_OWN_FRACTION = 0.2

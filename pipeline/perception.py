@@ -24,7 +24,7 @@ from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSi
                    DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, refine,
                    rescale_points)
 from .distance import DistanceReport
-from .hazard import HazardMeasurement, MeasureRequest, measure_many
+from .hazard import HazardMeasurement, MeasureRequest, measure, measure_many
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
 from .site import Site
@@ -590,7 +590,8 @@ class Perception:
             points = self.ppcdo.refine(points[farthest_point_sampling(points, self.ppcdo.points)])
         res.points = points
         res.n_points = len(points)
-        centre = np.nanmedian(points, axis=0)
+        # np.nanmedian goes column by column in Python; the cloud is finite but for a failed lift
+        centre = np.median(points, axis=0) if np.isfinite(points).all() else np.nanmedian(points, axis=0)
         ground_z = float(self.site.ground.height(np.array([centre[0]]), np.array([centre[1]]))[0])
         res.box3d = fit_box(points, ground_z=ground_z)
         res.top = highest_point(points)
@@ -633,12 +634,14 @@ def compile_loops(site: Site) -> None:
     """Run the compiled loops once on tiny inputs, so that numba compiles them (or loads them
     from its cache) at start-up, before the unit reports ready, not on the first frame under the
     watchdog: cold they took 17 s on an idle 2-core machine and 45 s on a busy one, from the cache about 1 s."""
-    site.distances.query_many([site.camera.pose.centre[None, :]])
+    centre = site.camera.pose.centre
+    measure(site.distances, centre + np.array([[10.0, 0.0, 0.0], [10.0, 1.0, 0.0]]), centre, 10.0, 1.0)
     bg = np.linspace(20.0, 200.0, 32 * 32).reshape(32, 32)
     for dtype in (np.float32, np.float64):     # a network's output, and other arrays
         anchor((1.0 / bg).astype(dtype), bg)
     anchor(bg.astype(np.float32), bg, metric=True)
     Camera(replace(site.camera.intrinsics, dist=(1e-3, 0.0, 0.0, 0.0)), site.camera.pose).normalised(np.zeros((1, 2)))
+    farthest_point_sampling(bg.reshape(-1, 4)[:, :3], 8)
 
 
 def _reach_behind(prior: ClassPrior) -> float:

@@ -56,6 +56,11 @@ def _check_figures(r: dict) -> None:
     assert r["fps"] > 0
     assert 0.0 <= r["outside_inference_share"] <= 1.0
     assert {"objects", "total"} <= set(r["stages_ms"])
+    # the objects stage by the frame's number of objects: every frame of every pass counted once
+    by_count = r["objects_ms_by_count"]
+    overlapped = [p for p in r["passes"] if p["mode"] == "overlapped"]
+    assert sum(v["frames"] for v in by_count.values()) == sum(p["frames"] for p in overlapped)
+    assert all(int(k) >= 0 and v["median"] >= 0 for k, v in by_count.items())
     lat = r["latency_ms"]
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p99"] >= lat["p50"] > 0
     assert r["peak_rss_mb"] > 0

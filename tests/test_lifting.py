@@ -176,3 +176,24 @@ def test_background_pixels_read_between_object_and_background_go_to_the_backgrou
     own = nearer_to_object(np.array([20.0, 20.2, 20.4, 24.0, 27.0, 40.0]),
                            np.array([30.0, 30.0, 30.0, 30.0, 30.0, np.nan]))
     assert own.tolist() == [True, True, True, True, False, True]   # sky (NaN background): the object's
+
+
+def _fps_reference(pts: np.ndarray, n: int) -> np.ndarray:
+    """The greedy order written out with numpy arrays: what the compiled loop must reproduce."""
+    c = pts.mean(axis=0)
+    i = int(np.argmax(((pts - c) ** 2).sum(axis=1)))
+    chosen, d = [i], ((pts - pts[i]) ** 2).sum(axis=1)
+    for _ in range(1, n):
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, ((pts - pts[i]) ** 2).sum(axis=1))
+    return np.array(chosen)
+
+
+def test_fps_matches_the_greedy_order_pick_for_pick():
+    rng = np.random.default_rng(5)
+    # a lifted object's shape: a dense face, a thin boom, repeated pixels (ties)
+    face = rng.random((1500, 3)) * (6.0, 0.3, 3.0)
+    boom = np.linspace(0.0, 1.0, 300)[:, None] * (20.0, 2.0, 25.0)
+    pts = np.vstack([face, boom, face[:50]]) + (100.0, 250.0, 30.0)
+    assert np.array_equal(farthest_point_sampling(pts, 128), _fps_reference(pts, 128))

@@ -205,6 +205,7 @@ def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: 
     the recording excluded; the bookkeeping here runs outside the periods."""
     period: list[float] = []
     stages: dict[str, list[float]] = {}
+    by_count: dict[int, list[float]] = {}      # objects stage by the frame's number of objects
     h = hashlib.sha256()
     n = 0
 
@@ -216,6 +217,8 @@ def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: 
             period.append(ms if i == 0 else 0.0)
             for k, v in out.result.stage_ms.items():
                 stages.setdefault(k, []).append(v)
+            if "objects" in out.result.stage_ms:
+                by_count.setdefault(len(out.result.objects), []).append(out.result.stage_ms["objects"])
             if not overlap:
                 stages.setdefault("policy+glue", []).append(ms - out.result.stage_ms.get("total", 0.0))
             _digest_update(h, out)
@@ -236,7 +239,8 @@ def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: 
         t0 = time.perf_counter()
         done = pipe.drain()
         take(done, (time.perf_counter() - t0) * 1e3)
-    return {"period_ms": period, "stages": stages, "frames": n, "digest": h.hexdigest()}
+    return {"period_ms": period, "stages": stages, "objects_by_count": by_count, "frames": n,
+            "digest": h.hexdigest()}
 
 
 def _mode_figures(runs: list[dict[str, Any]], base: dict[str, Any], latency: bool) -> dict[str, Any]:
@@ -250,6 +254,11 @@ def _mode_figures(runs: list[dict[str, Any]], base: dict[str, Any], latency: boo
     fig["frames"] = sum(r["frames"] for r in runs) // max(1, len(runs))
     fig["passes"] = len(runs)
     fig["stages_ms"] = {k: _stats(v) for k, v in stages.items()}
+    by_count: dict[int, list[float]] = {}
+    for r in runs:
+        for k, v in r.get("objects_by_count", {}).items():
+            by_count.setdefault(k, []).extend(v)
+    fig["objects_ms_by_count"] = {str(k): {**_stats(v), "frames": len(v)} for k, v in sorted(by_count.items())}
     if latency:
         lat = [v for r in runs for v in r["latency"]["values"]]
         alarm = [v for r in runs for v in r["latency"]["alarm_values"]]
