@@ -39,6 +39,8 @@ def test_a_run_names_its_scenes_per_seed(tmp_path: Path) -> None:
     picked = [f.stem for f in D.scene_files(tmp_path, D.parse_per_seed("1:2,3:1"))]
     assert picked == ["scene_s1_00000", "scene_s1_00001", "scene_s3_00000"]
     assert len(D.scene_files(tmp_path)) == 7
+    picked = [f.stem for f in D.scene_files(tmp_path, D.parse_per_seed("1:1-3,3:4-9"))]
+    assert picked == ["scene_s1_00001", "scene_s1_00002", "scene_s3_00004"]
     with pytest.raises(ValueError, match="--scenes"):
         D.parse_per_seed("1:500,three:5")
 

@@ -105,7 +105,7 @@ class GrowingFolder:
     (at most every ``every`` steps) when it holds more scene files than at the last load, so a
     trainer started alongside the builder picks the new scenes up instead of waiting for it."""
 
-    def __init__(self, folder: str | Path, every: int, per_seed: dict[int, int] | None = None):
+    def __init__(self, folder: str | Path, every: int, per_seed: dict[int, tuple[int, int]] | None = None):
         self.folder, self.every, self.per_seed = Path(folder), every, per_seed
         self.count = self._count()
 

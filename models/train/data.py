@@ -195,10 +195,12 @@ class FrameSet:
         return len(self.images)
 
 
-def scene_files(folder: str | Path | list[Path], per_seed: dict[int, int] | None = None) -> list[Path]:
-    """The finished scene files of a folder (or the given list); with ``per_seed`` {seed: n},
-    only random scenes ``scene_s{seed}_{index}`` with index < n: a training run names the
-    scenes it uses, so a folder that has grown since does not change what it reproduces."""
+def scene_files(folder: str | Path | list[Path],
+                per_seed: dict[int, tuple[int, int]] | None = None) -> list[Path]:
+    """The finished scene files of a folder (or the given list); with ``per_seed``
+    {seed: (start, stop)}, only random scenes ``scene_s{seed}_{index}`` with start <= index < stop:
+    a training run names the scenes it uses, so a folder that has grown since does not change
+    what it reproduces."""
     files = folder if isinstance(folder, list) else sorted(Path(folder).glob("*.npz"))
     files = [Path(f) for f in files if not str(f).endswith(".tmp.npz")]
     if per_seed is None:
@@ -208,19 +210,24 @@ def scene_files(folder: str | Path | list[Path], per_seed: dict[int, int] | None
         parts = f.stem.split("_")
         if len(parts) == 3 and parts[0] == "scene" and parts[1][1:].isdigit() and parts[2].isdigit():
             seed, index = int(parts[1][1:]), int(parts[2])
-            if index < per_seed.get(seed, 0):
+            start, stop = per_seed.get(seed, (0, 0))
+            if start <= index < stop:
                 keep.append(f)
     return keep
 
 
-def parse_per_seed(text: str) -> dict[int, int]:
-    """"1:500,3:579" -> {1: 500, 3: 579} (seed: number of scenes from index 0)."""
+def parse_per_seed(text: str) -> dict[int, tuple[int, int]]:
+    """"1:500,3:579" -> {1: (0, 500), 3: (0, 579)}: seed: number of scenes from index 0;
+    "1:1600-3200" -> {1: (1600, 3200)}: the scenes from index 1600 up to 3200."""
     out = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
-        seed, _, n = part.partition(":")
-        if not (seed.strip().isdigit() and n.strip().isdigit()):
-            raise ValueError(f"--scenes: expected seed:count[,seed:count...], got {part!r}")
-        out[int(seed)] = int(n)
+        seed, _, n = (v.strip() for v in part.partition(":"))
+        start, dash, stop = n.partition("-")
+        if not dash:
+            start, stop = "0", n
+        if not (seed.isdigit() and start.strip().isdigit() and stop.strip().isdigit()):
+            raise ValueError(f"--scenes: expected seed:count or seed:start-stop[,...], got {part!r}")
+        out[int(seed)] = (int(start), int(stop))
     return out
 
 
@@ -249,7 +256,7 @@ def iter_frames(folder: str | Path | list[Path], limit: int | None = None,
 
 
 def load_frames(folder: str | Path | list[Path], limit: int | None = None, with_depth: bool = True,
-                per_seed: dict[int, int] | None = None) -> FrameSet:
+                per_seed: dict[int, tuple[int, int]] | None = None) -> FrameSet:
     """All frames under ``folder`` (at most ``limit``; ``per_seed``: see scene_files), filled into
     arrays allocated once from the scene files' frame counts, so loading 10 k frames needs their
     size in memory, not twice it."""

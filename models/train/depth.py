@@ -32,7 +32,7 @@ import numpy as np
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
                      load_checkpoint, load_weights, photometric, resume, setup, torch_or_exit,
                      warmup_cosine_lr)
-from .data import DATA_DIR, iter_frames, load_frames
+from .data import DATA_DIR, iter_frames, load_frames, parse_per_seed, scene_files
 
 torch = torch_or_exit()
 import torch.nn as nn                     # noqa: E402
@@ -233,8 +233,11 @@ def train(a) -> dict:
                 net.head.bias.neg_()
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
-    folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every)
-    imgs, disp, fg = prepare(iter_frames(folder.folder, limit=a.limit))
+    if a.scenes:
+        cfg["scenes"] = a.scenes
+    per_seed = parse_per_seed(cfg["scenes"]) if cfg.get("scenes") else None
+    folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every, per_seed)
+    imgs, disp, fg = prepare(iter_frames(scene_files(folder.folder, per_seed), limit=a.limit))
     cfg["train_frames"] = len(imgs)
     rng = np.random.default_rng([cfg["seed"], step, 7])
     print(f"{NAME}: {count_params(net)} params, {len(imgs)} train frames, steps {step}->"
@@ -246,7 +249,7 @@ def train(a) -> dict:
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg)
         if folder.changed(step):
-            imgs, disp, fg = prepare(iter_frames(folder.folder, limit=a.limit))
+            imgs, disp, fg = prepare(iter_frames(scene_files(folder.folder, per_seed), limit=a.limit))
             cfg["train_frames"] = len(imgs)
             print(f"reloaded: {len(imgs)} train frames", flush=True)
         idx = rng.integers(0, len(imgs), cfg["batch"])
@@ -288,6 +291,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--scenes", default=None,
+                    help="train only on these random scenes: seed:count or seed:start-stop[,...] (e.g. 1:1600-3200)")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--save-every", type=int, default=50)
     ap.add_argument("--max-minutes", type=float, default=None)
