@@ -10,9 +10,11 @@ Stages: data, detector (checkpoints/detector.pt, what ships), detector_ft (an ex
 the default run: the fine-tune of it on the focus scenes with the appearance augmentation,
 checkpoints/detector_ft.pt, scored worse on the tuning suites and not shipped), depth (the base
 run, checkpoints/depth.pt), depth_fg (its fine-tune with the foreground-weighted loss,
-checkpoints/depth_fg.pt, what ships), ppcdo_pairs, ppcdo, bundle, e2e (models/train/end_to_end.py: the
-unit over the held-out suite config/eval/heldout.toml with the bundled config's models, scored
-frame by frame). Training stages resume from
+checkpoints/depth_fg.pt, what ships), depth_fg2 (an experiment, not in the default run: the same
+recipe again from depth_fg.pt on train scenes 1600-3199, checkpoints/depth_fg2.pt; nearer the truth
+near the wire, rejected on the tuning seeds' unsafe share and over-alarm), ppcdo_pairs, ppcdo,
+bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
+with the bundled config's models, scored frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
 model cards (models/*.md) quote them.
 """
@@ -32,8 +34,9 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
-# not in the default run: the v0.3 detector fine-tune, measured and rejected (docs/models.md)
-EXPERIMENTS = ("detector_ft",)
+# not in the default run: the v0.3 detector fine-tune and the second depth fine-tune, measured
+# and rejected on the tuning seeds (docs/models.md)
+EXPERIMENTS = ("detector_ft", "depth_fg2")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
@@ -41,6 +44,9 @@ DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 5
 # v0.3 depth: the base run fine-tuned with the box pixels weighted 1 + 5 (models/train/depth.py
 # --fg-weight) on the first 1600 train scenes; chosen on the tuning seeds (docs/evaluation.md)
 DEPTH_FG = {"steps": 3000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400}
+# the same recipe once more from v0.3.0's weights on train scenes 1600-3199 (fresh to the v0.3
+# fine-tune; 2500-3199 fresh to every run), 2000 steps, --max-minutes 58: it stopped at step 1896
+DEPTH_FG2 = {"steps": 2000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400, "scenes": "1:1600-3200"}
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
 
 
@@ -201,6 +207,13 @@ def main(argv=None) -> int:
         depth.main(["--checkpoint", str(CKPT_DIR / DEPTH_CKPT), "--init-from", str(CKPT_DIR / "depth.pt"),
                     "--fg-weight", str(DEPTH_FG["fg_weight"]), "--lr", str(DEPTH_FG["lr"]),
                     "--steps", str(DEPTH_FG["steps"]), "--limit", str(DEPTH_FG["frames"])] + common)
+    if "depth_fg2" in stages:
+        from . import depth
+        build(DATA_DIR, "train", scenes=3200 - 1600, frames=4, start=1600)
+        depth.main(["--checkpoint", str(CKPT_DIR / "depth_fg2.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
+                    "--fg-weight", str(DEPTH_FG2["fg_weight"]), "--lr", str(DEPTH_FG2["lr"]),
+                    "--steps", str(DEPTH_FG2["steps"]), "--limit", str(DEPTH_FG2["frames"]),
+                    "--scenes", DEPTH_FG2["scenes"]] + common)
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"
