@@ -19,3 +19,16 @@ def test_long_replay_keeps_memory_and_fds_flat(tmp_path):
     assert result["rss_growth_mb"] < 20.0
     first, last = result["fds_first_last"]
     assert last <= first + 2
+
+
+@pytest.mark.slow
+def test_long_run_on_the_bundled_models_keeps_memory_and_fds_flat(tmp_path):
+    rec = tmp_path / "crane_breach"
+    Twin(load("crane_breach"), seed=8, size=(320, 180)).write(rec, with_depth=False)
+    result = soak(str(rec), frames=1500, config=None, sample_every=250, models=True)
+    print(result)
+    assert result["inputs"] == "the config's models"
+    assert result["frames"] == 1500
+    assert result["rss_growth_mb"] < 20.0
+    first, last = result["fds_first_last"]
+    assert last <= first + 2

@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--soak-frames", type=int, default=0,
                    help="also run this many frames through the looped recording and report the "
                         "RSS / file-descriptor / fps curve (36000 = one hour at 10 fps)")
+    p.add_argument("--soak-models", action="store_true",
+                   help="the soak runs the config's models on every frame (default: truth inputs)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 
@@ -91,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     if args.soak_frames:
         from .bench_pipeline import soak
 
-        result["soak"] = soak(args.recording, args.soak_frames, args.config)
+        result["soak"] = soak(args.recording, args.soak_frames, args.config, models=args.soak_models)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if args.json:
         print(json.dumps(result, indent=2))
@@ -137,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{st.get('objects', float('nan')):5.1f} ms, identical {ps['identical_to_serial']}")
     if "soak" in result:
         sk = result["soak"]
-        print(f"soak: {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "
+        print(f"soak ({sk['inputs']}): {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "
               f"fds {sk['fds_first_last']}")
         for c in sk["curve"]:
             print(f"  frame {c['frame']:>7}  RSS {c['rss_mb']:7.1f} MB  fds {c['fds']}  {c['fps']:.1f} frames/s")

@@ -480,24 +480,35 @@ def capture_to_bus_latency(rec: Recording, proc: UnitProcessor, seqs: list[int],
             "values": lat, "alarm_values": alarm_lat}
 
 
-def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500) -> dict:
+def soak(recording: str | None, frames: int, config: str | None, sample_every: int = 500,
+         models: bool = False) -> dict:
     """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
-    as it goes, so a leak shows as a slope (memory must stay flat over a long replay)."""
+    as it goes, so a leak shows as a slope (memory must stay flat over a long replay). With
+    ``models`` the config's networks run on every frame (the product path, as ``run`` does);
+    without, the recording's truth boxes and depth stand in for them."""
     from firmware_host.unit.health import count_fds, read_rss_bytes
     from firmware_host.unit.models_loader import Models
 
     with tempfile.TemporaryDirectory(prefix="towerwatch-soak-") as tmp:
         rec_path = _recording(recording, Path(tmp))
         rec = Recording(rec_path)
-        store = ConfigStore(config or DEFAULT_CONFIG, state_dir=Path(tmp) / "state")
-        site = load_site_text(rec.site_text, str(rec_path / "site.toml"))
-        proc = UnitProcessor(site, rec.size, store.config.alarm, Models(), oracle_boxes=True, oracle_depth=True)
+        if models:
+            procs = _Processors(rec, rec_path, config, Path(tmp) / "state")
+            proc = procs.make()
+            inputs = f"oracle (the config's models failed to load: {procs.why})" if procs.oracle else \
+                "the config's models"
+            with_depth = procs.oracle_depth
+        else:
+            store = ConfigStore(config or DEFAULT_CONFIG, state_dir=Path(tmp) / "state")
+            site = load_site_text(rec.site_text, str(rec_path / "site.toml"))
+            proc = UnitProcessor(site, rec.size, store.config.alarm, Models(), oracle_boxes=True, oracle_depth=True)
+            inputs, with_depth = "oracle (truth boxes and depth)", True
         curve = []
         done, t_last, n_last = 0, time.perf_counter(), 0
         offset = 0.0
         span = (rec.frame_index[-1].t - rec.frame_index[0].t) + 1.0 / (rec.fps or 10.0)
         while done < frames:
-            for f in rec.frames(with_depth=True):
+            for f in rec.frames(with_depth=with_depth):
                 f.t_capture += offset
                 proc.step(f)
                 done += 1
@@ -511,6 +522,6 @@ def soak(recording: str | None, frames: int, config: str | None, sample_every: i
             offset += span
     rss = [c["rss_mb"] for c in curve]
     half = len(rss) // 2
-    return {"frames": done, "curve": curve,
+    return {"frames": done, "inputs": inputs, "curve": curve,
             "rss_growth_mb": (statistics.median(rss[half:]) - statistics.median(rss[:half])) if half else 0.0,
             "fds_first_last": [curve[0]["fds"], curve[-1]["fds"]] if curve else None}
