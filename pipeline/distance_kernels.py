@@ -48,7 +48,7 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
     for g in range(G):
         for c in range(C):
             best2 = np.inf
-            brow, bcurve, bseg, bt = -1, -1, -1, 0.0
+            brow, bseg, bt = -1, -1, 0.0
             band_d, band_row, band_s = np.inf, -1, 0.0
             ux, uy = u[c, 0], u[c, 1]
             for i in range(starts[g], ends[g]):
@@ -110,7 +110,7 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                                         cut = min(cut, pbest2 * (1.0 + _REL) + _ABS)
                             b += direction
                 if pcurve >= 0 and pbest2 < best2:
-                    best2, brow, bcurve, bseg, bt = pbest2, i, pcurve, pseg, pt
+                    best2, brow, bseg, bt = pbest2, i, pseg, pt
             d = math.sqrt(best2) if brow >= 0 else np.inf
             if band_row >= 0 and band_d < d:
                 out_row[g, c] = band_row - starts[g]

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .common import CKPT_DIR, MODELS_DIR, REPO, count_params, write_json
-from .data import DATA_DIR, FOCUS_SEED, build, load_frames
+from .data import DATA_DIR, FOCUS_SEED, build, load_frames, parse_per_seed
 
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
@@ -209,7 +209,8 @@ def main(argv=None) -> int:
                     "--steps", str(DEPTH_FG["steps"]), "--limit", str(DEPTH_FG["frames"])] + common)
     if "depth_fg2" in stages:
         from . import depth
-        build(DATA_DIR, "train", scenes=3200 - 1600, frames=4, start=1600)
+        (start, stop), = parse_per_seed(DEPTH_FG2["scenes"]).values()
+        build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start)
         depth.main(["--checkpoint", str(CKPT_DIR / "depth_fg2.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
                     "--fg-weight", str(DEPTH_FG2["fg_weight"]), "--lr", str(DEPTH_FG2["lr"]),
                     "--steps", str(DEPTH_FG2["steps"]), "--limit", str(DEPTH_FG2["frames"]),
