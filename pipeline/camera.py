@@ -6,6 +6,7 @@ the convention of z-buffers and of depth networks.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -158,6 +159,10 @@ class Pose:
         return cls(tuple(float(c) for c in centre), yaw, pitch, roll)
 
 
+PIXEL_TABLE_MAX_PX = 2_100_000
+"""Up to 1920×1080: a 33 MB table of every pixel's undistorted ray (``Camera.unproject_pixels``)."""
+
+
 @dataclass(frozen=True)
 class Camera:
     """Intrinsics + pose; all methods take and return arrays of points (vectorised)."""
@@ -211,6 +216,26 @@ class Camera:
     def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) with planar depth (N,) -> site-frame points (N, 3)."""
         return self.camera_to_world(self.unproject_camera(uv, depth))
+
+    def unproject_pixels(self, cols: np.ndarray, rows: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """``unproject`` of whole pixel centres (integer ``cols``, ``rows``): the same points, with
+        the lens inverted once per camera rather than once per point and frame (lifting
+        unprojects every foreground pixel of every object)."""
+        table = self._pixel_normalised
+        if table is None:
+            return self.unproject(np.stack([cols, rows], axis=1).astype(float), depth)
+        xy = table[rows, cols]
+        z = np.asarray(depth, dtype=float).reshape(-1)
+        return self.camera_to_world(np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1))
+
+    @cached_property
+    def _pixel_normalised(self) -> np.ndarray | None:
+        """(H, W, 2): ``normalised`` of every pixel centre; None above PIXEL_TABLE_MAX_PX pixels,
+        where the table would cost more memory than it saves time."""
+        w, h = self.size
+        if w * h > PIXEL_TABLE_MAX_PX:
+            return None
+        return self.normalised(self.pixel_grid()).reshape(h, w, 2)
 
     def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (N, 2) -> ray origin (3,) and unit directions (N, 3) in the site frame."""

@@ -519,6 +519,11 @@ class _ConductorIndex:
 
     def query_many(self, q: np.ndarray, starts: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
         """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty)."""
+        return _unpack(*self.arrays(q, starts))
+
+    def arrays(self, q: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``query_many`` as (groups, conductors) arrays: row in the group, distance, and
+        (groups, conductors, 3) the closest point."""
         q, starts, ends = _groups(q, starts)
         G = len(starts)
         rows = np.empty((G, self.C), dtype=np.int64)
@@ -530,7 +535,7 @@ class _ConductorIndex:
                       self.block_start, self.block_end, self.block_seg, self.block_slo, self.block_shi,
                       self.block_zlo, self.block_zhi, self.has_band, self.b_p1, self.b_u, self.b_span, self.b_C, self.b_s0,
                       self.b_zlo, self.b_zhi, rows, d, p)
-        return _unpack(rows, d, p)
+        return rows, d, p
 
 
 class _SolidIndex:
@@ -564,6 +569,10 @@ class _SolidIndex:
     def query_many(self, q: np.ndarray, starts: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
         """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty): per solid,
         the group's nearest row (its first minimum in row order), distance and closest point."""
+        return _unpack(*self.arrays(q, starts))
+
+    def arrays(self, q: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``query_many`` as (groups, solids) arrays, as ``_ConductorIndex.arrays``."""
         q, starts, ends = _groups(q, starts)
         G, S = len(starts), len(self.packed)
         rows = np.empty((G, S), dtype=np.int64)
@@ -571,7 +580,7 @@ class _SolidIndex:
         p = np.empty((G, S, 3))
         solids_nearest(q, starts, ends, self.a, self.e, self.e2, self.inv_slope, self.pstart, self.z_lo,
                        self.z_hi, self.p_lo, self.p_hi, self.estart, self.lo, self.hi, rows, d, p)
-        return _unpack(rows, d, p)
+        return rows, d, p
 
 
 def _same_plane(band, origin: np.ndarray, u: np.ndarray) -> bool:
@@ -659,6 +668,11 @@ class SiteDistances:
         self._wire_index = (wires, _ConductorIndex([self._fast[e] for e in wires],
                                                    [self._bands.get(e) for e in wires])) if wires else None
         self._solid_index = (solids, _SolidIndex([self._fast[e] for e in solids])) if solids else None
+        # where the two indexes hold every element, their columns in element order (query_many_arrays)
+        column = {eid: j for j, (eid, _, _) in enumerate(self._elements)}
+        self._columns = (np.array([column[e] for e in wires], dtype=np.intp),
+                         np.array([column[e] for e in solids], dtype=np.intp)) \
+            if len(wires) + len(solids) == len(self._elements) else None
 
     @property
     def element_ids(self) -> list[str]:
@@ -695,6 +709,37 @@ class SiteDistances:
                     if found is not None:
                         done[g].update(zip(index[0], found))
         return [self._report(q, i, d, fast=True) for q, i, d in zip(qs, idxs, done)]
+
+    @property
+    def indexed(self) -> bool:
+        """Whether every element has a start-up index, so ``query_many_arrays`` answers."""
+        return self._columns is not None
+
+    def query_many_arrays(self, point_sets) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """``query_many`` as arrays, for a caller that needs the figures and not the report
+        objects (hazard.measure_many's shifted and pushed copies): per set the indices of its
+        finite rows, and (sets, elements) arrays — in ``element_ids`` order — of the nearest of
+        those rows (an index into them; −1 for a set with none), the distance (inf) and the
+        element's closest point (sets, elements, 3; NaN). The same figures as ``query_many``.
+        Only where ``indexed``."""
+        if self._columns is None:
+            raise ValueError("query_many_arrays needs every site element indexed (SiteDistances.indexed)")
+        sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
+        idxs = [np.flatnonzero(np.all(np.isfinite(p), axis=1)) for p in sets]
+        G, E = len(sets), len(self._elements)
+        rows = np.full((G, E), -1, dtype=np.int64)
+        d = np.full((G, E), math.inf)
+        p = np.full((G, E, 3), math.nan)
+        live = np.array([g for g, i in enumerate(idxs) if i.size], dtype=np.intp)
+        if live.size:
+            q = np.concatenate([sets[g][idxs[g]] for g in live])
+            starts = np.cumsum([0] + [len(idxs[g]) for g in live[:-1]]).astype(np.intp)
+            for index, cols in zip((self._wire_index, self._solid_index), self._columns):
+                if index is not None:
+                    r, dd, pp = index[1].arrays(q, starts)
+                    at = np.ix_(live, cols)
+                    rows[at], d[at], p[at] = r, dd, pp
+        return idxs, rows, d, p
 
     def _query(self, points, fast: bool) -> DistanceReport:
         p = np.asarray(points, dtype=float).reshape(-1, 3)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Iterable, Mapping
 
 import numpy as np
+from numba import njit
 
 from .camera import Camera, Intrinsics
 from .finite import finite_or_none
@@ -512,13 +513,35 @@ def rescale_points(points, fused_depth: float, camera: Camera | None = None
     there is nothing to scale (no finite point in front of the camera, or a non-finite target)."""
     p = np.array(points, dtype=float).reshape(-1, 3)
     origin = np.zeros(3) if camera is None else camera.pose.centre
-    depth = p[:, 2] if camera is None else _planar_depth(camera, p)
-    ok = np.isfinite(depth) & (depth > 0) & np.all(np.isfinite(p), axis=1)
+    axis = np.array([0.0, 0.0, 1.0]) if camera is None else np.ascontiguousarray(camera.pose.R_cw[:, 2])
     target = float(fused_depth)
-    if not ok.any() or not (math.isfinite(target) and target > 0):
+    if not (math.isfinite(target) and target > 0):
         return p, math.nan
-    scale = target / float(np.median(depth[ok]))
-    return origin + scale * (p - origin), scale
+    out, scale = _rescale(p, origin, axis, target)
+    return (p, math.nan) if math.isnan(scale) else (out, scale)
+
+
+@njit(cache=True, nogil=True)
+def _rescale(p, origin, axis, target):
+    """``rescale_points``' arithmetic in one pass (the points, and the scale; NaN with no
+    finite point in front of the camera): in numpy it was a dozen calls an object."""
+    n = p.shape[0]
+    ok = np.empty(n)
+    m = 0
+    for i in range(n):
+        x, y, z = p[i, 0], p[i, 1], p[i, 2]
+        d = (x - origin[0]) * axis[0] + (y - origin[1]) * axis[1] + (z - origin[2]) * axis[2]
+        if np.isfinite(d) and d > 0 and np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+            ok[m] = d
+            m += 1
+    if m == 0:
+        return p, np.nan
+    scale = target / np.median(ok[:m])
+    out = np.empty_like(p)
+    for i in range(n):
+        for j in range(3):
+            out[i, j] = origin[j] + scale * (p[i, j] - origin[j])
+    return out, scale
 
 
 FAR_TAIL_SPAN = 3.0
@@ -560,15 +583,25 @@ def gate_far_tail(points, fused_depth: float, box, camera: Camera,
     k = camera.intrinsics
     side = max((x2 - x1) / k.fx, (y2 - y1) / k.fy) * z
     limit = z + min(span * side, float(max_behind_m))
-    depth = _planar_depth(camera, p)
-    far = np.isfinite(depth) & (depth > limit)
-    if near_span is not None:
-        near_limit = z - near_span * side
-        far |= np.isfinite(depth) & (depth > 0) & (depth < near_limit)
-    if far.any():
-        origin = camera.pose.centre
-        p[far] = origin + (p[far] - origin) * (z / depth[far])[:, None]
-    return p, int(far.sum())
+    near_limit = -math.inf if near_span is None else z - near_span * side
+    moved = _gate(p, camera.pose.centre, np.ascontiguousarray(camera.pose.R_cw[:, 2]), z, limit, near_limit)
+    return p, moved
+
+
+@njit(cache=True, nogil=True)
+def _gate(p, origin, axis, z, limit, near_limit):
+    """``gate_far_tail``'s move, in place on ``p``: each point whose planar depth lies beyond
+    ``limit`` (or in front, between 0 and ``near_limit``) goes along its ray to depth ``z``.
+    Returns how many moved."""
+    moved = 0
+    for i in range(p.shape[0]):
+        d = (p[i, 0] - origin[0]) * axis[0] + (p[i, 1] - origin[1]) * axis[1] + (p[i, 2] - origin[2]) * axis[2]
+        if np.isfinite(d) and (d > limit or (d > 0 and d < near_limit)):
+            f = z / d
+            for j in range(3):
+                p[i, j] = origin[j] + (p[i, j] - origin[j]) * f
+            moved += 1
+    return moved
 
 
 RIGID_EXTENT_FACTOR = 1.5

@@ -7,6 +7,7 @@ scene anchoring. Rays that do not hit come back as NaN rows, never as exceptions
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 
 def _rays(origin, dirs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -63,14 +64,37 @@ class PlaneGround:
     def intersect(self, origin, dirs) -> np.ndarray:
         """First ground point (N, 3) along each ray; NaN rows for rays parallel to the plane or
         pointing away from it."""
-        o, u, ok = _rays(origin, dirs)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            denom = u @ self.normal
-            t = -(o @ self.normal + self.d) / denom
-        hit = ok & (np.abs(denom) > 1e-12) & (t >= 0)
-        out = np.full(o.shape, np.nan)
-        out[hit] = o[hit] + t[hit, None] * u[hit]
-        return out
+        d = np.ascontiguousarray(np.asarray(dirs, dtype=float).reshape(-1, 3))
+        o = np.ascontiguousarray(np.asarray(origin, dtype=float).reshape(-1, 3))
+        if len(o) != 1 and len(o) != len(d):
+            o = np.ascontiguousarray(np.broadcast_to(o, d.shape))     # numpy's error for a bad shape
+        return _plane_hits(o, d, self.normal, self.d)
+
+
+@njit(cache=True, nogil=True)
+def _plane_hits(o, d, normal, off):
+    """``PlaneGround.intersect`` as one loop: a ground cue casts three or four rays, where the
+    array form cost twenty numpy calls a ray set. ``o``: one origin (1, 3) or one per ray."""
+    n = d.shape[0]
+    out = np.full((n, 3), np.nan)
+    n0, n1, n2 = normal[0], normal[1], normal[2]
+    for i in range(n):
+        r = i if o.shape[0] > 1 else 0
+        ox, oy, oz = o[r, 0], o[r, 1], o[r, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        norm = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if not (np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz) and np.isfinite(norm) and norm > 0):
+            continue
+        ux, uy, uz = dx / norm, dy / norm, dz / norm
+        denom = ux * n0 + uy * n1 + uz * n2
+        if not abs(denom) > 1e-12:
+            continue
+        t = -((ox * n0 + oy * n1 + oz * n2) + off) / denom
+        if t >= 0:
+            out[i, 0] = ox + t * ux
+            out[i, 1] = oy + t * uy
+            out[i, 2] = oz + t * uz
+    return out
 
 
 class HeightmapGround:

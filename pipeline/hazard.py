@@ -131,12 +131,21 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         centres.append(np.asarray(r.camera_centre, dtype=float))
     first = distances.query_many(pts + list(extra))
     base, extra_reports = first[:len(pts)], first[len(pts):]
+    # the copies below need distances, not report objects: as arrays where the site is indexed
+    arrays = distances.indexed and (nominal is None or nominal.indexed)
     pushing = [i for i, r in enumerate(requests) if r.back_extent_m > 0 and len(pts[i])]
     pushed = {i: push_back(_candidates(pts[i], base[i], reach_m=2.0 * requests[i].back_extent_m + 1.0),
                            centres[i], requests[i].back_extent_m) for i in pushing}
-    for i, rep in zip(pushing, distances.query_many([pushed[i] for i in pushing])):
-        pts[i] = np.vstack([pts[i], pushed[i]])
-        base[i] = _merge(base[i], rep, offset=len(pts[i]) - len(pushed[i]))
+    if arrays and pushing:
+        idxs, rows, dist, close = distances.query_many_arrays([pushed[i] for i in pushing])
+        for j, i in enumerate(pushing):
+            offset = len(pts[i])
+            base[i] = _merge_arrays(base[i], pushed[i], idxs[j], rows[j], dist[j], close[j], offset)
+            pts[i] = np.vstack([pts[i], pushed[i]])
+    elif pushing:
+        for i, rep in zip(pushing, distances.query_many([pushed[i] for i in pushing])):
+            pts[i] = np.vstack([pts[i], pushed[i]])
+            base[i] = _merge(base[i], rep, offset=len(pts[i]) - len(pushed[i]))
     out: list[HazardMeasurement | None] = [None] * len(requests)
     shifted, cands, sigmas = [], {}, {}
     for i, r in enumerate(requests):
@@ -153,19 +162,26 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         shifted.append(scale_along_rays(cand, centres[i], max(depth_m - sig, 0.1 * depth_m) / depth_m))
         shifted.append(scale_along_rays(cand, centres[i], (depth_m + sig) / depth_m))
     order = list(cands)
-    moved = distances.query_many(shifted) if shifted else []
-    nominal_reports = nominal.query_many([cands[i] for i in order]) if nominal is not None and order else []
+    moved, nominal_d = _distances(distances, shifted, arrays), _distances(nominal, [cands[i] for i in order], arrays)
     for j, i in enumerate(order):
         r = requests[i]
         near, far = moved[2 * j], moved[2 * j + 1]
-        nominal_d = {e.element_id: e.distance for e in nominal_reports[j].elements} if nominal is not None else {}
+        at_nominal = dict(zip(nominal.element_ids, nominal_d[j])) if nominal is not None else {}
         els = []
-        for e, en, ef in zip(base[i].elements, near.elements, far.elements):
-            s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), r.min_sigma_m),
-                               r.footprint_m))
-            els.append(_clearance(e, s, r.k_sigma, nominal_d.get(e.element_id, float("nan"))))
+        for e, dn, df in zip(base[i].elements, near, far):
+            s = float(np.hypot(max(abs(dn - e.distance), abs(df - e.distance), r.min_sigma_m), r.footprint_m))
+            els.append(_clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan"))))
         out[i] = HazardMeasurement(tuple(els))
     return out, extra_reports
+
+
+def _distances(distances: SiteDistances | None, point_sets: list[np.ndarray], arrays: bool) -> list[list[float]]:
+    """Per point set, its distance to each element of ``distances`` (element order)."""
+    if distances is None or not point_sets:
+        return []
+    if arrays:
+        return distances.query_many_arrays(point_sets)[2].tolist()
+    return [[e.distance for e in rep.elements] for rep in distances.query_many(point_sets)]
 
 
 def push_back(points: np.ndarray, centre: np.ndarray, extent: float) -> np.ndarray:
@@ -183,6 +199,24 @@ def _merge(a: DistanceReport, b: DistanceReport, offset: int) -> DistanceReport:
             eb = ElementDistance(eb.element_id, eb.kind, eb.distance, eb.point_index + offset,
                                  eb.point_object, eb.point_element, eb.horizontal, eb.vertical)
             out.elements.append(eb)
+        else:
+            out.elements.append(ea)
+    return out
+
+
+def _merge_arrays(a: DistanceReport, points: np.ndarray, idx: np.ndarray, rows: np.ndarray, dist: np.ndarray,
+                  close: np.ndarray, offset: int) -> DistanceReport:
+    """``_merge(a, query_many([points])[0], offset)`` from ``query_many_arrays``' row of
+    ``points``: the report object is built only for the elements the points come nearer to."""
+    out = DistanceReport()
+    for j, ea in enumerate(a.elements):
+        d = float(dist[j])
+        if d < ea.distance:
+            k = int(idx[rows[j]])
+            obj, elem = points[k].copy(), close[j].copy()
+            (ox, oy, oz), (ex, ey, ez) = obj.tolist(), elem.tolist()
+            out.elements.append(ElementDistance(ea.element_id, ea.kind, d, k + offset, obj, elem,
+                                                float(np.hypot(ex - ox, ey - oy)), ez - oz))
         else:
             out.elements.append(ea)
     return out

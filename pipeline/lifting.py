@@ -200,7 +200,7 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     while len(cand) > MAX_FPS_CANDIDATES:
         step += 1
         cand = np.flatnonzero((rows % step == 0) & (cols % step == 0))
-    pts = camera.unproject(uv[cand], z[cand])
+    pts = camera.unproject_pixels(cols[cand] + c0, rows[cand] + r0, z[cand])
     sel = farthest_point_sampling(pts, n_points)
     pick = cand[sel]
     return LiftResult(pts[sel], uv[pick], z[pick], mask, (c0, r0), int(len(z)))

@@ -330,6 +330,7 @@ class Perception:
         self._frames = 0
         self.structures = SiteStructureFilter(self.site, cam)
         compile_loops(self.site)
+        cam.unproject_pixels(np.zeros(1, np.intp), np.zeros(1, np.intp), np.ones(1))   # the lens table, now
 
     def set_motion_reference(self, image: np.ndarray) -> None:
         """The commissioning image the camera's pose was calibrated on."""

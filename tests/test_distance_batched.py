@@ -142,3 +142,45 @@ def test_measure_many_is_measure_per_object():
                                              nominal, r.back_extent_m))
             for pts, rep in zip(extra, extra_reports):
                 _identical(rep, site.distances.query(pts))
+
+
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_query_many_arrays_are_query_many_figures(site_file):
+    """The array form the σ and pushed-back copies use (issue 14): per set and element the row,
+    distance and closest point of ``query_many``'s report."""
+    site = load_site_text((SITES / site_file).read_text(), site_file)
+    curves = np.concatenate([np.concatenate(c.envelope_polylines()) for c in site.conductors])
+    near = np.vstack([curves, np.array([t.position for t in site.towers])])
+    lo, hi = curves.min(axis=0) - [60, 60, 30], curves.max(axis=0) + [60, 60, 20]
+    rng = np.random.default_rng(77)
+    for sd in (site.distances, site.nominal_distances):
+        assert sd.indexed
+        for _ in range(10):
+            sets = _groups(rng, lo, hi, near)
+            idxs, rows, dist, close = sd.query_many_arrays(sets)
+            for g, report in enumerate(sd.query_many(sets)):
+                for j, e in enumerate(report.elements):
+                    assert dist[g, j] == e.distance
+                    assert (int(idxs[g][rows[g, j]]) if rows[g, j] >= 0 else -1) == e.point_index
+                    assert np.array_equal(close[g, j], e.point_element, equal_nan=True)
+
+
+def test_measure_many_without_indexes_gives_the_same_figures(monkeypatch):
+    """A site element without a start-up index sends measure_many down the report path: the
+    same measurement as the array path."""
+    site = load_site_text((SITES / "span_220kv.toml").read_text())
+    centre = site.camera.pose.centre
+    rng = np.random.default_rng(8)
+    wire = np.concatenate(site.conductors[0].envelope_polylines())
+    requests = [MeasureRequest(c + rng.normal(0.0, 1.5, (300, 3)), centre, float(np.linalg.norm(c - centre)),
+                               2.0, k_sigma=2.0, footprint_m=0.05, back_extent_m=1.0)
+                for c in wire[rng.integers(len(wire), size=3)] + rng.normal(0.0, 5.0, (3, 3))]
+    fast, _ = measure_many(site.distances, requests, site.nominal_distances)
+    monkeypatch.setattr(SiteDistances, "indexed", property(lambda self: False))
+    slow, _ = measure_many(site.distances, requests, site.nominal_distances)
+    for a, b in zip(fast, slow):
+        _same_measurement(a, b)
+    sd = random_span_distances(rng)[0]          # a non-planar wire: searched on its own, no arrays
+    assert not sd.indexed
+    with pytest.raises(ValueError, match="indexed"):
+        sd.query_many_arrays([wire[:3]])

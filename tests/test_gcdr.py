@@ -360,3 +360,36 @@ def test_box_edge_sigma_grows_with_the_box_and_widens_the_ground_cue_only_by_its
     assert det.cues["network"].sigma == pytest.approx(label.cues["network"].sigma)
     # the looser the box, the more the fused depth leans on the network's 63 m
     assert label.z < det.z < 63.0
+
+
+def test_rescale_and_far_tail_gate_agree_with_their_array_forms():
+    """The compiled rescale and far-tail gate (issue 14) against the numpy they replaced, on
+    clouds with non-finite rows and points behind the camera."""
+    from pipeline.gcdr import gate_far_tail
+
+    rng = np.random.default_rng(5)
+    centre, axis = np.asarray(CAM.pose.centre), CAM.pose.R_cw[:, 2]
+    for trial in range(20):
+        uv = np.column_stack([rng.uniform(0, 1279, 300), rng.uniform(0, 719, 300)])
+        pts = CAM.unproject(uv, rng.uniform(-20.0, 900.0, 300))
+        pts[rng.integers(300, size=3)] = np.nan
+        z = float(rng.uniform(20.0, 300.0))
+        out, scale = rescale_points(pts, z, camera=CAM)
+        depth = (pts - centre) @ axis
+        ok = np.isfinite(depth) & (depth > 0) & np.all(np.isfinite(pts), axis=1)
+        ref_scale = z / np.median(depth[ok])
+        assert scale == pytest.approx(ref_scale, rel=1e-13)
+        np.testing.assert_allclose(out, centre + ref_scale * (pts - centre), rtol=1e-13, atol=1e-9)
+        box = (500.0, 300.0, 560.0, 380.0)
+        near_span = None if trial % 2 else 1.0
+        got, moved = gate_far_tail(out, z, box, CAM, near_span=near_span, max_behind_m=40.0)
+        side = max(60 / INTR.fx, 80 / INTR.fy) * z
+        d = (out - centre) @ axis
+        far = np.isfinite(d) & (d > z + min(3.0 * side, 40.0))
+        if near_span is not None:
+            far |= np.isfinite(d) & (d > 0) & (d < z - near_span * side)
+        ref = out.copy()
+        ref[far] = centre + (out[far] - centre) * (z / d[far])[:, None]
+        assert moved == int(far.sum()) > 0
+        np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-9)
+        assert np.array_equal(np.isnan(got), np.isnan(out))

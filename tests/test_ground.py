@@ -240,3 +240,38 @@ def test_ransac_is_deterministic_and_rejects_degenerate_input():
     line = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
     with pytest.raises(ValueError):
         fit_ground_plane(line)
+
+
+def _plane_reference(g: PlaneGround, origin, dirs) -> np.ndarray:
+    """The plane intersection as numpy arrays (before it was one compiled loop)."""
+    d = np.asarray(dirs, dtype=float).reshape(-1, 3)
+    o = np.broadcast_to(np.asarray(origin, dtype=float).reshape(-1, 3), d.shape)
+    norm = np.linalg.norm(d, axis=1)
+    ok = np.all(np.isfinite(o), axis=1) & np.isfinite(norm) & (norm > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = d / norm[:, None]
+        denom = u @ g.normal
+        t = -(o @ g.normal + g.d) / denom
+    hit = ok & (np.abs(denom) > 1e-12) & (t >= 0)
+    out = np.full(o.shape, np.nan)
+    out[hit] = o[hit] + t[hit, None] * u[hit]
+    return out
+
+
+def test_plane_intersection_agrees_with_the_array_form():
+    rng = np.random.default_rng(12)
+    g = PlaneGround(point=(3.0, -2.0, 1.5), normal=(0.05, -0.02, 1.0))
+    dirs = rng.normal(0.0, 1.0, (400, 3))
+    dirs[::7, 2] = 0.0                                      # parallel-ish and sideways rays
+    dirs[5] = 0.0                                           # no direction
+    dirs[9] = np.nan
+    for origin in (np.array([1.0, 2.0, 30.0]), rng.normal(0.0, 20.0, (400, 3))):
+        if origin.ndim == 2:
+            origin[11] = np.inf
+        got, ref = g.intersect(origin, dirs), _plane_reference(g, origin, dirs)
+        assert np.array_equal(np.isnan(got), np.isnan(ref))
+        np.testing.assert_allclose(got[np.isfinite(ref)], ref[np.isfinite(ref)], rtol=1e-12, atol=1e-9)
+        assert np.isfinite(ref).sum() > 100
+    with pytest.raises(ValueError):
+        g.intersect(np.zeros((3, 3)), np.ones((4, 3)))
+    assert g.intersect(np.zeros(3), np.empty((0, 3))).shape == (0, 3)
