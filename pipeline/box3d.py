@@ -6,6 +6,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .finite import finite_points
+
 
 @dataclass(frozen=True)
 class Box3D:
@@ -34,7 +36,7 @@ def fit_box(points: np.ndarray, ground_z: float | None = None, min_size: float =
     """Minimum-area rectangle of the points' footprint, extruded from the ground (or the lowest
     point) to the highest point. None for fewer than 3 finite points."""
     p = np.asarray(points, dtype=float).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
+    p = finite_points(p)
     if len(p) < 3:
         return None
     (cx, cy), (a, b), angle = cv2.minAreaRect(p[:, :2].astype(np.float32))
@@ -49,5 +51,5 @@ def fit_box(points: np.ndarray, ground_z: float | None = None, min_size: float =
 
 def highest_point(points: np.ndarray) -> np.ndarray | None:
     p = np.asarray(points, dtype=float).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
+    p = finite_points(p)
     return None if len(p) == 0 else p[int(np.argmax(p[:, 2]))].copy()

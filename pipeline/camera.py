@@ -71,6 +71,19 @@ class Intrinsics:
 
 
 @njit(cache=True, nogil=True)
+def _unproject_table(table, cols, rows, z, R_wc, centre):
+    """Site-frame points of pixels (cols, rows) at planar depths z, from the table of their
+    normalised coordinates: ``unproject``'s arithmetic in one loop."""
+    n = z.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        x, y, d = table[rows[i], cols[i], 0] * z[i], table[rows[i], cols[i], 1] * z[i], z[i]
+        for j in range(3):
+            out[i, j] = x * R_wc[0, j] + y * R_wc[1, j] + d * R_wc[2, j] + centre[j]
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _undistort(xd, yd, dist, iterations, tol):
     k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
     x, y = xd.copy(), yd.copy()
@@ -218,15 +231,15 @@ class Camera:
         return self.camera_to_world(self.unproject_camera(uv, depth))
 
     def unproject_pixels(self, cols: np.ndarray, rows: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """``unproject`` of whole pixel centres (integer ``cols``, ``rows``): the same points, with
-        the lens inverted once per camera rather than once per point and frame (lifting
-        unprojects every foreground pixel of every object)."""
+        """``unproject`` of whole pixel centres (integer ``cols``, ``rows``): the same points (to
+        rounding), with the lens inverted once per camera rather than once per point and frame
+        (lifting unprojects every foreground pixel of every object)."""
         table = self._pixel_normalised
         if table is None:
             return self.unproject(np.stack([cols, rows], axis=1).astype(float), depth)
-        xy = table[rows, cols]
-        z = np.asarray(depth, dtype=float).reshape(-1)
-        return self.camera_to_world(np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1))
+        z = np.ascontiguousarray(np.asarray(depth, dtype=float).reshape(-1))
+        return _unproject_table(table, np.asarray(cols, dtype=np.intp).reshape(-1),
+                                np.asarray(rows, dtype=np.intp).reshape(-1), z, self.pose.R_wc, self.pose.centre)
 
     @cached_property
     def _pixel_normalised(self) -> np.ndarray | None:

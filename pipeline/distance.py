@@ -23,6 +23,7 @@ import numpy as np
 
 from pipeline.catenary import Catenary
 from pipeline.distance_kernels import solids_nearest, wires_nearest
+from pipeline.finite import finite_rows
 from pipeline.structures import KeepOut, Tower
 
 _BLOCK = 16
@@ -128,7 +129,7 @@ class _SegmentSet:
         (−1, inf, NaN) when no point is finite. Prunes with the best distance found so far over
         all points, so far points cost little."""
         p = np.asarray(points, dtype=float).reshape(-1, 3)
-        idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+        idx = finite_rows(p)
         if idx.size == 0:
             return -1, math.inf, np.full(3, np.nan)
         q = p[idx] - self.centre
@@ -160,7 +161,7 @@ class _SegmentSet:
         d = np.full(n, np.nan)
         seg = np.full(n, -1, dtype=np.intp)
         closest = np.full((n, 3), np.nan)
-        idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+        idx = finite_rows(p)
         if idx.size == 0:
             return d, seg, closest
         q = p[idx] - self.centre
@@ -695,8 +696,8 @@ class SiteDistances:
         once, reduced per set. A frame's objects and their shifted copies (hazard.measure_many)
         are many small clouds, where the per-query overhead, not the arithmetic, was the cost."""
         sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
-        idxs = [np.flatnonzero(np.all(np.isfinite(p), axis=1)) for p in sets]
-        qs = [p[i] for p, i in zip(sets, idxs)]
+        idxs = [finite_rows(p) for p in sets]
+        qs = [p if len(i) == len(p) else p[i] for p, i in zip(sets, idxs)]
         live = [g for g, i in enumerate(idxs) if i.size]
         done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in sets]
         if live:
@@ -725,14 +726,14 @@ class SiteDistances:
         if self._columns is None:
             raise ValueError("query_many_arrays needs every site element indexed (SiteDistances.indexed)")
         sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
-        idxs = [np.flatnonzero(np.all(np.isfinite(p), axis=1)) for p in sets]
+        idxs = [finite_rows(p) for p in sets]
         G, E = len(sets), len(self._elements)
         rows = np.full((G, E), -1, dtype=np.int64)
         d = np.full((G, E), math.inf)
         p = np.full((G, E, 3), math.nan)
         live = np.array([g for g, i in enumerate(idxs) if i.size], dtype=np.intp)
         if live.size:
-            q = np.concatenate([sets[g][idxs[g]] for g in live])
+            q = np.concatenate([sets[g] if len(idxs[g]) == len(sets[g]) else sets[g][idxs[g]] for g in live])
             starts = np.cumsum([0] + [len(idxs[g]) for g in live[:-1]]).astype(np.intp)
             for index, cols in zip((self._wire_index, self._solid_index), self._columns):
                 if index is not None:
@@ -743,7 +744,7 @@ class SiteDistances:
 
     def _query(self, points, fast: bool) -> DistanceReport:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
-        idx = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+        idx = finite_rows(p)
         q = p[idx]
         done: dict[str, tuple[int, float, np.ndarray]] = {}
         if fast and idx.size:

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from .distance import DistanceReport, ElementDistance, SiteDistances
-from .finite import finite_or_none
+from .finite import finite_or_none, finite_points
 
 ALARM_KINDS = ("conductor", "tower")
 
@@ -127,7 +127,7 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
     pts, centres = [], []
     for r in requests:
         p = np.asarray(r.points, dtype=float).reshape(-1, 3)
-        pts.append(p[np.all(np.isfinite(p), axis=1)])
+        pts.append(finite_points(p))
         centres.append(np.asarray(r.camera_centre, dtype=float))
     first = distances.query_many(pts + list(extra))
     base, extra_reports = first[:len(pts)], first[len(pts):]

@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit
 
 from .camera import Camera
+from .finite import finite_rows
 
 MAX_FPS_CANDIDATES = 4096
 """Foreground pixels beyond this are thinned to a regular pixel sub-grid before sampling (the paper's
@@ -52,7 +53,7 @@ def farthest_point_sampling(points, n: int) -> np.ndarray:
     starting from the point farthest from the centroid (deterministic). All indices when there
     are no more than n points; non-finite points are never chosen."""
     P = np.asarray(points, dtype=float).reshape(-1, 3)
-    finite = np.flatnonzero(np.all(np.isfinite(P), axis=1))
+    finite = finite_rows(P)
     n = int(n)
     if n <= 0 or finite.size == 0:
         return np.empty(0, dtype=np.intp)
@@ -174,17 +175,13 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     if c1 < c0 or r1 < r0:
         return _empty("box holds no pixel centre inside the image")
     crop = d[r0:r1 + 1, c0:c1 + 1]
-    fg = np.isfinite(crop) & (crop > 0)
-    if not fg.any():
-        return _empty("no finite depth inside the box", np.zeros_like(fg), (c0, r0))
-    if bg is not None:
-        b = bg[r0:r1 + 1, c0:c1 + 1]
-        with np.errstate(invalid="ignore"):
-            ahead = (b - crop) > np.maximum(margin_abs, margin_rel * b)
-        fg &= ~np.isfinite(b) | ahead
-        if not fg.any():
-            return _empty("no pixel in the box is in front of the background", fg, (c0, r0))
-    rows, cols = np.nonzero(fg)
+    b = bg[r0:r1 + 1, c0:c1 + 1] if bg is not None else crop
+    rows, cols, n_depth = _foreground(crop, b, bg is not None, float(margin_abs), float(margin_rel))
+    if n_depth == 0:
+        return _empty("no finite depth inside the box", np.zeros(crop.shape, dtype=bool), (c0, r0))
+    if rows.size == 0:
+        return _empty("no pixel in the box is in front of the background", np.zeros(crop.shape, dtype=bool),
+                      (c0, r0))
     z = crop[rows, cols]
     mode = dominant_mode(z, bin_rel, keep_frac)
     rows, cols, z = rows[mode], cols[mode], z[mode]
@@ -192,7 +189,7 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
         own = nearer_to_object(z, bg[r0:r1 + 1, c0:c1 + 1][rows, cols])
         if own.sum() >= max(3, MIN_OWN_FRACTION * len(z)):
             rows, cols, z = rows[own], cols[own], z[own]
-    mask = np.zeros_like(fg)
+    mask = np.zeros(crop.shape, dtype=bool)
     mask[rows, cols] = True
     uv = np.stack([cols + c0, rows + r0], axis=1).astype(float)
     cand = np.arange(len(z))
@@ -202,5 +199,32 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
         cand = np.flatnonzero((rows % step == 0) & (cols % step == 0))
     pts = camera.unproject_pixels(cols[cand] + c0, rows[cand] + r0, z[cand])
     sel = farthest_point_sampling(pts, n_points)
+    if len(sel) == len(z) and step == 1:       # every point kept, in order (sel is 0 .. n-1)
+        return LiftResult(pts, uv, z, mask, (c0, r0), int(len(z)))
     pick = cand[sel]
     return LiftResult(pts[sel], uv[pick], z[pick], mask, (c0, r0), int(len(z)))
+
+
+@njit(cache=True, nogil=True)
+def _foreground(crop, background, use_background, margin_abs, margin_rel):
+    """Rows and columns (row-major, as np.nonzero) of the crop's pixels with a finite positive
+    depth that lie in front of ``background`` by the margin (any depth over sky, NaN), and how
+    many had a finite positive depth at all (0: the box has none)."""
+    h, w = crop.shape
+    rows = np.empty(h * w, dtype=np.intp)
+    cols = np.empty(h * w, dtype=np.intp)
+    n, n_depth = 0, 0
+    for r in range(h):
+        for c in range(w):
+            v = crop[r, c]
+            if not (np.isfinite(v) and v > 0):
+                continue
+            n_depth += 1
+            if use_background:
+                bv = background[r, c]
+                if np.isfinite(bv) and not (bv - v > max(margin_abs, margin_rel * bv)):
+                    continue
+            rows[n] = r
+            cols[n] = c
+            n += 1
+    return rows[:n], cols[:n], n_depth
