@@ -341,20 +341,36 @@ def network_cue(depth, *, anchor_residual: float = 0.05, dsf: DistanceSensitivit
     name = "network"
     if depth is None:
         return invalid(name, "no depth map")
-    d = np.asarray(depth, dtype=float).ravel()
+    d = np.ascontiguousarray(np.asarray(depth, dtype=float).ravel())
     if d.size == 0:
         return invalid(name, "no foreground pixels")
-    d = d[np.isfinite(d) & (d > 0)]
-    if d.size < max(1, int(min_pixels)):
-        return invalid(name, f"only {d.size} finite foreground depths (need {int(min_pixels)})")
+    n, z, mad = _median_mad(d)
+    if n < max(1, int(min_pixels)):
+        return invalid(name, f"only {n} finite foreground depths (need {int(min_pixels)})")
     r = float(anchor_residual)
     if not (math.isfinite(r) and r >= 0):
         return invalid(name, f"anchor residual is not usable ({anchor_residual})")
-    z = float(np.median(d))
-    mad = float(np.median(np.abs(d - z))) * 1.4826
-    se = 1.2533 * mad / math.sqrt(d.size) / z
+    mad *= 1.4826
+    se = 1.2533 * mad / math.sqrt(n) / z
     rel = math.hypot(max(r, rel_floor), se) * dsf.factor(z)
     return _laplace(name, z, z * rel)
+
+
+@njit(cache=True, nogil=True)
+def _median_mad(d):
+    """(how many of ``d`` are finite and positive, their median, their median absolute
+    deviation from it): the network cue's statistics in one compiled call."""
+    keep = np.empty(d.size)
+    n = 0
+    for v in d:
+        if np.isfinite(v) and v > 0:
+            keep[n] = v
+            n += 1
+    if n == 0:
+        return 0, np.nan, np.nan
+    good = keep[:n]
+    z = np.median(good)
+    return n, z, np.median(np.abs(good - z))
 
 
 @dataclass(frozen=True)

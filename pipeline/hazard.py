@@ -226,20 +226,28 @@ def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: in
     """The object points around each element's nearest approach: where the nearest point can be
     once the object moves by its depth σ (a small rigid scaling), so the σ and nominal-curve
     queries need not run over the whole cloud."""
-    keep = np.zeros(len(pts), dtype=bool)
     at = sorted({e.point_index for e in base.elements if e.point_index >= 0})
     if not at:
-        return pts[keep]
+        return pts[np.zeros(len(pts), dtype=bool)]
     # one pass from every distinct nearest point (elements often share one)
-    d2 = _squared_distances(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(at, dtype=np.int64))
-    within = d2 <= reach_m * reach_m
-    for row, i in enumerate(at):
-        close = np.flatnonzero(within[row])
-        if len(close) > limit:
-            close = close[np.argsort(d2[row, close])[:limit]]
-        keep[close] = True
-        keep[i] = True
-    return pts[keep]
+    return pts[_near_mask(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(at, dtype=np.int64),
+                          float(reach_m) * float(reach_m), int(limit))]
+
+
+@njit(cache=True, nogil=True)
+def _near_mask(pts, at, reach2, limit):
+    """Mask of the points within sqrt(reach2) of any point pts[at[r]], at most ``limit``
+    nearest (ties by row order) from each, and the points at[r] themselves."""
+    d2 = _squared_distances(pts, at)
+    keep = np.zeros(pts.shape[0], dtype=np.bool_)
+    for r in range(at.shape[0]):
+        close = np.flatnonzero(d2[r] <= reach2)
+        if close.shape[0] > limit:
+            close = close[np.argsort(d2[r][close], kind="mergesort")[:limit]]
+        for j in close:
+            keep[j] = True
+        keep[at[r]] = True
+    return keep
 
 
 @njit(cache=True, nogil=True)

@@ -109,3 +109,29 @@ def test_back_extent_measures_the_hidden_back_of_a_thin_member(site):
     deep = measure(site.distances, front[None], cam.pose.centre, depth, 0.0, back_extent_m=0.8)
     assert plain.by_id("T2").distance_m == pytest.approx(3.0, abs=0.3)
     assert deep.by_id("T2").distance_m == pytest.approx(plain.by_id("T2").distance_m - 0.8, abs=0.1)
+
+
+def test_candidates_are_the_points_near_each_nearest_point():
+    """hazard._candidates (a compiled mask, issue 14) against the array form: every point within
+    the reach of an element's nearest point, at most ``limit`` nearest of them, and those points."""
+    from pipeline.distance import DistanceReport, ElementDistance
+    from pipeline.hazard import _candidates
+
+    rng = np.random.default_rng(31)
+    for trial in range(30):
+        n = int(rng.choice([1, 5, 300, 2000]))
+        pts = rng.normal(0.0, rng.choice([0.5, 5.0]), (n, 3))
+        at = sorted(set(rng.integers(n, size=int(rng.integers(1, 4))).tolist()))
+        rep = DistanceReport([ElementDistance(f"e{i}", "conductor", 1.0, int(i), pts[i], pts[i], 0.0, 0.0)
+                              for i in at] + [ElementDistance("far", "tower", np.inf, -1, pts[0], pts[0], 0.0, 0.0)])
+        reach, limit = float(rng.uniform(0.2, 6.0)), int(rng.choice([4, 256]))
+        keep = np.zeros(n, dtype=bool)
+        for i in at:
+            d2 = ((pts - pts[i]) ** 2).sum(axis=1)
+            close = np.flatnonzero(d2 <= reach * reach)
+            if len(close) > limit:
+                close = close[np.argsort(d2[close], kind="stable")[:limit]]
+            keep[close] = True
+            keep[i] = True
+        assert np.array_equal(_candidates(pts, rep, reach, limit), pts[keep])
+    assert _candidates(pts, DistanceReport([]), 1.0).shape == (0, 3)
