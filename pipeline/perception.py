@@ -330,7 +330,18 @@ class Perception:
         self._frames = 0
         self.structures = SiteStructureFilter(self.site, cam)
         compile_loops(self.site)
-        cam.unproject_pixels(np.zeros(1, np.intp), np.zeros(1, np.intp), np.ones(1))   # the lens table, now
+        self._warm_object_path()
+
+    def _warm_object_path(self) -> None:
+        """One made-up object through every per-object stage at start-up: numba compiles (or
+        loads) the object path's loops for this camera's arrays, and the lens table is built,
+        before the unit reports ready rather than on the first hazard. Touches no state."""
+        w, h = self.camera.size
+        box = (0.4 * w, 0.5 * h, 0.45 * w, 0.6 * h)
+        near = np.where(np.isfinite(self.background_solid), 0.5 * self.background_solid, 50.0)
+        name = next(iter(self.classes), "warm-up")
+        hazard = self.classes[name].hazard if name in self.classes else "machine"
+        self._objects([DetectionInput(box, name, hazard)], near, 0.02, False)
 
     def set_motion_reference(self, image: np.ndarray) -> None:
         """The commissioning image the camera's pose was calibrated on."""

@@ -164,3 +164,27 @@ def test_an_articulated_class_reaches_behind_itself_by_its_reach_and_footprint_o
     assert math.isfinite(crane.reach_m)
     assert _reach_behind(crane) == pytest.approx(crane.reach_m + 2 * crane.contact_offset_m)
     assert _reach_behind(car) == math.inf        # no reach: the box's extent bounds it
+
+
+def test_the_first_hazard_compiles_nothing():
+    """Start-up warms every compiled loop of the per-object path for the camera's arrays, so the
+    first frame with a hazard does not stall the loop (and the watchdog) while numba compiles."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    from pipeline.site import load_site_text
+    from conftest import SITES_DIR
+
+    site = load_site_text((SITES_DIR / "span_220kv.toml").read_text())
+    perception = Perception(site, (640, 360), CLASSES)
+    loops = [f for m in ("anchoring", "camera", "distance_kernels", "gcdr", "ground", "hazard", "lifting")
+             for f in vars(importlib.import_module(f"pipeline.{m}")).values() if isinstance(f, CPUDispatcher)]
+    before = {f: len(f.signatures) for f in loops}
+    assert len(loops) >= 12       # helpers only called from other loops compile inside them
+    metric = np.where(np.isfinite(perception.background_solid), 0.7 * perception.background_solid, 80.0)
+    boxes = [DetectionInput((300.0, 200.0, 340.0, 260.0), "mobile_crane", "machine"),
+             DetectionInput((100.0, 150.0, 180.0, 200.0), "person", "person")]
+    out = perception._objects(boxes, metric, 0.02, False)
+    assert all(o.ranged for o in out), [o.skipped or o.unmeasured for o in out]
+    assert {f.__name__: len(f.signatures) for f in loops} == {f.__name__: n for f, n in before.items()}
