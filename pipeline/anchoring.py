@@ -124,10 +124,19 @@ def _rel_errors(pred_inv: np.ndarray, y: np.ndarray) -> np.ndarray:
     return e
 
 
+def background_samples(background) -> np.ndarray:
+    """Flat indices (in pixel order) of the pixels with a finite positive site depth: where
+    ``anchor`` may sample. Static for a camera; a caller that anchors every frame passes them
+    (``anchor(samples=)``) rather than have every frame scan the whole image for them."""
+    b = np.asarray(background, dtype=float).reshape(-1)
+    return np.flatnonzero(np.isfinite(b) & (b > 0))
+
+
 def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
            box_margin_px: float = 4.0, max_samples: int = 4000, ransac_iterations: int = 64,
            inlier_rel: float = 0.05, max_residual: float = 0.08,
-           min_inlier_fraction: float = 0.6, min_samples: int = 200, seed: int = 0) -> AnchorResult:
+           min_inlier_fraction: float = 0.6, min_samples: int = 200, seed: int = 0,
+           samples: np.ndarray | None = None) -> AnchorResult:
     """Anchor a depth network's output to the site's background depth.
 
     ``relative``: the network's relative inverse depth (larger = nearer), or metric depth (m)
@@ -138,6 +147,7 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     then Huber IRLS on the RANSAC consensus, residuals measured as relative depth error.
     Two-point samples make 64 iterations ample: at half the samples wild, the chance that none
     of 64 pairs is clean is 0.75⁶⁴ ≈ 1e-8.
+    ``samples``: ``background_samples(background)``, when the caller keeps them.
     Never raises on bad input: the result says ``ok=False`` with the reason.
     """
     r = np.asarray(relative)
@@ -149,7 +159,11 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
                        f"depth output must be 2-D, got shape {r.shape}")
     if bg.shape != r.shape:
         return _failed(r.shape, f"background depth {bg.shape} and network output {r.shape} differ in size")
-    idx = _usable(r, bg, box_mask(r.shape, exclude_boxes, box_margin_px), metric)
+    excluded = box_mask(r.shape, exclude_boxes, box_margin_px)
+    if samples is None:
+        idx = _usable(r, bg, excluded, metric)
+    else:
+        idx = _usable_at(r, np.asarray(samples, dtype=np.int64), excluded, metric)
     if idx.size > max_samples:
         idx = np.sort(np.random.default_rng(seed).choice(idx, size=max_samples, replace=False))
     n = int(idx.size)
@@ -164,8 +178,10 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
         return _failed(r.shape, f"only {n} background pixels to fit (need {min_samples})", n)
     x = r.ravel()[idx].astype(float)
     y = 1.0 / bg.ravel()[idx]
-    p5, p95 = np.percentile(x, [5, 95])
-    spread = float(p95 - p5)
+    # the spread of the outer 5 % order statistics: only "is the output flat?" is asked of it
+    k5, k95 = int(0.05 * (n - 1)), math.ceil(0.95 * (n - 1))
+    part = np.partition(x, (k5, k95))
+    spread = float(part[k95] - part[k5])
     if not spread > 1e-9 * max(1.0, float(np.max(np.abs(x)))):
         return _failed(r.shape, "network output is flat over the background: no scale to fit", n)
     a, b = _ransac(x, y, ransac_iterations, inlier_rel, seed)
@@ -181,9 +197,9 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
 
 
 def _verdict(a, b, depth, e, n, inlier_rel, max_residual, min_inlier_fraction) -> AnchorResult:
-    e = np.where(np.isfinite(e), e, np.inf)
-    residual = float(1.4826 * np.median(np.abs(e)))
-    inl = float(np.mean(np.abs(e) < inlier_rel))
+    med, inside = _abs_median_share(np.ascontiguousarray(e, dtype=float), float(inlier_rel))
+    residual = float(1.4826 * med)
+    inl = float(inside)
     reasons = []
     if not residual <= max_residual:
         reasons.append(f"residual {residual:.3f} > {max_residual:g}")
@@ -223,6 +239,35 @@ def _usable(r, bg, excluded, metric):
             out[n] = i
             n += 1
     return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def _usable_at(r, samples, excluded, metric):
+    """``_usable`` over the given background pixels only (``background_samples``)."""
+    rf, xf = r.reshape(-1), excluded.reshape(-1)
+    out = np.empty(samples.size, dtype=np.int64)
+    n = 0
+    for i in samples:
+        v = rf[i]
+        if np.isfinite(v) and not xf[i] and (not metric or v > 0):
+            out[n] = i
+            n += 1
+    return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def _abs_median_share(e, tol):
+    """(median of |e|, share of |e| < tol), a non-finite error counting as infinite."""
+    if e.size == 0:
+        return np.nan, np.nan
+    a = np.empty(e.size)
+    inside = 0
+    for i in range(e.size):
+        v = abs(e[i]) if np.isfinite(e[i]) else np.inf
+        a[i] = v
+        if v < tol:
+            inside += 1
+    return np.median(a), inside / e.size
 
 
 @njit(cache=True, nogil=True)

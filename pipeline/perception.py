@@ -14,7 +14,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth
+from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth, background_samples
 from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
 from .finite import finite_or_none
@@ -325,6 +325,7 @@ class Perception:
         # picks up tower pixels and measures itself onto the tower.
         self.background = background_depth(self.site, cam)
         self.background_solid = background_depth(self.site, cam, include_towers=True)
+        self._background_samples = background_samples(self.background)
         self._motion: CameraMotionDetector | None = None
         self._last_motion: MotionResult | None = None
         self._frames = 0
@@ -442,7 +443,7 @@ class Perception:
         elif inference.depth is not None:
             out = inference.depth
             anchor_result = anchor(out.values, self.background, [b.box for b in boxes],
-                                   metric=(out.kind == "metric"),
+                                   metric=(out.kind == "metric"), samples=self._background_samples,
                                    min_inlier_fraction=self.settings.min_anchor_inliers)
             timer.lap("anchor")
             if anchor_result.ok:
@@ -650,8 +651,9 @@ def compile_loops(site: Site) -> None:
     measure(site.distances, centre + np.array([[10.0, 0.0, 0.0], [10.0, 1.0, 0.0]]), centre, 10.0, 1.0)
     bg = np.linspace(20.0, 200.0, 32 * 32).reshape(32, 32)
     for dtype in (np.float32, np.float64):     # a network's output, and other arrays
-        anchor((1.0 / bg).astype(dtype), bg)
-    anchor(bg.astype(np.float32), bg, metric=True)
+        for samples in (None, background_samples(bg)):
+            anchor((1.0 / bg).astype(dtype), bg, samples=samples)
+            anchor(bg.astype(dtype), bg, metric=True, samples=samples)
     Camera(replace(site.camera.intrinsics, dist=(1e-3, 0.0, 0.0, 0.0)), site.camera.pose).normalised(np.zeros((1, 2)))
     farthest_point_sampling(bg.reshape(-1, 4)[:, :3], 8)
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.anchoring import (CameraMotionDetector, anchor, background_depth, box_mask)
+from pipeline.anchoring import (CameraMotionDetector, anchor, background_depth, background_samples, box_mask)
 from pipeline.camera import Camera, Intrinsics, Pose
 from pipeline.site import load_site_text
 
@@ -121,6 +121,23 @@ def test_metric_models_get_the_residual_check_only(bg):
     np.testing.assert_array_equal(res.metric_depth, good)
     biased = anchor(good * 1.3, bg, metric=True)
     assert not biased.ok and "residual" in biased.reason
+
+
+def test_kept_background_samples_give_the_same_fit(bg):
+    """``samples=background_samples(bg)`` (the unit keeps them per camera, issue 14) gives the
+    anchor of a full scan bit for bit: fitted, metric, refused."""
+    samples = background_samples(bg)
+    assert samples.size == int((np.isfinite(bg) & (bg > 0)).sum())
+    rng = np.random.default_rng(9)
+    metric = np.where(np.isfinite(bg), bg * (1 + 0.02 * rng.standard_normal(bg.shape)), 500.0)
+    h, w = bg.shape
+    for rel, kw in ((synthetic_relative(bg), {}), (metric, {"metric": True}), (np.ones_like(bg), {}),
+                    (synthetic_relative(bg), {"exclude_boxes": [(0, h // 3, w // 2, h - 1)]})):
+        a, b = anchor(rel, bg, **kw), anchor(rel, bg, samples=samples, **kw)
+        assert (a.ok, a.reason, a.n_samples) == (b.ok, b.reason, b.n_samples)
+        for x, y in ((a.a, b.a), (a.b, b.b), (a.residual, b.residual), (a.inlier_fraction, b.inlier_fraction)):
+            assert x == y or (math.isnan(x) and math.isnan(y))
+        np.testing.assert_array_equal(a.metric_depth, b.metric_depth)
 
 
 # ---- camera motion ---------------------------------------------------------------------------
