@@ -64,6 +64,8 @@ def _check_figures(r: dict) -> None:
     lat = r["latency_ms"]
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p99"] >= lat["p50"] > 0
     assert r["peak_rss_mb"] > 0
+    assert r["rss_end_mb"]["anon"] > 10 and r["rss_end_mb"]["file"] > 10
+    assert r["rss_end_mb"]["anon"] + r["rss_end_mb"]["file"] <= r["peak_rss_mb"] + 1
     # the overlapped loop's figures on top, the serial loop's beside them, every pass with its load
     ser = r["serial"]
     for k in ("fps", "outside_inference_share", "stages_ms", "speedup_vs_baseline", "latency_ms"):

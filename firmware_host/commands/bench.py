@@ -95,6 +95,10 @@ def run(args: argparse.Namespace) -> int:
 
         result["soak"] = soak(args.recording, args.soak_frames, args.config, models=args.soak_models)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from firmware_host.unit.health import read_rss_split_bytes
+
+    split = read_rss_split_bytes()
+    result["rss_end_mb"] = {k: v / 2 ** 20 for k, v in split.items()} if split else None
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -144,4 +148,8 @@ def run(args: argparse.Namespace) -> int:
         for c in sk["curve"]:
             print(f"  frame {c['frame']:>7}  RSS {c['rss_mb']:7.1f} MB  fds {c['fds']}  {c['fps']:.1f} frames/s")
     print(f"  peak RSS {result['peak_rss_mb']:.0f} MB")
+    if result["rss_end_mb"]:
+        end = result["rss_end_mb"]
+        print(f"  at the end: {end['anon']:.0f} MB the process's own, {end['file']:.0f} MB of mapped files "
+              f"(libraries, models: shared, and as large as the page cache lets them be)")
     return 0

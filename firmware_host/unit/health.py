@@ -45,6 +45,21 @@ def read_rss_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") ->
     return None
 
 
+def read_rss_split_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") -> dict[str, int] | None:
+    """The resident set split in bytes: ``anon`` (the process's own memory) and ``file`` (resident
+    pages of mapped files: numba's LLVM, onnxruntime, OpenCV, the models). The file part is shared
+    and reclaimable, and how much of a library is mapped in depends on the page cache."""
+    out = {}
+    try:
+        for line in Path(status_path).read_text().splitlines():
+            for key, name in (("RssAnon:", "anon"), ("RssFile:", "file")):
+                if line.startswith(key):
+                    out[name] = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return out if len(out) == 2 else None
+
+
 def count_fds(fd_dir: str | os.PathLike[str] = "/proc/self/fd") -> int | None:
     try:
         return len(os.listdir(fd_dir))
