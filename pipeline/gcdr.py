@@ -406,10 +406,12 @@ class GcdrResult:
 
 
 def _combine(cues: list[Cue]) -> tuple[float, float, float]:
-    w = np.array([1.0 / c.variance for c in cues])
-    z = np.array([c.z for c in cues])
-    zf = float(w @ z / w.sum())
-    return zf, 1.0 / float(w.sum()), float(w @ (z - zf) ** 2)
+    """(inverse-variance mean, its variance, the weighted squared spread) of one to three cues,
+    in Python floats: numpy's call overhead was most of fusion's cost."""
+    w = [1.0 / c.variance for c in cues]
+    total = math.fsum(w)
+    zf = math.fsum(wi * c.z for wi, c in zip(w, cues)) / total
+    return zf, 1.0 / total, math.fsum(wi * (c.z - zf) ** 2 for wi, c in zip(w, cues))
 
 
 def fuse(cues: Iterable[Cue] | Mapping[str, Cue], *, reject_sigma: float = REJECT_SIGMA,

@@ -123,31 +123,46 @@ def dominant_mode(depth: np.ndarray, bin_rel: float = 0.02, keep_frac: float = 0
     """Mask of the depths (1-D, positive finite) in the dominant mode: log-depth bins of relative
     width ``bin_rel``, smoothed [1 2 1]; from the peak outwards while a bin holds at least
     ``keep_frac`` of the peak (gaps of up to ``gap_bins`` weak bins are bridged)."""
-    d = np.asarray(depth, dtype=float)
+    d = np.ascontiguousarray(np.asarray(depth, dtype=float).reshape(-1))
     if d.size == 0:
         return np.zeros(0, dtype=bool)
-    ld = np.log(d)
-    width = math.log1p(bin_rel)
-    lo = float(ld.min())
-    k = np.floor((ld - lo) / width).astype(np.intp)
-    counts = np.bincount(k).astype(float)
-    smooth = np.convolve(np.pad(counts, 1), [0.25, 0.5, 0.25], mode="valid")
-    peak = int(np.argmax(smooth))
-    strong = smooth >= keep_frac * smooth[peak]
+    return _dominant_mode(d, math.log1p(bin_rel), float(keep_frac), int(gap_bins)).reshape(np.shape(depth))
 
-    def walk(step: int) -> int:
+
+@njit(cache=True, nogil=True)
+def _dominant_mode(d, width, keep_frac, gap_bins):
+    """``dominant_mode`` as one compiled pass (histogram, [1 2 1] smoothing, walk out from the
+    peak): in numpy it was a dozen calls an object."""
+    ld = np.log(d)
+    lo = ld.min()
+    k = np.floor((ld - lo) / width).astype(np.intp)
+    counts = np.zeros(k.max() + 1)
+    for b in k:
+        counts[b] += 1.0
+    n = counts.size
+    smooth = np.empty(n)
+    for i in range(n):
+        left = counts[i - 1] if i > 0 else 0.0
+        right = counts[i + 1] if i + 1 < n else 0.0
+        smooth[i] = 0.25 * left + 0.5 * counts[i] + 0.25 * right
+    peak = 0
+    for i in range(1, n):
+        if smooth[i] > smooth[peak]:
+            peak = i
+    limit = keep_frac * smooth[peak]
+    ends = np.empty(2, dtype=np.intp)
+    for side, step in enumerate((-1, 1)):
         i, last, weak = peak, peak, 0
-        while 0 <= i + step < len(strong):
+        while 0 <= i + step < n:
             i += step
-            if strong[i]:
+            if smooth[i] >= limit:
                 last, weak = i, 0
             else:
                 weak += 1
                 if weak > gap_bins:
                     break
-        return last
-
-    return (k >= walk(-1)) & (k <= walk(+1))
+        ends[side] = last
+    return (k >= ends[0]) & (k <= ends[1])
 
 
 def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 512,

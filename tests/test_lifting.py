@@ -197,3 +197,44 @@ def test_fps_matches_the_greedy_order_pick_for_pick():
     boom = np.linspace(0.0, 1.0, 300)[:, None] * (20.0, 2.0, 25.0)
     pts = np.vstack([face, boom, face[:50]]) + (100.0, 250.0, 30.0)
     assert np.array_equal(farthest_point_sampling(pts, 128), _fps_reference(pts, 128))
+
+
+def _dominant_mode_reference(d, bin_rel=0.02, keep_frac=0.05, gap_bins=1):
+    """``dominant_mode`` as numpy arrays (before it was one compiled pass)."""
+    import math
+
+    ld = np.log(d)
+    width = math.log1p(bin_rel)
+    k = np.floor((ld - float(ld.min())) / width).astype(np.intp)
+    smooth = np.convolve(np.pad(np.bincount(k).astype(float), 1), [0.25, 0.5, 0.25], mode="valid")
+    peak = int(np.argmax(smooth))
+    strong = smooth >= keep_frac * smooth[peak]
+
+    def walk(step):
+        i, last, weak = peak, peak, 0
+        while 0 <= i + step < len(strong):
+            i += step
+            if strong[i]:
+                last, weak = i, 0
+            else:
+                weak += 1
+                if weak > gap_bins:
+                    break
+        return last
+
+    return (k >= walk(-1)) & (k <= walk(+1))
+
+
+def test_dominant_mode_agrees_with_the_array_form():
+    from pipeline.lifting import dominant_mode
+
+    rng = np.random.default_rng(17)
+    for trial in range(60):
+        parts = [rng.normal(rng.uniform(10, 300), rng.uniform(0.1, 20), int(rng.integers(1, 400)))
+                 for _ in range(int(rng.integers(1, 4)))]
+        d = np.abs(np.concatenate(parts)) + 0.5
+        kw = {"bin_rel": float(rng.choice([0.01, 0.02, 0.05])), "keep_frac": float(rng.choice([0.05, 0.2])),
+              "gap_bins": int(rng.integers(0, 3))}
+        assert np.array_equal(dominant_mode(d, **kw), _dominant_mode_reference(d, **kw))
+    assert dominant_mode(np.array([7.0])).tolist() == [True]
+    assert dominant_mode(np.empty(0)).shape == (0,)
