@@ -438,3 +438,50 @@ def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_u
     assert seen == list(range(1, 61))
     assert daemon.health.snapshot()["frames"] == 60
     assert not [t for t in threading.enumerate() if t.name.startswith("towerwatch-") and t.is_alive()]
+
+
+def test_a_replay_that_ends_while_its_last_frame_waits_still_steps_it(tmp_path, short_recording):
+    """The capture thread queues the last frame and then says the replay ended; a read that came
+    just before that frame must not let the unit stop without it (it did: the two-stage loop
+    dropped frame 60 of 60 now and then)."""
+    from comms.config_store import ConfigStore
+    from firmware_host.unit.daemon import Daemon
+
+    daemon = Daemon(ConfigStore(unit_toml(tmp_path, short_recording)), oracle_boxes=True, oracle_depth=True,
+                    notify=lambda *a: True)
+    source = daemon.source
+
+    class LateLastFrame:
+        """The real replay, except that its last frame is seen one read late, after ``ended``."""
+
+        def __init__(self):
+            self.held = None
+
+        def read(self, timeout=None):
+            if self.held is not None:
+                frame, self.held = self.held, None
+                return frame
+            frame = source.read(timeout=5.0)
+            if frame is not None and frame.seq == 60:
+                while not source.status().ended:
+                    time.sleep(0.01)
+                self.held = frame
+                return None
+            return frame
+
+        def __getattr__(self, name):
+            return getattr(source, name)
+
+    daemon.source = LateLastFrame()
+    seen = []
+    publish = daemon.bus.publish
+
+    def spy(topic, payload, **kw):
+        if topic == "objects":
+            seen.append(payload["seq"])
+        return publish(topic, payload, **kw)
+
+    daemon.bus.publish = spy
+    daemon.exit_at_end = True
+    assert daemon.run() == 0
+    assert seen == list(range(1, 61))

@@ -199,9 +199,13 @@ class Daemon:
                 if frame is None:
                     for done in pipe.drain():
                         self._process(done)
-                    if self.source.status().ended and self.exit_at_end:
+                    if not (self.exit_at_end and self.source.status().ended):
+                        continue
+                    # the capture thread says ``ended`` after it queued its last frame, which
+                    # may have arrived since the read above: the replay ends when none is left
+                    frame = self.source.read(timeout=0.0)
+                    if frame is None:
                         break
-                    continue
                 for done in pipe.push(frame, time.monotonic()):
                     self._process(done)
                 if time.monotonic() - last_status > 2.0:
