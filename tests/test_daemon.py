@@ -406,6 +406,22 @@ def test_a_model_that_fails_at_run_time_is_model_failed_and_warning_on_modbus(tm
     assert not runner.is_alive()
 
 
+def _replay_to_end(daemon) -> list[int]:
+    """Run ``daemon`` until its replay ends; the frame numbers of its objects messages, in order."""
+    seen = []
+    publish = daemon.bus.publish
+
+    def spy(topic, payload, **kw):
+        if topic == "objects":
+            seen.append(payload["seq"])
+        return publish(topic, payload, **kw)
+
+    daemon.bus.publish = spy
+    daemon.exit_at_end = True
+    assert daemon.run() == 0
+    return seen
+
+
 @pytest.mark.parametrize("overlap", [True, False])
 def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_unit(tmp_path, short_recording,
                                                                                     overlap):
@@ -423,17 +439,7 @@ def test_every_replayed_frame_is_stepped_in_order_and_the_workers_end_with_the_u
         cfg.write_text(cfg.read_text().replace('depth = ""\n', 'depth = ""\noverlap = false\n', 1))
     daemon = Daemon(ConfigStore(cfg), oracle_boxes=True, oracle_depth=True, notify=lambda *a: True)
     assert daemon.overlap is overlap
-    seen = []
-    publish = daemon.bus.publish
-
-    def spy(topic, payload, **kw):
-        if topic == "objects":
-            seen.append(payload["seq"])
-        return publish(topic, payload, **kw)
-
-    daemon.bus.publish = spy
-    daemon.exit_at_end = True
-    assert daemon.run() == 0
+    seen = _replay_to_end(daemon)
     assert daemon.pipeline is not None and daemon.pipeline.overlap is overlap
     assert seen == list(range(1, 61))
     assert daemon.health.snapshot()["frames"] == 60
@@ -463,8 +469,7 @@ def test_a_replay_that_ends_while_its_last_frame_waits_still_steps_it(tmp_path, 
                 return frame
             frame = source.read(timeout=5.0)
             if frame is not None and frame.seq == 60:
-                while not source.status().ended:
-                    time.sleep(0.01)
+                assert wait_for(lambda: source.status().ended, 10)
                 self.held = frame
                 return None
             return frame
@@ -473,15 +478,5 @@ def test_a_replay_that_ends_while_its_last_frame_waits_still_steps_it(tmp_path, 
             return getattr(source, name)
 
     daemon.source = LateLastFrame()
-    seen = []
-    publish = daemon.bus.publish
-
-    def spy(topic, payload, **kw):
-        if topic == "objects":
-            seen.append(payload["seq"])
-        return publish(topic, payload, **kw)
-
-    daemon.bus.publish = spy
-    daemon.exit_at_end = True
-    assert daemon.run() == 0
+    seen = _replay_to_end(daemon)
     assert seen == list(range(1, 61))

@@ -54,12 +54,18 @@ def _check_site(sd: SiteDistances, lo, hi, near, rng, trials: int) -> None:
             _identical(report, sd.query(pts))
 
 
-@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
-def test_query_many_is_query_per_set_on_example_sites(site_file):
+def _example_site(site_file: str):
+    """An example site, the box its random points come from, and the points they cluster near
+    (its wires' envelope curves and its towers)."""
     site = load_site_text((SITES / site_file).read_text(), site_file)
     curves = np.concatenate([np.concatenate(c.envelope_polylines()) for c in site.conductors])
     near = np.vstack([curves, np.array([t.position for t in site.towers])])
-    lo, hi = curves.min(axis=0) - [60, 60, 30], curves.max(axis=0) + [60, 60, 20]
+    return site, curves.min(axis=0) - [60, 60, 30], curves.max(axis=0) + [60, 60, 20], near
+
+
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_query_many_is_query_per_set_on_example_sites(site_file):
+    site, lo, hi, near = _example_site(site_file)
     rng = np.random.default_rng(1414)
     for sd in (site.distances, site.nominal_distances):
         _check_site(sd, lo, hi, near, rng, trials=25)
@@ -148,10 +154,7 @@ def test_measure_many_is_measure_per_object():
 def test_query_many_arrays_are_query_many_figures(site_file):
     """The array form the σ and pushed-back copies use (issue 14): per set and element the row,
     distance and closest point of ``query_many``'s report."""
-    site = load_site_text((SITES / site_file).read_text(), site_file)
-    curves = np.concatenate([np.concatenate(c.envelope_polylines()) for c in site.conductors])
-    near = np.vstack([curves, np.array([t.position for t in site.towers])])
-    lo, hi = curves.min(axis=0) - [60, 60, 30], curves.max(axis=0) + [60, 60, 20]
+    site, lo, hi, near = _example_site(site_file)
     rng = np.random.default_rng(77)
     for sd in (site.distances, site.nominal_distances):
         assert sd.indexed

@@ -244,12 +244,10 @@ def test_ransac_is_deterministic_and_rejects_degenerate_input():
 
 def _plane_reference(g: PlaneGround, origin, dirs) -> np.ndarray:
     """The plane intersection as numpy arrays (before it was one compiled loop)."""
-    d = np.asarray(dirs, dtype=float).reshape(-1, 3)
-    o = np.broadcast_to(np.asarray(origin, dtype=float).reshape(-1, 3), d.shape)
-    norm = np.linalg.norm(d, axis=1)
-    ok = np.all(np.isfinite(o), axis=1) & np.isfinite(norm) & (norm > 0)
+    from pipeline.ground import _rays
+
+    o, u, ok = _rays(origin, dirs)
     with np.errstate(invalid="ignore", divide="ignore"):
-        u = d / norm[:, None]
         denom = u @ g.normal
         t = -(o @ g.normal + g.d) / denom
     hit = ok & (np.abs(denom) > 1e-12) & (t >= 0)
