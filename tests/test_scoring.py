@@ -134,6 +134,22 @@ def test_distance_errors_sigma_coverage_and_unsafe_share():
     assert d["rel_error_5m_plus"]["n"] == 162 and d["rel_error_5m_plus"]["median"] == pytest.approx(0.0)
 
 
+def test_coverage_by_box_height_shows_which_sizes_the_unit_misses():
+    small = [100.0, 100.0, 106.0, 108.0]        # 8 px tall
+    truth = truth_rows(BREACH)
+    for i in range(0, len(BREACH), 2):          # every other frame the actor is a far, small box
+        truth[i + 1]["objects"][0]["box2d"] = small
+    # the unit ranges only the big box (its result box overlaps only that one)
+    reads = [None if i % 2 == 0 else d for i, d in enumerate(BREACH)]
+    d = scoring.evaluate(frames(len(BREACH)), truth, result_rows(reads), [], ELEMENTS,
+                         lambda c: TH, lambda c: True)["distance"]
+    bands = d["by_box_height_px"]
+    assert set(bands) == {"0-12", "40+"}
+    assert bands["0-12"]["n"] == 100 and bands["0-12"]["coverage"] == 0.0
+    assert bands["40+"]["n"] == 100 and bands["40+"]["coverage"] == 1.0
+    assert d["coverage"] == pytest.approx(0.5)
+
+
 def test_a_box_that_does_not_overlap_the_hazard_does_not_range_it():
     elsewhere = [400.0, 10.0, 450.0, 40.0]
     d = score(BREACH, [], results=result_rows(BREACH, box=elsewhere))["distance"]

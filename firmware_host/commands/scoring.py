@@ -35,6 +35,8 @@ NEAR_FACTOR = 2.0           # near-threshold band: true distance < NEAR_FACTOR x
 DETECTION_IOU = 0.5         # detection recall / precision
 ASSOCIATION_IOU = 0.3       # a result box is "for" the visible actor it overlaps most, at least this
 RANGE_BANDS = ((0, 40), (40, 80), (80, 120), (120, 1e9))
+BOX_HEIGHT_BANDS = ((0, 12), (12, 20), (20, 40), (40, 1e9))
+"""Truth box heights in pixels: what the detector is given to see, whatever the lens and range."""
 ALARM_ELEMENT_KINDS = ("conductor", "tower")
 
 
@@ -256,7 +258,9 @@ def evaluate(frames: list[tuple[int, float]], truth: dict[int, dict], results: d
             rng = None
             if camera_centre is not None and (o.get("box3d") or {}).get("center") is not None:
                 rng = float(np.linalg.norm(np.asarray(o["box3d"]["center"], float) - np.asarray(camera_centre, float)))
-            dist_rows.append({"d_true": d_true, "rep": rep, "alarm_m": th(o["class"]).alarm_m, "range": rng})
+            box = o.get("box2d")
+            dist_rows.append({"d_true": d_true, "rep": rep, "alarm_m": th(o["class"]).alarm_m, "range": rng,
+                              "box_px": float(box[3] - box[1]) if box else None})
             if elements.keepouts:
                 k_true = true_distance(o, elements.keepouts)
                 if math.isfinite(k_true):
@@ -341,12 +345,19 @@ def distance_scores(rows: list[dict]) -> dict[str, Any]:
            for r in ranged]
     out["sigma2_coverage"] = float(np.mean(cov)) if cov else None
     out["sigma2_n"] = len(cov)
-    out["by_range"] = {}
-    for lo, hi in RANGE_BANDS:
-        band = [r for r in rows if r["range"] is not None and lo <= r["range"] < hi]
+    out["by_range"] = _banded(rows, "range", RANGE_BANDS)
+    out["by_box_height_px"] = _banded(rows, "box_px", BOX_HEIGHT_BANDS)
+    return out
+
+
+def _banded(rows: list[dict], key: str, bands) -> dict[str, Any]:
+    """n, coverage and abs error of the rows whose ``key`` falls in each band (empty bands left out)."""
+    out = {}
+    for lo, hi in bands:
+        band = [r for r in rows if r.get(key) is not None and lo <= r[key] < hi]
         if band:
             b = _distance_block(band)
-            out["by_range"][f"{lo:g}-{hi:g}" if hi < 1e8 else f"{lo:g}+"] = {
+            out[f"{lo:g}-{hi:g}" if hi < 1e8 else f"{lo:g}+"] = {
                 "n": b["n"], "coverage": b["coverage"], "abs_error_m": b["abs_error_m"]}
     return out
 
