@@ -261,15 +261,19 @@ class Tracker:
             tr.t = max(tr.t, t)
             tr.detection = None
 
+        # each detection's box and 3D position once, not once per track
+        placed = {di: (di, d, np.asarray(d.box2d, dtype=float).tolist(), _placement(d))
+                  for di, d in dets}
         pairs = []
         for ti, tr in enumerate(self._tracks):
-            box = tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)
-            for di, d in dets:
-                iou = _iou(box, np.asarray(d.box2d, dtype=float))
-                ranged = _ranged(d)
-                if ranged and tr.pos is not None:
-                    z, var = _position(d)
-                    m = math.sqrt(float(np.sum((z - tr.pos.x[:, 0]) ** 2 / (tr.pos.P[:, 0, 0] + var))))
+            box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
+            if tr.pos is not None:
+                tr_x, tr_p = tr.pos.x[:, 0], tr.pos.P[:, 0, 0]
+            for di, d, dbox, position in placed.values():
+                iou = _iou(box, dbox)
+                if position is not None and tr.pos is not None:
+                    z, var = position
+                    m = math.sqrt(float(np.sum((z - tr_x) ** 2 / (tr_p + var))))
                     # a one-hit track has no velocity yet: without 2D overlap its 3D gate is
                     # only as tight as the guessed speed, which would chain lone blobs together
                     no_iou_gate = p.gate_no_iou_sigma if tr.hits >= 2 else 0.0
@@ -290,10 +294,10 @@ class Tracker:
                 continue
             used_t.add(ti)
             used_d.add(di)
-            self._join(self._tracks[ti], di, detections[di], t)
-        for di, d in dets:
+            self._join(self._tracks[ti], di, detections[di], t, placed[di][3])
+        for di, d, _, position in placed.values():
             if di not in used_d:
-                self._tracks.append(self._start(di, d, t))
+                self._tracks.append(self._start(di, d, t, position))
 
         kept = []
         for tr in self._tracks:
@@ -310,17 +314,18 @@ class Tracker:
         return [self._state(tr, t) for tr in self._tracks]
 
     # -- internals ------------------------------------------------------------------------------
-    def _start(self, di: int, d: TrackInput, t: float) -> _Track:
+    def _start(self, di: int, d: TrackInput, t: float, position) -> _Track:
         tr = _Track(track_id=next(self._ids), pos=None, rng=None, box=np.asarray(d.box2d, dtype=float),
                     box_velocity=np.zeros(4), t=t, first_seen=t, last_seen=t, hits=0,
                     hazard_class=d.hazard_class)
-        self._join(tr, di, d, t)
+        self._join(tr, di, d, t, position)
         return tr
 
-    def _join(self, tr: _Track, di: int, d: TrackInput, t: float) -> None:
+    def _join(self, tr: _Track, di: int, d: TrackInput, t: float, position) -> None:
+        """``position``: the detection's (z, var) from ``_position``, None when it is not ranged."""
         p = self.params
-        if _ranged(d):
-            z, var = _position(d)
+        if position is not None:
+            z, var = position
             if tr.pos is None:
                 tr.pos = _ConstantVelocity(z, var, p.accel_sigma, p.initial_speed_sigma)
             else:
@@ -333,7 +338,7 @@ class Tracker:
         tr.hits += 1
         tr.vote(d.hazard_class, d.score, d.alarmable, t, p.class_switch_s)
         tr.extra = d
-        self._measure_distance(tr, d)
+        self._measure_distance(tr, d, position)
 
     def _evidence(self, tr: _Track, t: float) -> None:
         """This frame into the track's k-of-n history; confirmation and sticky alarmability."""
@@ -356,13 +361,13 @@ class Tracker:
             alarm_votes = {c: v for c, v in tr.votes.items() if tr.alarm_of.get(c, True)}
             tr.alarm_class = max(alarm_votes, key=alarm_votes.__getitem__) if alarm_votes else tr.hazard_class
 
-    def _measure_distance(self, tr: _Track, d: TrackInput) -> None:
+    def _measure_distance(self, tr: _Track, d: TrackInput, position) -> None:
         """Raw distance of this frame and the range filter. σ falls back to the position σ when
         the distance came without one; a non-finite or negative σ, a non-finite distance or an
         unranged detection leaves the frame unmeasured, with the reason."""
         tr.measured_distance, tr.element = (None, None), d.element
         tr.unmeasured = d.unmeasured
-        if not _ranged(d):
+        if position is None:
             tr.unmeasured = tr.unmeasured or "no usable position"
             return
         if d.distance_m is None or not math.isfinite(d.distance_m):
@@ -370,7 +375,7 @@ class Tracker:
             return
         sigma = d.distance_sigma_m
         if sigma is None:
-            sigma = float(np.sqrt(np.mean(_position(d)[1])))
+            sigma = float(np.sqrt(np.mean(position[1])))
         elif not math.isfinite(sigma) or sigma < 0:
             tr.unmeasured = tr.unmeasured or f"distance σ is not usable ({sigma})"
             return
@@ -418,8 +423,7 @@ class Tracker:
             track_id=tr.track_id, hazard_class=tr.hazard_class, confirmed=tr.confirmed,
             measured=tr.detection is not None, detection=tr.detection, time=t,
             first_seen=tr.first_seen, last_seen=tr.last_seen, hits=tr.hits,
-            box2d=tuple(float(v) for v in tr.box), position=tuple(float(v) for v in pos),
-            velocity=tuple(float(v) for v in vel),
+            box2d=tuple(tr.box.tolist()), position=tuple(pos.tolist()), velocity=tuple(vel.tolist()),
             position_sigma_m=pos_sigma,
             speed_mps=float(np.linalg.norm(vel)), stationary=tr.stationary, distance_m=distance,
             distance_rate_mps=rate, approach_speed_mps=approach, time_to_breach_s=ttb,
@@ -433,7 +437,8 @@ class Tracker:
 
 def _position(d: TrackInput) -> tuple[np.ndarray, np.ndarray]:
     z = np.asarray(d.position, dtype=float).reshape(3)
-    sigma = np.broadcast_to(np.asarray(d.sigma_m, dtype=float), (3,))
+    sigma = np.asarray(d.sigma_m, dtype=float)
+    sigma = np.full(3, sigma) if sigma.ndim == 0 else np.broadcast_to(sigma, (3,))
     return z, np.maximum(sigma, 0.05) ** 2
 
 
@@ -446,15 +451,16 @@ def _usable_box(d: TrackInput) -> bool:
     return bool(np.all(np.isfinite(box)) and box[2] > box[0] and box[3] > box[1])
 
 
-def _ranged(d: TrackInput) -> bool:
-    """A finite position with a finite σ: the detection has a place in 3D."""
+def _placement(d: TrackInput) -> tuple[np.ndarray, np.ndarray] | None:
+    """``_position`` where it is a finite position with a finite σ (the detection has a place
+    in 3D), else None."""
     if d.position is None:
-        return False
+        return None
     try:
         z, var = _position(d)
     except (TypeError, ValueError):
-        return False
-    return bool(np.all(np.isfinite(z)) and np.all(np.isfinite(var)))
+        return None
+    return (z, var) if np.isfinite(z).all() and np.isfinite(var).all() else None
 
 
 def _add(causes: tuple[str, ...], cause: str) -> tuple[str, ...]:
