@@ -20,7 +20,7 @@ from .camera import Camera
 from .finite import finite_or_none
 from .frame import Frame
 from .events import Level
-from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior,
+from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior, Cue,
                    DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, refine,
                    rescale_points)
 from .distance import DistanceReport
@@ -30,6 +30,7 @@ from .schema import REQUIRED, Node, Problems
 from .site import Site
 from .site_silhouettes import SiteStructureFilter
 from .tracking import Tracker, TrackInput, TrackMeasurement, TrackState
+from .wire_watch import WireCorridor, WireObject, WireWatch
 
 # Hazard kinds that raise alarms; animals (birds on the wires) are tracked and reported only.
 ALARM_HAZARDS = frozenset({"machine", "vehicle", "person", "foreign_object"})
@@ -40,6 +41,8 @@ dropped without a word. Any detected hazard that cannot be ranged is now loud; s
 are the detector's score threshold's and the tracker's k-of-n confirmation's to reject."""
 FALLBACK_GRID = 8  # points per box side when there is no depth map to lift from
 ORACLE_DEPTH_RESIDUAL = 0.002  # truth depth: only the 1 cm quantisation of the recording
+WIRE_CLASS = "foreign_object"  # what the wire watch reports (config/hazard_classes.toml)
+WIRE_MIN_SIGMA_M = 0.5
 ORACLE_DSF = DistanceSensitivity(edges=(), factors=(1.0,))
 
 
@@ -227,6 +230,7 @@ class PerceptionSettings:
     motion_every: int = 15
     motion_threshold_deg: float = 0.3
     min_anchor_inliers: float = 0.6
+    wire_watch: bool = True    # foreign objects on the conductors from the wires' own pixels (wire_watch.py)
 
 
 class StageTimer:
@@ -330,6 +334,8 @@ class Perception:
         self._last_motion: MotionResult | None = None
         self._frames = 0
         self.structures = SiteStructureFilter(self.site, cam)
+        self.wire_watch = (WireWatch(WireCorridor(self.site, cam, sky=~np.isfinite(self.background)))
+                           if settings.wire_watch else None)
         compile_loops(self.site)
         self._warm_object_path()
 
@@ -458,6 +464,12 @@ class Perception:
         motion = self._last_motion
         if motion is not None and motion.moved:
             faults.append("CAMERA_MOVED")
+        on_wires: list[WireObject] = []
+        if self.wire_watch is not None:
+            if motion is not None and motion.moved:
+                self.wire_watch.reset()
+            on_wires = self.wire_watch.update(frame.t_capture, image, [b.box for b in boxes])
+            timer.lap("wires")
 
         if depth is not None:
             residual = ORACLE_DEPTH_RESIDUAL
@@ -466,7 +478,7 @@ class Perception:
         else:
             residual = math.nan
         oracle = depth is not None
-        objects = self._objects(boxes, metric, residual, oracle)
+        objects = self._objects(boxes, metric, residual, oracle, on_wires)
         if any(o.unmeasured and o.detection.hazard in ALARM_HAZARDS for o in objects):
             faults.append("HAZARD_UNMEASURED")  # seen but not ranged: never a silent "safe"
         timer.lap("objects")
@@ -524,11 +536,13 @@ class Perception:
                           unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
 
     def _objects(self, boxes: list[DetectionInput], metric: np.ndarray | None, residual: float,
-                 oracle_depth: bool) -> list[ObjectResult]:
-        """Every detection of the frame: each object's cloud on its own, then all the clearance
-        queries of the frame together (hazard.measure_many: three passes over the site, the
-        reach envelopes' pivots riding on the first), then each object's result and verdict."""
+                 oracle_depth: bool, on_wires: list[WireObject] = ()) -> list[ObjectResult]:
+        """Every detection of the frame, and every object the wire watch found on a conductor:
+        each object's cloud on its own, then all the clearance queries of the frame together
+        (hazard.measure_many: three passes over the site, the reach envelopes' pivots riding on
+        the first), then each object's result and verdict."""
         prepared = [self._prepare_object(det, metric, residual, oracle_depth) for det in boxes]
+        prepared += [self._prepare_on_wire(w) for w in on_wires]
         requests = [req for _, req, _ in prepared if req is not None]
         pivots = [pv for _, req, pv in prepared if req is not None and pv is not None]
         clearances, pivot_reports = measure_many(self.site.distances, requests,
@@ -613,6 +627,21 @@ class Perception:
         request = MeasureRequest(query, self.camera.pose.centre, g.z, g.sigma, self.settings.k_sigma,
                                  footprint_m=footprint, back_extent_m=self._back_extent(det))
         return res, request, self._reach_pivots(det, g)
+
+    def _prepare_on_wire(self, w: WireObject) -> tuple[ObjectResult, MeasureRequest, None]:
+        """An object the wire watch found on a conductor, ranged where its pixels' rays meet the
+        conductor's vertical plane (its one cue, "wire"), with σ its size, at least WIRE_MIN_SIGMA_M."""
+        res = ObjectResult(DetectionInput(w.box, WIRE_CLASS, "foreign_object", score=1.0))
+        sigma = max(w.size_m, WIRE_MIN_SIGMA_M)
+        cue = Cue("wire", w.depth_m, sigma / math.sqrt(2.0), True,
+                  f"on {w.conductor_id}'s pixels since t={w.since:.1f}: range taken as the wire's")
+        res.gcdr = GcdrResult(w.depth_m, sigma, {"wire": cue}, ["wire"], {})
+        res.points = w.points
+        res.n_points = len(w.points)
+        res.top = highest_point(w.points)
+        request = MeasureRequest(w.points, self.camera.pose.centre, w.depth_m, sigma, self.settings.k_sigma,
+                                 footprint_m=w.depth_m / self.camera.intrinsics.fx, back_extent_m=0.0)
+        return res, request, None
 
     def _reach_pivots(self, det: DetectionInput, g: GcdrResult) -> np.ndarray | None:
         """Reach envelope of an articulated class: the pivot above the measured ground contact

@@ -7,14 +7,14 @@ same object, so all four measure the same code. A test can drive it frame by fra
 runners and no files."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from .alarm_policy import AlarmPolicy
 from .clearance import Thresholds
 from .events import AlarmEvent, Level
 from .frame import Frame
-from .perception import (Fork, FrameResult, HazardClass, Inference, Perception, PerceptionSettings, alarm_inputs,
+from .perception import (Fork, FrameResult, HazardClass, Inference, Perception, alarm_inputs,
                          truth_detections)
 from .unit_config import AlarmSection
 
@@ -57,7 +57,7 @@ class UnitStep:
 
     def set_alarm_config(self, alarm: AlarmSection) -> None:
         self.policy.set_alarm_config(alarm)
-        self.perception.settings = PerceptionSettings(k_sigma=alarm.k_sigma)
+        self.perception.settings = replace(self.perception.settings, k_sigma=alarm.k_sigma)
 
     def step(self, frame: Frame) -> StepOutput:
         """The whole step of one frame: ``finish(infer(frame))``."""

@@ -49,6 +49,7 @@ class ModelsSection:
     score_threshold: float = 0.35
     max_objects: int = 16     # per-frame bound on detections (best score first): DETECTIONS_CAPPED
     overlap: bool = True      # two-stage loop (firmware_host/unit/pipelined.py); false: one frame at a time
+    wire_watch: bool = True   # foreign objects on the conductors from the wires' own pixels (pipeline/wire_watch.py)
 
 
 @dataclass(frozen=True)
@@ -314,6 +315,7 @@ def _models(node: Node | None) -> ModelsSection:
         "score_threshold": lambda n: n.number("score_threshold", d.score_threshold, min=0.01, max=0.99),
         "max_objects": lambda n: n.integer("max_objects", d.max_objects, min=1, max=256),
         "overlap": lambda n: n.boolean("overlap", d.overlap),
+        "wire_watch": lambda n: n.boolean("wire_watch", d.wire_watch),
     })
 
 

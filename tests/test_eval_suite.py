@@ -85,10 +85,9 @@ def test_eval_needs_a_recording_or_a_suite(capsys):
 def test_the_heldout_suite_has_every_scenario_and_shares_no_seed_with_tuning():
     from sim.scenario import SCENARIO_DIR
     _, held = load_suite(REPO / "config" / "eval" / "heldout.toml")
-    _, tune = load_suite(REPO / "config" / "eval" / "tuning.toml")
-    _, quick = load_suite(REPO / "config" / "eval" / "tuning_quick.toml")
-    _, det = load_suite(REPO / "config" / "eval" / "tuning_detector.toml")
-    tune = tune + quick + det
+    tuning_files = sorted((REPO / "config" / "eval").glob("tuning*.toml"))
+    assert {p.stem for p in tuning_files} >= {"tuning", "tuning_quick", "tuning_detector", "tuning_fit"}
+    tune = [r for p in tuning_files for r in load_suite(p)[1]]
     assert {r.scenario for r in held} == {p.stem for p in SCENARIO_DIR.glob("*.toml")}
     assert not {(r.scenario, r.seed) for r in held} & {(r.scenario, r.seed) for r in tune}
     # seeds spoken for by training, tests, the demo and earlier tuning (docs/evaluation.md)
