@@ -524,6 +524,8 @@ class Perception:
         floor = max([Level[self.site.on_enter(k).upper()] for k in o.keepouts_entered], default=Level.NONE)
         if o.gcdr is not None and o.gcdr.conflict and o.ranged:
             floor, causes = max(floor, Level.WARNING), (*causes, "hazard_unmeasured", "cues_disagree")
+        if o.gcdr is not None and o.gcdr.used == ["wire"]:
+            causes = (*causes, "on_wire")      # the wire watch's: its range is the wire's, not measured
         if o.ranged:
             near = o.clearance.nearest
             pos = o.box3d.center if o.box3d is not None else np.median(o.points, axis=0)

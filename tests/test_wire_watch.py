@@ -157,3 +157,5 @@ def test_perception_ranges_an_object_on_a_wire_at_the_wire(site, corridor):
     assert near.kind == "conductor" and near.element_id == site.conductors[0].id
     assert near.distance_m < 1.0 and near.d_low_m == pytest.approx(0.0, abs=0.5)
     assert objs[0].track_id is not None
+    track = next(t for t in result.tracks if t.track_id == objs[0].track_id)
+    assert "on_wire" in track.causes         # the events will say the range was not measured
