@@ -157,7 +157,7 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         if np.isinf(sig):
             out[i] = HazardMeasurement(tuple(_clearance(e, np.inf, r.k_sigma) for e in base[i].elements))
             continue
-        cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 + 2.0)
+        cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 + 2.0, nearest_first=True)
         cands[i], sigmas[i] = cand, sig
         shifted.append(scale_along_rays(cand, centres[i], max(depth_m - sig, 0.1 * depth_m) / depth_m))
         shifted.append(scale_along_rays(cand, centres[i], (depth_m + sig) / depth_m))
@@ -222,16 +222,23 @@ def _merge_arrays(a: DistanceReport, points: np.ndarray, idx: np.ndarray, rows: 
     return out
 
 
-def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: int = 256) -> np.ndarray:
+def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: int = 256,
+                nearest_first: bool = False) -> np.ndarray:
     """The object points around each element's nearest approach: where the nearest point can be
     once the object moves by its depth σ (a small rigid scaling), so the σ and nominal-curve
-    queries need not run over the whole cloud."""
+    queries need not run over the whole cloud. ``nearest_first``: the elements' nearest points
+    lead, in row order, then the rest in row order; for a caller that needs only distances,
+    whose search then starts from a tight bound (the set, and so each distance, is the same)."""
     at = sorted({e.point_index for e in base.elements if e.point_index >= 0})
     if not at:
         return pts[np.zeros(len(pts), dtype=bool)]
     # one pass from every distinct nearest point (elements often share one)
-    return pts[_near_mask(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(at, dtype=np.int64),
-                          float(reach_m) * float(reach_m), int(limit))]
+    at = np.asarray(at, dtype=np.int64)
+    mask = _near_mask(np.ascontiguousarray(pts, dtype=np.float64), at, float(reach_m) * float(reach_m), int(limit))
+    if not nearest_first:
+        return pts[mask]
+    mask[at] = False
+    return np.concatenate([pts[at], pts[mask]])
 
 
 @njit(cache=True, nogil=True)

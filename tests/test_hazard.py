@@ -134,4 +134,9 @@ def test_candidates_are_the_points_near_each_nearest_point():
             keep[close] = True
             keep[i] = True
         assert np.array_equal(_candidates(pts, rep, reach, limit), pts[keep])
+        # the same set with the nearest points first, in row order, then the rest in row order
+        first = _candidates(pts, rep, reach, limit, nearest_first=True)
+        rest = keep.copy()
+        rest[at] = False
+        assert np.array_equal(first, np.concatenate([pts[at], pts[rest]]))
     assert _candidates(pts, DistanceReport([]), 1.0).shape == (0, 3)
