@@ -53,7 +53,11 @@ class Conductor:
             return None
         return Catenary(self.p1, self.p2, self.c_min), Catenary(self.p1, self.p2, self.c_max)
 
-    def envelope_polylines(self, max_spacing: float = 0.5, n_curves: int = 5) -> list[np.ndarray]:
+    def envelope_polylines(self, max_spacing: float = 0.5, n_curves: int = 2) -> list[np.ndarray]:
+        """The sag envelope's curves as polylines, the most and least sagged by default. Curves
+        between them add nothing beside the envelope's sheet (``distance.band_distance``): a point
+        is nearest the sheet's inside or one of its two bounding curves. They were sampled (five
+        curves) before the sheet was measured, and cost the clearance queries half their time."""
         if self.c_min == self.c_max:
             return [self.curve.sample(max_spacing)]
         return conductor_envelope_polylines(self.p1, self.p2, self.c_min, self.c_max,

@@ -500,3 +500,25 @@ def test_an_object_beyond_the_span_is_measured_by_the_index_not_the_fallback(sit
                                rng.uniform(0.2, 1.5, 300)])
         assert index.query(car) is not None
         _assert_same(distances.query(car), distances.query_exact(car))
+
+
+@pytest.mark.parametrize("name", ["span_110kv", "span_220kv"])
+def test_curves_inside_the_sag_envelope_add_nothing_beside_its_sheet(name):
+    """The site measures each wire's envelope by its two extreme curves and the sheet between
+    them; the curves inside it (five in all, as it was) give the same exact distances."""
+    from pipeline.distance import SiteDistances
+
+    site = load_site_text((SITES / f"{name}.toml").read_text())
+    five = SiteDistances(conductors=[(c.id, c.envelope_polylines(n_curves=5), c.envelope_extremes())
+                                     for c in site.conductors],
+                         towers=list(site.towers), keepouts=list(site.keepouts))
+    assert any(len(c.envelope_polylines()) == 2 for c in site.conductors)
+    rng = np.random.default_rng(7)
+    for c in site.conductors:
+        s = rng.uniform(0.0, 1.0, 600)
+        pts = c.p1 + s[:, None] * (c.p2 - c.p1) + rng.normal(0.0, 3.0, (600, 3))
+        pts[:, 2] -= rng.uniform(0.0, 8.0, 600)        # from the wire down to a boom below it
+        for chunk in np.array_split(pts, 12):
+            a = five.query_exact(chunk).elements
+            b = site.distances.query_exact(chunk).elements
+            assert [e.distance for e in b] == pytest.approx([e.distance for e in a], abs=1e-9)
