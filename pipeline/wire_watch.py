@@ -18,7 +18,9 @@ reports a blob that differs from it, stays in place and is object-sized at the w
   within ``max_drift_px`` of where it was, so a bird crossing the wire is not one;
 * a blob larger than ``max_size_m`` at the wire's range is not an object on it (a swaying wire,
   a cloud edge); a change over more than ``max_change_share`` of the corridor is
-  the camera or the light, and restarts the background;
+  the camera or the light, and restarts the background; so does one over that share of one
+  conductor's corridor that runs along metres of it (the wire blown aside by the wind), so the
+  watch pauses for its warm-up while a wire moves;
 * pixels inside the detector's boxes, grown by ``BOX_MARGIN`` of their larger side, are left to
   the detector: a boom tip or hook rope a crane's box cuts off is the crane's, not an object on
   the wire.
@@ -49,6 +51,7 @@ MAX_DRIFT_PX = 3.0
 MAX_SIZE_M = 4.0
 MAX_CHANGE_SHARE = 0.05
 MIN_PIXELS = 2
+WIRE_MOVED_SPAN = 3.0
 BOX_MARGIN = 0.25
 BOX_MARGIN_PX = 3.0
 SAMPLE_M = 0.25
@@ -131,6 +134,7 @@ class WireCorridor:
         usable = np.isfinite(self.depth)
         self.rows, self.cols, self.conductor = self.rows[usable], self.cols[usable], self.conductor[usable]
         self.points, self.depth = self.points[usable], self.depth[usable]
+        self.per_conductor = np.bincount(self.conductor, minlength=len(self.ids)) if len(self.conductor) else np.zeros(len(self.ids), int)
         self.index = np.full((h, w), -1, np.int64)
         self.index[self.rows, self.cols] = np.arange(len(self.rows))
         if len(self.rows):
@@ -174,8 +178,8 @@ class WireWatch:
 
     def update(self, t: float, image: np.ndarray, boxes=()) -> list[WireObject]:
         c = self.corridor
-        if len(c) == 0:
-            return []
+        if len(c) == 0 or tuple(image.shape[1::-1]) != c.size:
+            return []          # nothing to watch, or not a frame of this camera (a test's stand-in)
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         values = grey[c.rows, c.cols].astype(np.float32)
         if self.background is None or self.background.shape != values.shape:
@@ -189,7 +193,7 @@ class WireWatch:
             x1, y1, x2, y2 = (float(v) for v in box)
             m = max(BOX_MARGIN_PX, BOX_MARGIN * max(x2 - x1, y2 - y1))
             fg &= ~((c.cols >= x1 - m) & (c.cols <= x2 + m) & (c.rows >= y1 - m) & (c.rows <= y2 + m))
-        if fg.mean() > self.max_change_share:
+        if fg.mean() > self.max_change_share or self._a_wire_moved(fg):
             self.restarts += 1
             self._learn_from(t, values)
             return []
@@ -202,6 +206,23 @@ class WireWatch:
             return []
         blobs = self._blobs(np.flatnonzero(fg))
         return self._persist(t, blobs)
+
+    def _a_wire_moved(self, fg: np.ndarray) -> bool:
+        """Whether one conductor's own corridor changed over more than ``max_change_share`` of
+        it, spread along more than ``WIRE_MOVED_SPAN`` × ``max_size_m`` of the wire: the wire
+        itself was blown aside (or the camera shifted a little), which leaves a long trail no
+        object on it would. Left alone, the trail breaks into object-sized pieces within seconds."""
+        c = self.corridor
+        on = np.flatnonzero(fg)
+        if len(on) == 0:
+            return False
+        counts = np.bincount(c.conductor[on], minlength=len(c.ids))
+        for ci in np.flatnonzero(counts > self.max_change_share * c.per_conductor):
+            idx = on[c.conductor[on] == ci]
+            span_px = float(np.hypot(np.ptp(c.cols[idx]), np.ptp(c.rows[idx])))
+            if span_px * float(np.median(c.depth[idx])) / c.fx > WIRE_MOVED_SPAN * self.max_size_m:
+                return True
+        return False
 
     def _blobs(self, on: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Connected groups of foreground corridor pixels: (centre (u, v), their corridor indices)."""

@@ -159,3 +159,31 @@ def test_perception_ranges_an_object_on_a_wire_at_the_wire(site, corridor):
     assert objs[0].track_id is not None
     track = next(t for t in result.tracks if t.track_id == objs[0].track_id)
     assert "on_wire" in track.causes         # the events will say the range was not measured
+
+
+def test_a_wire_blown_aside_and_held_there_is_not_an_object(site, corridor):
+    """The wind pushes phase A 4 px aside and holds it there: its old and new lines change along
+    the whole wire. The watch restarts rather than report the trail's pieces as objects."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    w, h = corridor.size
+
+    def frame(shift):
+        img = np.full((h, w), 190.0, np.float32)
+        for k, cond in enumerate(site.conductors):
+            uv, z = site.camera.project(cond.curve.sample(0.25))
+            line = np.round((uv[z > 0.5] + [0.0, shift if k == 0 else 0.0]) * 16).astype(np.int32)
+            cv2.polylines(img, [line.reshape(-1, 1, 2)], False, 90.0, 1, cv2.LINE_AA, 4)
+        return np.clip(img + rng.normal(0.0, 2.0, img.shape), 0, 255).astype(np.uint8)
+
+    watch = WireWatch(corridor)
+    for k in range(100):
+        assert watch.update(k * DT, frame(0.0 if k < ARRIVES else 4.0)) == [], k
+    assert watch.restarts >= 1
+
+
+def test_a_frame_of_another_size_is_not_watched_and_does_not_fail(corridor):
+    watch = WireWatch(corridor)
+    assert watch.update(0.0, np.zeros((8, 8, 3), np.uint8)) == []
+    assert watch.background is None          # it learnt nothing from it either
