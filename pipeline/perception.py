@@ -462,11 +462,12 @@ class Perception:
             self._last_motion = self._motion.check(image)
             timer.lap("motion")
         motion = self._last_motion
-        if motion is not None and motion.moved:
+        moved = motion is not None and motion.moved
+        if moved:
             faults.append("CAMERA_MOVED")
         on_wires: list[WireObject] = []
         if self.wire_watch is not None:
-            if motion is not None and motion.moved:
+            if moved:
                 self.wire_watch.reset()
             on_wires = self.wire_watch.update(frame.t_capture, image, [b.box for b in boxes])
             timer.lap("wires")

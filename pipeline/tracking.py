@@ -262,14 +262,13 @@ class Tracker:
             tr.detection = None
 
         # each detection's box and 3D position once, not once per track
-        placed = {di: (di, d, np.asarray(d.box2d, dtype=float).tolist(), _placement(d))
-                  for di, d in dets}
+        placed = {di: (d, np.asarray(d.box2d, dtype=float).tolist(), _placement(d)) for di, d in dets}
         pairs = []
         for ti, tr in enumerate(self._tracks):
             box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
             if tr.pos is not None:
                 tr_x, tr_p = tr.pos.x[:, 0], tr.pos.P[:, 0, 0]
-            for di, d, dbox, position in placed.values():
+            for di, (d, dbox, position) in placed.items():
                 iou = _iou(box, dbox)
                 if position is not None and tr.pos is not None:
                     z, var = position
@@ -294,8 +293,8 @@ class Tracker:
                 continue
             used_t.add(ti)
             used_d.add(di)
-            self._join(self._tracks[ti], di, detections[di], t, placed[di][3])
-        for di, d, _, position in placed.values():
+            self._join(self._tracks[ti], di, detections[di], t, placed[di][2])
+        for di, (d, _, position) in placed.items():
             if di not in used_d:
                 self._tracks.append(self._start(di, d, t, position))
 

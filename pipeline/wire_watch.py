@@ -32,7 +32,6 @@ seconds would raise one too.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -134,9 +133,7 @@ class WireCorridor:
         usable = np.isfinite(self.depth)
         self.rows, self.cols, self.conductor = self.rows[usable], self.cols[usable], self.conductor[usable]
         self.points, self.depth = self.points[usable], self.depth[usable]
-        self.per_conductor = np.bincount(self.conductor, minlength=len(self.ids)) if len(self.conductor) else np.zeros(len(self.ids), int)
-        self.index = np.full((h, w), -1, np.int64)
-        self.index[self.rows, self.cols] = np.arange(len(self.rows))
+        self.per_conductor = np.bincount(self.conductor, minlength=len(self.ids))
         if len(self.rows):
             self.bounds = (int(self.cols.min()), int(self.rows.min()), int(self.cols.max()) + 1, int(self.rows.max()) + 1)
         else:
@@ -182,7 +179,7 @@ class WireWatch:
             return []          # nothing to watch, or not a frame of this camera (a test's stand-in)
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         values = grey[c.rows, c.cols].astype(np.float32)
-        if self.background is None or self.background.shape != values.shape:
+        if self.background is None:
             self._learn_from(t, values)
             return []
         diff = values - self.background
@@ -193,7 +190,8 @@ class WireWatch:
             x1, y1, x2, y2 = (float(v) for v in box)
             m = max(BOX_MARGIN_PX, BOX_MARGIN * max(x2 - x1, y2 - y1))
             fg &= ~((c.cols >= x1 - m) & (c.cols <= x2 + m) & (c.rows >= y1 - m) & (c.rows <= y2 + m))
-        if fg.mean() > self.max_change_share or self._a_wire_moved(fg):
+        on = np.flatnonzero(fg)
+        if len(on) > self.max_change_share * len(c) or self._a_wire_moved(on):
             self.restarts += 1
             self._learn_from(t, values)
             return []
@@ -204,16 +202,14 @@ class WireWatch:
         self.deviation = np.where(fg, self.deviation, self.deviation + rate * (size - self.deviation))
         if not warm:
             return []
-        blobs = self._blobs(np.flatnonzero(fg))
-        return self._persist(t, blobs)
+        return self._persist(t, self._blobs(on))
 
-    def _a_wire_moved(self, fg: np.ndarray) -> bool:
+    def _a_wire_moved(self, on: np.ndarray) -> bool:
         """Whether one conductor's own corridor changed over more than ``max_change_share`` of
         it, spread along more than ``WIRE_MOVED_SPAN`` × ``max_size_m`` of the wire: the wire
         itself was blown aside (or the camera shifted a little), which leaves a long trail no
         object on it would. Left alone, the trail breaks into object-sized pieces within seconds."""
         c = self.corridor
-        on = np.flatnonzero(fg)
         if len(on) == 0:
             return False
         counts = np.bincount(c.conductor[on], minlength=len(c.ids))

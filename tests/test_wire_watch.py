@@ -38,17 +38,26 @@ def sky_frames(corridor, n, seed=3, level=190.0):
         yield np.clip(base + rng.normal(0.0, 2.0, base.shape), 0, 255).astype(np.uint8)
 
 
+def corridor_index(corridor):
+    """(H, W): each pixel's index in the corridor, -1 off it."""
+    w, h = corridor.size
+    index = np.full((h, w), -1, np.int64)
+    index[corridor.rows, corridor.cols] = np.arange(len(corridor))
+    return index
+
+
 def pick_pixel(corridor, conductor=0, away_from=None):
     """A corridor pixel of ``conductor`` well inside the image, with a 5 x 5 patch around it that
     is that conductor's corridor only."""
     w, h = corridor.size
+    index = corridor_index(corridor)
     for i in np.flatnonzero(corridor.conductor == conductor):
         u, v = corridor.cols[i], corridor.rows[i]
         if not (20 < u < w - 20 and 20 < v < h - 20):
             continue
         if away_from is not None and np.hypot(u - away_from[0], v - away_from[1]) < 20:
             continue
-        patch = corridor.index[v - 2:v + 3, u - 2:u + 3]
+        patch = index[v - 2:v + 3, u - 2:u + 3]
         if (patch >= 0).all() and (corridor.conductor[patch] == conductor).all():
             return int(u), int(v), int(i)
     raise AssertionError("no usable corridor pixel")
@@ -99,10 +108,11 @@ def test_a_lasting_blob_on_a_wire_is_reported_on_that_wire_after_persist_s(corri
 def test_a_bird_crossing_the_wire_and_a_detected_object_are_not_reported(corridor):
     u, v, i = pick_pixel(corridor, conductor=0)
     watch = WireWatch(corridor)
+    index = corridor_index(corridor)
     for k, img in enumerate(sky_frames(corridor, 60)):
         # a blob sliding 6 px a frame along the corridor: never in one place for persist_s
         uu = u - 180 + 6 * k
-        if k >= ARRIVES and 0 <= uu - 2 and corridor.index[v, uu] >= 0:
+        if k >= ARRIVES and 0 <= uu - 2 and index[v, uu] >= 0:
             img = paint(img, uu, v)
         assert watch.update(k * DT, img) == []
     watch = WireWatch(corridor)
