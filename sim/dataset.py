@@ -1,6 +1,7 @@
 """Randomised training sets: each item is a short recording of a random variant of a bundled
-site (camera pose, sag) with random scenery, random actors in view 10-120 m from the camera in
-random poses, and random conditions — with the same truth as every twin recording."""
+site (camera pose, sag) with random scenery, random actors in view (10-120 m from the camera, or
+for ``SPAN_MIX`` along the whole watched span) in random poses, and random conditions — with the
+same truth as every twin recording."""
 from __future__ import annotations
 
 import json
@@ -47,6 +48,8 @@ class SceneMix:
     camera above the ground (a generated span's camera also looks down further when it is high)."""
     class_weights: dict[str, float] = field(default_factory=lambda: dict(CLASS_WEIGHTS))
     pole_height_m: tuple[float, float] = (6.0, 12.0)
+    range_m: tuple[float, float] = (10.0, 120.0)
+    near_line: float = 0.0     # share of actors placed beside the span rather than anywhere in view
 
 
 DEFAULT_MIX = SceneMix()
@@ -54,6 +57,13 @@ DEFAULT_MIX = SceneMix()
 # flying foreign objects), and poles from 4 m to 35 m: the held-out scenes of issue 12.
 FOCUS_MIX = SceneMix({"mobile_crane": 2, "excavator": 1, "pump_truck": 3, "dump_truck": 1, "tower_crane": 3,
                       "person": 3, "car": 1, "kite": 3, "balloon": 2, "bird": 2}, (4.0, 35.0))
+# Where a unit's hazards are: beside the span it watches, which starts 50-120 m in front of a pole
+# camera and runs 220-450 m on. The first detectors saw actors 10-120 m away only, and on the
+# named scenes (most hazard-frames 120 m and more away) missed most boxes under 12 px and the
+# tower cranes beside the far half of the span.
+SPAN_MIX = SceneMix({"mobile_crane": 3, "excavator": 2, "pump_truck": 3, "dump_truck": 2, "tower_crane": 2,
+                     "person": 3, "car": 2, "kite": 1, "balloon": 1, "bird": 1}, (4.0, 35.0),
+                    range_m=(10.0, 450.0), near_line=0.6)
 
 
 def toml_dumps(data: dict[str, Any]) -> str:
@@ -182,21 +192,37 @@ def generated_site(rng: np.random.Generator,
     }
 
 
-def _in_view_ground(site, rng, taken: list[np.ndarray] = (), n_try: int = 60):
-    """A ground point in view 10-120 m from the camera, clear of the towers' bodies and of the
-    actors placed so far (vehicles do not stand inside towers or each other)."""
+def _in_view_ground(site, rng, taken: list[np.ndarray] = (), n_try: int = 60,
+                    range_m: tuple[float, float] = (10.0, 120.0), near_line: bool = False):
+    """A ground point in view ``range_m`` from the camera, clear of the towers' bodies and of the
+    actors placed so far (vehicles do not stand inside towers or each other). ``near_line``: a
+    point beside the span (anywhere along it, up to 45 m to either side of its axis) that is in
+    view, instead of one under a random pixel."""
     cam = site.camera
     w, h = cam.size
     towers = [(np.asarray(t.position[:2]), float(np.max(np.abs(t.body[0].footprint - t.position[:2]))))
               for t in site.towers]
+    ends = [np.asarray(t.position[:2], float) for t in site.towers]
     for _ in range(n_try):
-        uv = np.array([[rng.uniform(0.08, 0.92) * w, rng.uniform(0.45, 0.97) * h]])
-        o, d = cam.rays(uv)
-        p = site.ground.intersect(o, d)[0]
+        if near_line and len(ends) >= 2:
+            a, b = ends[0], ends[-1]
+            u = (b - a) / max(float(np.linalg.norm(b - a)), 1e-9)
+            xy = a + (b - a) * rng.uniform(-0.1, 1.1) + np.array([u[1], -u[0]]) * rng.uniform(-45, 45)
+            z = site.ground.height(np.array([xy[0]]), np.array([xy[1]]))[0]
+            p = np.array([xy[0], xy[1], z])
+            uv, depth = cam.project(p[None])
+            if not (depth[0] > 1 and 0.04 * w <= uv[0, 0] <= 0.96 * w and 0 <= uv[0, 1] <= 0.98 * h):
+                continue
+            o = cam.pose.centre
+        else:
+            uv = np.array([[rng.uniform(0.08, 0.92) * w, rng.uniform(0.45, 0.97) * h]])
+            o, d = cam.rays(uv)
+            p = site.ground.intersect(o, d)[0]
+            o = o.reshape(-1)[:3]
         if not np.all(np.isfinite(p)):
             continue
         r = float(np.linalg.norm(p - o))
-        if not 10.0 <= r <= 120.0:
+        if not range_m[0] <= r <= range_m[1]:
             continue
         if any(np.linalg.norm(p[:2] - c) < half * 1.5 + 7.0 for c, half in towers):
             continue
@@ -218,7 +244,9 @@ def random_scenario(index: int, seed: int, frames: int, size: tuple[int, int],
     taken: list[np.ndarray] = []
     for k in range(int(rng.integers(1, 5))):
         cls = str(rng.choice(classes, p=p / p.sum()))
-        g = _in_view_ground(site, rng, taken)
+        # no draw for a mix without near-line actors: the older mixes' scenes stay as they were
+        near = mix.near_line > 0 and bool(rng.random() < mix.near_line)
+        g = _in_view_ground(site, rng, taken, range_m=mix.range_m, near_line=near)
         if g is None:
             continue
         taken.append(g)

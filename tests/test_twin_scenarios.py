@@ -193,3 +193,28 @@ def test_generated_sites_load_and_see_their_span():
         far = np.array(site.towers[1].position) + [0, 0, site.towers[1].height / 2]
         uv, z = cam.project(far[None])
         assert z[0] > 0 and cam.in_image(uv)[0], f"site {i}: the far tower is out of view"
+
+
+def test_span_mix_places_actors_along_the_span_and_the_default_mix_stays_near():
+    """SPAN_MIX's actors stand beside the whole watched span, most beyond the 120 m the default
+    mix keeps to (the named scenes' hazards are mostly 120 m and more away), and in view."""
+    from pipeline.site import site_from_dict
+    from sim.dataset import DEFAULT_MIX, SPAN_MIX, random_scenario
+
+    def ranges(mix, n=24):
+        out = []
+        for i in range(n):
+            data, site_data = random_scenario(i, 4, 10, (512, 288), mix)
+            cam = site_from_dict(site_data).camera
+            for a in data["actors"]:
+                p = np.array([a["path"][0][1], a["path"][0][2], 0.0])
+                p[2] = site_from_dict(site_data).ground.height(p[:1], p[1:2])[0]
+                uv, z = cam.project(p[None])
+                assert z[0] > 0 and 0 <= uv[0, 0] < cam.size[0], f"scene {i}: actor out of view"
+                out.append(float(np.linalg.norm(p - cam.pose.centre)))
+        return np.array(out)
+
+    span, near = ranges(SPAN_MIX), ranges(DEFAULT_MIX)
+    assert near.max() <= 120.0 + 1e-6 and near.min() >= 10.0 - 1e-6
+    assert span.max() <= 450.0 + 1e-6
+    assert np.mean(span > 120.0) > 0.4, f"only {np.mean(span > 120):.0%} of span-mix actors beyond 120 m"

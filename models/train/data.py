@@ -40,6 +40,7 @@ CLASSES = ("mobile_crane", "excavator", "pump_truck", "tower_crane", "dump_truck
            "person", "kite", "balloon", "bird")
 TRAIN_SEED = 1
 FOCUS_SEED = 3              # more training scenes, drawn from sim.dataset.FOCUS_MIX (v0.3 fine-tune)
+SPAN_SEED = 4               # scenes with actors along the whole watched span (sim.dataset.SPAN_MIX)
 HELDOUT_SEED = 2            # random scenes, a seed no training run uses
 NAMED_SEED = 5
 NAMED_HELDOUT = ("crane_breach", "excavator_pass", "night_crane_breach", "haze_excavator",
@@ -105,10 +106,10 @@ def _save(path: Path, images, depths, objs, meta) -> None:
 
 def render_random_scene(index: int, seed: int, frames: int, stride: int,
                         size: tuple[int, int]) -> tuple[list, list, list, dict]:
-    from sim.dataset import DEFAULT_MIX, FOCUS_MIX, random_scenario, toml_dumps
+    from sim.dataset import DEFAULT_MIX, FOCUS_MIX, SPAN_MIX, random_scenario, toml_dumps
     from sim.scenario import from_dict
     from sim.twin import Twin
-    mix = FOCUS_MIX if seed == FOCUS_SEED else DEFAULT_MIX
+    mix = {FOCUS_SEED: FOCUS_MIX, SPAN_SEED: SPAN_MIX}.get(seed, DEFAULT_MIX)
     data, site_data = random_scenario(index, seed, frames * stride, size, mix)
     sc = from_dict(data, source=data["name"], site_text=toml_dumps(site_data))
     tw = Twin(sc, seed=seed * 100003 + index, size=size)
