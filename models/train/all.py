@@ -8,11 +8,14 @@ held-out scores of FP32 and INT8 through the pipeline's own runners, and timing.
 
 Stages: data, detector (checkpoints/detector.pt, what ships), detector_ft (an experiment, not in
 the default run: the fine-tune of it on the focus scenes with the appearance augmentation,
-checkpoints/detector_ft.pt, scored worse on the tuning suites and not shipped), depth (the base
+checkpoints/detector_ft.pt, scored worse on the tuning suites and not shipped), detector_span (an
+experiment: the fine-tune of it with actors along the whole span, checkpoints/detector_span.pt,
+DET_SPAN; measured on the tuning seeds and not shipped, docs/models.md), depth (the base
 run, checkpoints/depth.pt), depth_fg (its fine-tune with the foreground-weighted loss,
 checkpoints/depth_fg.pt, what ships), depth_fg2 (an experiment, not in the default run: the same
 recipe again from depth_fg.pt on train scenes 1600-3199, checkpoints/depth_fg2.pt; nearer the truth
-near the wire, rejected on the tuning seeds' unsafe share and over-alarm), ppcdo_pairs, ppcdo,
+near the wire, rejected on the tuning seeds' unsafe share and over-alarm), depth_span (an
+experiment: the same recipe on the span scenes, DEPTH_SPAN, rejected the same way), ppcdo_pairs, ppcdo,
 bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
 with the bundled config's models, scored frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
@@ -36,11 +39,18 @@ CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the T
 STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
 # not in the default run: the v0.3 detector fine-tune and the second depth fine-tune, measured
 # and rejected on the tuning seeds (docs/models.md)
-EXPERIMENTS = ("detector_ft", "depth_fg2")
+EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
 DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 579 of the focus mix
+# the span fine-tune (2026-12-22): the shipped detector on the train seed's scenes and as many of
+# the span mix (seed 4, sim.dataset.SPAN_MIX: actors along the whole watched span, 10-450 m
+# away), without the appearance steps (they erased objects of a few pixels); one thread
+DET_SPAN = {"steps": 4000, "lr": 1e-3, "scenes": "1:1200,4:1200"}
+# the same data for the depth network: v0.3.0's recipe (foreground weight 5) once more from its
+# weights on 800 train-seed and 800 span-mix scenes; one thread beside the detector's run
+DEPTH_SPAN = {"steps": 1500, "fg_weight": 5.0, "lr": 1e-3, "scenes": "1:800,4:800"}
 # v0.3 depth: the base run fine-tuned with the box pixels weighted 1 + 5 (models/train/depth.py
 # --fg-weight) on the first 1600 train scenes; chosen on the tuning seeds (docs/evaluation.md)
 DEPTH_FG = {"steps": 3000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400}
@@ -190,6 +200,9 @@ def main(argv=None) -> int:
         build(DATA_DIR, "train", scenes=a.train_scenes, frames=4)
     if "detector_ft" in stages:
         build(DATA_DIR, "train", scenes=a.focus_scenes, frames=4, seed=FOCUS_SEED)
+    if "detector_span" in stages:
+        for seed, (start, stop) in parse_per_seed(DET_SPAN["scenes"]).items():
+            build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start, seed=seed)
     if "detector" in stages:
         from . import detector
         detector.main(["--checkpoint", str(CKPT_DIR / "detector.pt"), "--steps", "10200",
@@ -199,6 +212,11 @@ def main(argv=None) -> int:
         detector.main(["--checkpoint", str(CKPT_DIR / "detector_ft.pt"), "--init-from",
                        str(CKPT_DIR / "detector.pt"), "--steps", str(DET_FT_STEPS), "--lr", "1e-3",
                        "--scenes", DET_FT_SCENES, "--appearance"] + common)
+    if "detector_span" in stages:
+        from . import detector
+        detector.main(["--checkpoint", str(CKPT_DIR / "detector_span.pt"), "--init-from",
+                       str(CKPT_DIR / "detector.pt"), "--steps", str(DET_SPAN["steps"]),
+                       "--lr", str(DET_SPAN["lr"]), "--scenes", DET_SPAN["scenes"]] + common)
     if "depth" in stages:
         from . import depth
         depth.main(["--steps", "20000"] + common)
@@ -215,6 +233,13 @@ def main(argv=None) -> int:
                     "--fg-weight", str(DEPTH_FG2["fg_weight"]), "--lr", str(DEPTH_FG2["lr"]),
                     "--steps", str(DEPTH_FG2["steps"]), "--limit", str(DEPTH_FG2["frames"]),
                     "--scenes", DEPTH_FG2["scenes"]] + common)
+    if "depth_span" in stages:
+        from . import depth
+        for seed, (start, stop) in parse_per_seed(DEPTH_SPAN["scenes"]).items():
+            build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start, seed=seed)
+        depth.main(["--checkpoint", str(CKPT_DIR / "depth_span.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
+                    "--fg-weight", str(DEPTH_SPAN["fg_weight"]), "--lr", str(DEPTH_SPAN["lr"]),
+                    "--steps", str(DEPTH_SPAN["steps"]), "--scenes", DEPTH_SPAN["scenes"]] + common)
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"

@@ -67,6 +67,11 @@ def detector_shortfalls(r: dict) -> list[str]:
                f"{nm:.3f}): their sites, poses and actions (a dump truck tipping, a crane "
                "luffing under the wire) are rarer in the random training scenes, and each has "
                "only 6 frames, so single objects swing the figure.")
+    out.append("* Its training actors stand 10–120 m from the camera, the named scenes' mostly farther. "
+               "A fine-tune with actors along the whole watched span (2026-12-22, docs/models.md) "
+               "doubled the named-scenario mAP (INT8 0.290 → 0.573) and found the tower crane, but "
+               "was not shipped: on the tuning seeds it raised the false ALARM entries (6 → 7) and "
+               "the range error.")
     d = abs(fp["mAP50"] - q8["mAP50"])
     out.append(f"* INT8 vs FP32: {d * 100:.1f} points of held-out mAP (aim ≤ "
                f"{AIM_INT8_POINTS * 100:.0f}){'' if d <= AIM_INT8_POINTS else ' — misses'}.")
