@@ -202,23 +202,21 @@ def _in_view_ground(site, rng, taken: list[np.ndarray] = (), n_try: int = 60,
     w, h = cam.size
     towers = [(np.asarray(t.position[:2]), float(np.max(np.abs(t.body[0].footprint - t.position[:2]))))
               for t in site.towers]
-    ends = [np.asarray(t.position[:2], float) for t in site.towers]
+    o = cam.pose.centre
+    near_line = near_line and len(site.towers) >= 2
+    if near_line:
+        a, b = (np.asarray(t.position[:2], float) for t in (site.towers[0], site.towers[-1]))
+        side = np.array([b[1] - a[1], a[0] - b[0]]) / max(float(np.linalg.norm(b - a)), 1e-9)
     for _ in range(n_try):
-        if near_line and len(ends) >= 2:
-            a, b = ends[0], ends[-1]
-            u = (b - a) / max(float(np.linalg.norm(b - a)), 1e-9)
-            xy = a + (b - a) * rng.uniform(-0.1, 1.1) + np.array([u[1], -u[0]]) * rng.uniform(-45, 45)
-            z = site.ground.height(np.array([xy[0]]), np.array([xy[1]]))[0]
-            p = np.array([xy[0], xy[1], z])
+        if near_line:
+            xy = a + (b - a) * rng.uniform(-0.1, 1.1) + side * rng.uniform(-45, 45)
+            p = np.array([xy[0], xy[1], site.ground.height(xy[:1], xy[1:])[0]])
             uv, depth = cam.project(p[None])
             if not (depth[0] > 1 and 0.04 * w <= uv[0, 0] <= 0.96 * w and 0 <= uv[0, 1] <= 0.98 * h):
                 continue
-            o = cam.pose.centre
         else:
             uv = np.array([[rng.uniform(0.08, 0.92) * w, rng.uniform(0.45, 0.97) * h]])
-            o, d = cam.rays(uv)
-            p = site.ground.intersect(o, d)[0]
-            o = o.reshape(-1)[:3]
+            p = site.ground.intersect(*cam.rays(uv))[0]
         if not np.all(np.isfinite(p)):
             continue
         r = float(np.linalg.norm(p - o))

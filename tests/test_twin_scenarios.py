@@ -205,10 +205,11 @@ def test_span_mix_places_actors_along_the_span_and_the_default_mix_stays_near():
         out = []
         for i in range(n):
             data, site_data = random_scenario(i, 4, 10, (512, 288), mix)
-            cam = site_from_dict(site_data).camera
+            site = site_from_dict(site_data)
+            cam = site.camera
             for a in data["actors"]:
                 p = np.array([a["path"][0][1], a["path"][0][2], 0.0])
-                p[2] = site_from_dict(site_data).ground.height(p[:1], p[1:2])[0]
+                p[2] = site.ground.height(p[:1], p[1:2])[0]
                 uv, z = cam.project(p[None])
                 assert z[0] > 0 and 0 <= uv[0, 0] < cam.size[0], f"scene {i}: actor out of view"
                 out.append(float(np.linalg.norm(p - cam.pose.centre)))

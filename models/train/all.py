@@ -37,8 +37,7 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames, parse_per_seed
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
-# not in the default run: the v0.3 detector fine-tune and the second depth fine-tune, measured
-# and rejected on the tuning seeds (docs/models.md)
+# not in the default run: fine-tunes measured and rejected on the tuning seeds (docs/models.md)
 EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
@@ -68,6 +67,12 @@ def calib_recordings(count: int = 48) -> Path:
         write_dataset(CALIB_DIR, count, seed=1, frames=1, size=(640, 360), with_depth=False,
                       with_masks=False)
     return CALIB_DIR
+
+
+def build_scenes(scenes: str) -> None:
+    """Render (or find) the train scenes a run names as ``--scenes`` (seed:count or seed:start-stop)."""
+    for seed, (start, stop) in parse_per_seed(scenes).items():
+        build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start, seed=seed)
 
 
 def data_generator(split: str = "train") -> str:
@@ -201,8 +206,7 @@ def main(argv=None) -> int:
     if "detector_ft" in stages:
         build(DATA_DIR, "train", scenes=a.focus_scenes, frames=4, seed=FOCUS_SEED)
     if "detector_span" in stages:
-        for seed, (start, stop) in parse_per_seed(DET_SPAN["scenes"]).items():
-            build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start, seed=seed)
+        build_scenes(DET_SPAN["scenes"])
     if "detector" in stages:
         from . import detector
         detector.main(["--checkpoint", str(CKPT_DIR / "detector.pt"), "--steps", "10200",
@@ -227,16 +231,14 @@ def main(argv=None) -> int:
                     "--steps", str(DEPTH_FG["steps"]), "--limit", str(DEPTH_FG["frames"])] + common)
     if "depth_fg2" in stages:
         from . import depth
-        (start, stop), = parse_per_seed(DEPTH_FG2["scenes"]).values()
-        build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start)
+        build_scenes(DEPTH_FG2["scenes"])
         depth.main(["--checkpoint", str(CKPT_DIR / "depth_fg2.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
                     "--fg-weight", str(DEPTH_FG2["fg_weight"]), "--lr", str(DEPTH_FG2["lr"]),
                     "--steps", str(DEPTH_FG2["steps"]), "--limit", str(DEPTH_FG2["frames"]),
                     "--scenes", DEPTH_FG2["scenes"]] + common)
     if "depth_span" in stages:
         from . import depth
-        for seed, (start, stop) in parse_per_seed(DEPTH_SPAN["scenes"]).items():
-            build(DATA_DIR, "train", scenes=stop - start, frames=4, start=start, seed=seed)
+        build_scenes(DEPTH_SPAN["scenes"])
         depth.main(["--checkpoint", str(CKPT_DIR / "depth_span.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
                     "--fg-weight", str(DEPTH_SPAN["fg_weight"]), "--lr", str(DEPTH_SPAN["lr"]),
                     "--steps", str(DEPTH_SPAN["steps"]), "--scenes", DEPTH_SPAN["scenes"]] + common)
