@@ -124,12 +124,14 @@ def _rel_errors(pred_inv: np.ndarray, y: np.ndarray) -> np.ndarray:
     return e
 
 
-def background_samples(background) -> np.ndarray:
-    """Flat indices (in pixel order) of the pixels with a finite positive site depth: where
-    ``anchor`` may sample. Static for a camera; a caller that anchors every frame passes them
-    (``anchor(samples=)``) rather than have every frame scan the whole image for them."""
+def background_samples(background, seed: int = 0) -> np.ndarray:
+    """Flat indices of the pixels with a finite positive site depth, in one random order drawn
+    from ``seed``: where ``anchor`` samples. Static for a camera; a caller that anchors every
+    frame passes them (``anchor(samples=)``). ``anchor`` takes the first ``max_samples`` of them
+    that are usable in the frame, a uniform random subset of the usable pixels, without scanning
+    the whole image or drawing a new sample every frame."""
     b = np.asarray(background, dtype=float).reshape(-1)
-    return np.flatnonzero(np.isfinite(b) & (b > 0))
+    return np.random.default_rng(seed).permutation(np.flatnonzero(np.isfinite(b) & (b > 0)))
 
 
 def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
@@ -142,12 +144,13 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     ``relative``: the network's relative inverse depth (larger = nearer), or metric depth (m)
     with ``metric=True`` (no fit, residual check only). ``background``: background_depth() at
     the same size. Background samples are pixels with finite positive site depth and finite
-    network output, outside ``exclude_boxes`` grown by ``box_margin_px``, subsampled to
-    ``max_samples`` (deterministic per seed). RANSAC on sample pairs (slope must be positive),
-    then Huber IRLS on the RANSAC consensus, residuals measured as relative depth error.
-    Two-point samples make 64 iterations ample: at half the samples wild, the chance that none
-    of 64 pairs is clean is 0.75⁶⁴ ≈ 1e-8.
-    ``samples``: ``background_samples(background)``, when the caller keeps them.
+    network output, outside ``exclude_boxes`` grown by ``box_margin_px``: the first
+    ``max_samples`` of them in ``background_samples``' random order (deterministic per seed).
+    RANSAC on sample pairs (slope must be positive; candidates scored on the first
+    RANSAC_SCORE_SAMPLES), then Huber IRLS on the RANSAC consensus, residuals measured as
+    relative depth error. Two-point samples make 64 iterations ample: at half the samples wild,
+    the chance that none of 64 pairs is clean is 0.75⁶⁴ ≈ 1e-8.
+    ``samples``: ``background_samples(background, seed)``, when the caller keeps them.
     Never raises on bad input: the result says ``ok=False`` with the reason.
     """
     r = np.asarray(relative)
@@ -161,11 +164,8 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
         return _failed(r.shape, f"background depth {bg.shape} and network output {r.shape} differ in size")
     excluded = box_mask(r.shape, exclude_boxes, box_margin_px)
     if samples is None:
-        idx = _usable(r, bg, excluded, metric)
-    else:
-        idx = _usable_at(r, np.asarray(samples, dtype=np.int64), excluded, metric)
-    if idx.size > max_samples:
-        idx = np.sort(np.random.default_rng(seed).choice(idx, size=max_samples, replace=False))
+        samples = background_samples(bg, seed)
+    idx = _usable_first(r, np.asarray(samples, dtype=np.int64), excluded, metric, int(max_samples))
     n = int(idx.size)
     if metric:
         depth = np.where(np.isfinite(r) & (r > 0), r, np.nan).astype(float)
@@ -208,6 +208,11 @@ def _verdict(a, b, depth, e, n, inlier_rel, max_residual, min_inlier_fraction) -
     return AnchorResult(float(a), float(b), depth, residual, inl, not reasons, "; ".join(reasons), n)
 
 
+# RANSAC only picks the line the robust refit starts from: its candidates are scored on this many
+# samples, which tell a good line from a wild one as well as all of them do.
+RANSAC_SCORE_SAMPLES = 1000
+
+
 def _ransac(x, y, iterations: int, tol: float, seed: int) -> tuple[float, float]:
     rng = np.random.default_rng(seed + 1)
     i = rng.integers(0, len(x), size=iterations)
@@ -222,32 +227,21 @@ def _ransac(x, y, iterations: int, tol: float, seed: int) -> tuple[float, float]
     if not keep.any():
         return math.nan, math.nan
     a, b = a[keep], b[keep]
-    best = int(np.argmax(_consensus(a, b, x, y, tol)))
+    m = min(len(x), RANSAC_SCORE_SAMPLES)    # x is in random order: its head is a random subset
+    best = int(np.argmax(_consensus(a, b, x[:m], y[:m], tol)))
     return float(a[best]), float(b[best])
 
 
 @njit(cache=True, nogil=True)
-def _usable(r, bg, excluded, metric):
-    """Flat indices of the background samples: finite network output (positive for a metric
-    model) over finite positive site depth, outside the excluded pixels, in pixel order."""
-    rf, bf, xf = r.reshape(-1), bg.reshape(-1), excluded.reshape(-1)
-    out = np.empty(rf.size, dtype=np.int64)
-    n = 0
-    for i in range(rf.size):
-        v, b = rf[i], bf[i]
-        if np.isfinite(v) and np.isfinite(b) and b > 0 and not xf[i] and (not metric or v > 0):
-            out[n] = i
-            n += 1
-    return out[:n]
-
-
-@njit(cache=True, nogil=True)
-def _usable_at(r, samples, excluded, metric):
-    """``_usable`` over the given background pixels only (``background_samples``)."""
+def _usable_first(r, samples, excluded, metric, limit):
+    """The first ``limit`` of the background pixels ``samples`` (flat indices, in their order)
+    with a finite network output (positive for a metric model) outside the excluded pixels."""
     rf, xf = r.reshape(-1), excluded.reshape(-1)
-    out = np.empty(samples.size, dtype=np.int64)
+    out = np.empty(min(samples.size, max(limit, 0)), dtype=np.int64)
     n = 0
     for i in samples:
+        if n >= out.size:
+            break
         v = rf[i]
         if np.isfinite(v) and not xf[i] and (not metric or v > 0):
             out[n] = i

@@ -29,11 +29,13 @@ class Intrinsics:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    @property
+    @cached_property
     def dist_array(self) -> np.ndarray:
-        """Distortion as the 8-vector OpenCV accepts (zeros where not given)."""
+        """Distortion as the 8-vector OpenCV accepts (zeros where not given); read-only, made
+        once per lens (every unprojection reads it)."""
         d = np.zeros(8)
         d[: len(self.dist)] = self.dist
+        d.flags.writeable = False
         return d
 
     def scaled(self, width: int, height: int) -> "Intrinsics":
@@ -43,7 +45,7 @@ class Intrinsics:
         return Intrinsics(width, height, self.fx * sx, self.fy * sy,
                           (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.dist)
 
-    @property
+    @cached_property
     def has_distortion(self) -> bool:
         return any(abs(c) > 0 for c in self.dist)
 
@@ -64,7 +66,9 @@ class Intrinsics:
         surveillance cameras; each point stops once it moved less than ``tol``)."""
         if not self.has_distortion:
             return xd, yd
-        xd, yd = np.broadcast_arrays(np.asarray(xd, dtype=float), np.asarray(yd, dtype=float))
+        xd, yd = np.asarray(xd, dtype=float), np.asarray(yd, dtype=float)
+        if xd.shape != yd.shape:
+            xd, yd = np.broadcast_arrays(xd, yd)
         x, y = _undistort(np.ascontiguousarray(xd).reshape(-1), np.ascontiguousarray(yd).reshape(-1),
                           self.dist_array, iterations, tol)
         return x.reshape(xd.shape), y.reshape(yd.shape)

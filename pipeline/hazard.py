@@ -7,6 +7,7 @@ how much the distance changes; alarms use d_low = d − k·σ, which errs toward
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -55,11 +56,11 @@ class HazardMeasurement:
         finite = [e for e in self.elements if e.kind in kinds and np.isfinite(e.d_low_m)]
         return min(finite, key=lambda e: e.d_low_m) if finite else None
 
-    @property
+    @cached_property
     def nearest(self) -> ElementClearance | None:
         return self._nearest_of(ALARM_KINDS)
 
-    @property
+    @cached_property
     def nearest_keepout(self) -> ElementClearance | None:
         return self._nearest_of(("keepout",))
 

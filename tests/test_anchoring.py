@@ -223,3 +223,26 @@ def test_a_moving_object_does_not_fake_or_hide_rotation():
     mask[:, :320] = 0
     masked = CameraMotionDetector(ref, MOTION_CAM, mask=mask)
     assert len(masked.landmarks) > 20 and masked.landmarks[:, 0, 0].min() >= 320
+
+
+def test_samples_are_the_first_usable_background_pixels_in_a_fixed_random_order(bg):
+    """The anchor samples the first ``max_samples`` background pixels, in the camera's fixed
+    random order, that are usable this frame: never a pixel inside a box, never a non-finite
+    output, and spread over the whole background rather than the image's top rows."""
+    from pipeline.anchoring import _usable_first
+
+    order = background_samples(bg)
+    assert not np.array_equal(order, np.sort(order)), "a random order, not pixel order"
+    np.testing.assert_array_equal(order, background_samples(bg))       # the same every time
+    h, w = bg.shape
+    rel = synthetic_relative(bg)
+    rel[: h // 2, : w // 4] = np.nan
+    box = (w // 2, h // 2, w - 1, h - 1)
+    excluded = box_mask(bg.shape, [box], 0.0)
+    picked = _usable_first(rel, order, excluded, False, 500)
+    usable = order[np.isfinite(rel.ravel()[order]) & ~excluded.ravel()[order]]
+    np.testing.assert_array_equal(picked, usable[:500])
+    rows, cols = np.divmod(picked, w)
+    assert not excluded.ravel()[picked].any() and np.isfinite(rel.ravel()[picked]).all()
+    assert rows.max() - rows.min() > 0.3 * h and cols.max() - cols.min() > 0.5 * w
+    assert anchor(rel, bg, [box], box_margin_px=0.0, max_samples=500).n_samples == 500
