@@ -96,7 +96,9 @@ def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str
 
 @dataclass(frozen=True)
 class DetectionInput:
-    """A 2D detection as perception needs it (from the detector, or a truth box for oracle runs)."""
+    """A 2D detection as perception needs it (from the detector, or a truth box for oracle runs).
+    ``box`` is in the camera model's pixel coordinates: pixel centres at integers, so that the
+    pixel in column c spans c − ½ … c + ½ (pipeline/camera.py)."""
 
     box: tuple[float, float, float, float]
     class_name: str
@@ -300,6 +302,14 @@ class PointRefiner(Protocol):
     def refine(self, points: np.ndarray) -> np.ndarray: ...
 
 
+DETECTOR_BOX_ORIGIN_PX = 0.5
+"""Detectors report boxes in continuous image coordinates from the image's top-left corner (the
+convention detector training uses: our labels put x2 at the last pixel + 1, as YOLO-style labels
+do), where a pixel centre lies at c + ½; the camera model puts it at c. Perception subtracts this
+from every detector box, or a box's bottom edge reads half a pixel low: about 1.6 m nearer
+through the ground contact at 125 m from a 10 m pole (fy = 500 px at 640 × 360)."""
+
+
 class Perception:
     """The per-frame pipeline of one camera. Models are optional so that evaluation can feed
     oracle boxes / depth; without a depth model and without oracle depth the network cue is
@@ -360,7 +370,8 @@ class Perception:
         for d in self.detector.detect(image):
             if d.hazard == "ignore":
                 continue
-            out.append(DetectionInput(tuple(float(v) for v in d.box), d.class_name, d.hazard, float(d.score),
+            out.append(DetectionInput(tuple(float(v) - DETECTOR_BOX_ORIGIN_PX for v in d.box), d.class_name, d.hazard,
+                                      float(d.score),
                                       d.height_m, d.height_log_sigma))
         return out
 

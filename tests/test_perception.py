@@ -131,15 +131,16 @@ def test_detector_boxes_carry_the_detectors_edge_sigma_and_truth_boxes_a_labels(
     from types import SimpleNamespace
 
     from pipeline.gcdr import DEFAULT_DSF, LABEL_EDGE_SIGMA, BoxEdgeSigma
-    from pipeline.perception import detector_edge_sigma, model_dsf
+    from pipeline.perception import DETECTOR_BOX_ORIGIN_PX, detector_edge_sigma, model_dsf
     perception, frame = one_frame
     truth = truth_detections(frame.truth, CLASSES)[0]
 
     class Runner:
         manifest = SimpleNamespace(box_edge_sigma=(3.0, 0.05))
 
-        def detect(self, image):
-            return [SimpleNamespace(box=truth.box, class_name=truth.class_name, hazard=truth.hazard,
+        def detect(self, image):      # the truth box in the detector's corner-origin coordinates
+            return [SimpleNamespace(box=tuple(v + DETECTOR_BOX_ORIGIN_PX for v in truth.box),
+                                    class_name=truth.class_name, hazard=truth.hazard,
                                     score=0.9, height_m=None, height_log_sigma=None)]
 
     assert detector_edge_sigma(Runner()) == BoxEdgeSigma(3.0, 0.05)
@@ -156,6 +157,37 @@ def test_detector_boxes_carry_the_detectors_edge_sigma_and_truth_boxes_a_labels(
     g_det, g_truth = detected.gcdr.cues["ground"], oracle.gcdr.cues["ground"]
     assert g_det.valid and g_truth.valid and g_det.z == pytest.approx(g_truth.z)
     assert g_det.sigma > 1.5 * g_truth.sigma
+
+
+def test_a_detector_box_around_the_objects_pixels_is_read_at_their_edges(one_frame):
+    """A detector box is in continuous coordinates from the image's corner: the box hugging an
+    object's pixels c1 … c2, r1 … r2 is (c1, r1, c2 + 1, r2 + 1), as the training labels put it.
+    Read in the camera's pixel-centre coordinates it spans c1 − ½ … c2 + ½, so its ground
+    contact is the bottom row's lower edge: half a pixel below the bottom row's centre (the
+    truth box's y2), not a whole pixel as read before, and nearer by the ground's slope there."""
+    from types import SimpleNamespace
+
+    perception, frame = one_frame
+    truth = truth_detections(frame.truth, CLASSES)[0]
+    c1, r1, c2, r2 = truth.box                       # inclusive pixel extents of the mask
+
+    class Runner:
+        manifest = None
+
+        def detect(self, image):
+            return [SimpleNamespace(box=(c1, r1, c2 + 1, r2 + 1), class_name=truth.class_name,
+                                    hazard=truth.hazard, score=0.9, height_m=None, height_log_sigma=None)]
+
+    perception.detector = Runner()
+    try:
+        detected = perception.process(frame).objects[0]
+    finally:
+        perception.detector = None
+    assert detected.detection.box == (c1 - 0.5, r1 - 0.5, c2 + 0.5, r2 + 0.5)
+    z = {v: perception.process(frame, boxes=[DetectionInput((c1, r1, c2, v), truth.class_name, truth.hazard)])
+         .objects[0].gcdr.cues["ground"].z for v in (r2, r2 + 0.5, r2 + 1)}
+    assert detected.gcdr.cues["ground"].z == pytest.approx(z[r2 + 0.5])
+    assert z[r2] > z[r2 + 0.5] > z[r2 + 1]
 
 
 def test_an_articulated_class_reaches_behind_itself_by_its_reach_and_footprint_only():
