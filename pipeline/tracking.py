@@ -261,18 +261,20 @@ class Tracker:
             tr.t = max(tr.t, t)
             tr.detection = None
 
-        # each detection's box and 3D position once, not once per track
+        # each detection's box and 3D position once, not once per track; the gate's arithmetic
+        # in Python floats, in numpy's order (three terms summed left to right)
         placed = {di: (d, np.asarray(d.box2d, dtype=float).tolist(), _placement(d)) for di, d in dets}
+        plain = {di: (pos[0].tolist(), pos[1].tolist()) for di, (_, _, pos) in placed.items() if pos is not None}
         pairs = []
         for ti, tr in enumerate(self._tracks):
             box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
             if tr.pos is not None:
-                tr_x, tr_p = tr.pos.x[:, 0], tr.pos.P[:, 0, 0]
+                tr_x, tr_p = tr.pos.x[:, 0].tolist(), tr.pos.P[:, 0, 0].tolist()
             for di, (d, dbox, position) in placed.items():
                 iou = _iou(box, dbox)
                 if position is not None and tr.pos is not None:
-                    z, var = position
-                    m = math.sqrt(float(np.sum((z - tr_x) ** 2 / (tr_p + var))))
+                    z, var = plain[di]
+                    m = math.sqrt(_gate_sum(z, var, tr_x, tr_p))
                     # a one-hit track has no velocity yet: without 2D overlap its 3D gate is
                     # only as tight as the guessed speed, which would chain lone blobs together
                     no_iou_gate = p.gate_no_iou_sigma if tr.hits >= 2 else 0.0
@@ -392,7 +394,7 @@ class Tracker:
         if tr.pos is None:
             tr.still_since, tr.stationary = None, False
             return
-        speed = float(np.linalg.norm(tr.pos.x[:, 1]))
+        speed = _norm(tr.pos.x[:, 1])
         if speed < p.stationary_speed_mps:
             if tr.still_since is None:
                 tr.still_since = t
@@ -412,7 +414,7 @@ class Tracker:
                 ttb = max(distance - breach, 0.0) / approach
         if tr.pos is not None:
             pos, vel = tr.pos.x[:, 0], tr.pos.x[:, 1]
-            pos_sigma = float(np.sqrt(np.mean(tr.pos.P[:, 0, 0])))
+            pos_sigma = math.sqrt(float(np.add.reduce(tr.pos.P[:, 0, 0])) / tr.pos.P.shape[0])
         else:
             pos = vel = np.full(3, math.nan)
             pos_sigma = math.nan
@@ -424,7 +426,7 @@ class Tracker:
             first_seen=tr.first_seen, last_seen=tr.last_seen, hits=tr.hits,
             box2d=tuple(tr.box.tolist()), position=tuple(pos.tolist()), velocity=tuple(vel.tolist()),
             position_sigma_m=pos_sigma,
-            speed_mps=float(np.linalg.norm(vel)), stationary=tr.stationary, distance_m=distance,
+            speed_mps=_norm(vel), stationary=tr.stationary, distance_m=distance,
             distance_rate_mps=rate, approach_speed_mps=approach, time_to_breach_s=ttb,
             measured_distance_m=tr.measured_distance[0] if tr.detection is not None else None,
             measured_distance_sigma_m=tr.measured_distance[1] if tr.detection is not None else None,
@@ -460,6 +462,21 @@ def _placement(d: TrackInput) -> tuple[np.ndarray, np.ndarray] | None:
     except (TypeError, ValueError):
         return None
     return (z, var) if np.isfinite(z).all() and np.isfinite(var).all() else None
+
+
+def _norm(v: np.ndarray) -> float:
+    """``np.linalg.norm`` of a vector (its own formula, √(v·v)), without its dispatch."""
+    return math.sqrt(float(v.dot(v)))
+
+
+def _gate_sum(z: list[float], var: list[float], x: list[float], p: list[float]) -> float:
+    """Σ (z − x)² / (p + var) over the three axes: the squared Mahalanobis distance of a
+    detection's position from a track's, summed as numpy sums three numbers."""
+    total = 0.0
+    for zi, vi, xi, pi in zip(z, var, x, p):
+        d = zi - xi
+        total += d * d / (pi + vi)
+    return total
 
 
 def _add(causes: tuple[str, ...], cause: str) -> tuple[str, ...]:
