@@ -249,11 +249,26 @@ def _near_mask(pts, at, reach2, limit):
     d2 = _squared_distances(pts, at)
     keep = np.zeros(pts.shape[0], dtype=np.bool_)
     for r in range(at.shape[0]):
-        close = np.flatnonzero(d2[r] <= reach2)
-        if close.shape[0] > limit:
-            close = close[np.argsort(d2[r][close], kind="mergesort")[:limit]]
-        for j in close:
-            keep[j] = True
+        row = d2[r]
+        close = np.flatnonzero(row <= reach2)
+        if close.shape[0] <= limit:
+            for j in close:
+                keep[j] = True
+        else:
+            # the first ``limit`` of a stable sort by distance, by selection: every point nearer
+            # than the limit-th distance, then the ties at it in row order
+            kth = np.partition(row[close], limit - 1)[limit - 1]
+            room = limit
+            for j in close:
+                if row[j] < kth:
+                    keep[j] = True
+                    room -= 1
+            for j in close:
+                if room == 0:
+                    break
+                if row[j] == kth:
+                    keep[j] = True
+                    room -= 1
         keep[at[r]] = True
     return keep
 

@@ -140,3 +140,28 @@ def test_candidates_are_the_points_near_each_nearest_point():
         rest[at] = False
         assert np.array_equal(first, np.concatenate([pts[at], pts[rest]]))
     assert _candidates(pts, DistanceReport([]), 1.0).shape == (0, 3)
+
+
+def test_candidate_mask_keeps_the_nearest_points_ties_in_row_order():
+    """The σ and push-back queries measure only the points around each element's nearest point:
+    within the reach, at most ``limit`` of them, the nearest first and ties in row order, as a
+    stable sort by distance takes them. Points on a grid give many exact ties."""
+    from pipeline.hazard import _near_mask
+
+    def reference(pts, at, reach2, limit):
+        keep = np.zeros(len(pts), dtype=bool)
+        for a in at:
+            d2 = np.sum((pts - pts[a]) ** 2, axis=1)
+            close = np.flatnonzero(d2 <= reach2)
+            keep[close[np.argsort(d2[close], kind="mergesort")[:limit]]] = True
+            keep[a] = True
+        return keep
+
+    rng = np.random.default_rng(4)
+    for trial in range(40):
+        grid = rng.integers(0, 6, size=(rng.integers(5, 400), 3)).astype(float)
+        pts = grid if trial % 2 else grid + rng.normal(0, 0.3, grid.shape)
+        at = np.unique(rng.integers(0, len(pts), size=rng.integers(1, 5)))
+        reach2, limit = float(rng.uniform(1, 40)), int(rng.integers(1, 60))
+        got = _near_mask(np.ascontiguousarray(pts), at.astype(np.int64), reach2, limit)
+        np.testing.assert_array_equal(got, reference(pts, at, reach2, limit))
