@@ -37,6 +37,9 @@ MIN_ANY_BOX_PX = 1.0
 depth) still ranges them, with the pixel quantisation in σ."""
 BORDER_PX = 1.0
 """A box edge within this many pixels of the image edge counts as touching it (truncated)."""
+GROUND_SIGMA_M = 0.05
+"""How far the site's ground may lie from its model under a ground contact (m): part of the
+ground cue's σ."""
 MIN_NETWORK_PIXELS = 5
 REJECT_SIGMA = 3.0
 TRUNCATION_REL_SIGMA = 0.05
@@ -286,10 +289,34 @@ def _planar_depth(camera: Camera, points: np.ndarray, origin: np.ndarray | None 
     return (np.asarray(points, dtype=float) - c) @ camera.pose.R_cw[:, 2]
 
 
+def ground_contacts(boxes, camera: Camera, ground, ground_sigma_m: float = GROUND_SIGMA_M
+                    ) -> list[tuple[np.ndarray, float] | None]:
+    """Per box, what ``ground_cue`` reads from the ground model: the planar depths where the rays
+    through the box's bottom centre (½ px above its bottom edge, at it, ½ px below) meet
+    ``ground``, and the depth at the contact were the ground ``ground_sigma_m`` lower. One ray
+    cast for a frame's boxes, the same figures as one box at a time: three rays a box cost more
+    in numpy calls than in arithmetic. None per box without a ground model."""
+    if ground is None or len(boxes) == 0:
+        return [None] * len(boxes)
+    uv = np.empty((3 * len(boxes), 2))
+    for i, box in enumerate(boxes):
+        x1, _, x2, y2 = _box(box)
+        u = 0.5 * (x1 + x2)
+        uv[3 * i:3 * i + 3] = [[u, y2 - 0.5], [u, y2], [u, y2 + 0.5]]
+    origin, dirs = camera.rays(uv)
+    z = _planar_depth(camera, ground.intersect(origin, dirs))
+    raised = origin + np.array([0.0, 0.0, float(ground_sigma_m)])
+    low = ground.intersect(raised, dirs[1::3])
+    # one row at a time: a one-row product is a dot, whose rounding a many-row one need not share
+    return [(z[3 * i:3 * i + 3], float(_planar_depth(camera, low[i:i + 1], raised)[0]))
+            for i in range(len(boxes))]
+
+
 def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
-               pixel_sigma: float = PIXEL_SIGMA, ground_sigma_m: float = 0.05,
+               pixel_sigma: float = PIXEL_SIGMA, ground_sigma_m: float = GROUND_SIGMA_M,
                contact_offset_m: float = 0.0, contact_offset_sigma_m: float = 0.0,
-               min_box_px: float = MIN_ANY_BOX_PX, border_px: float = BORDER_PX) -> Cue:
+               min_box_px: float = MIN_ANY_BOX_PX, border_px: float = BORDER_PX,
+               contact: tuple[np.ndarray, float] | None = None) -> Cue:
     """Ground-contact depth: planar depth where the ray through the box's bottom centre meets
     ``ground`` (a PlaneGround or HeightmapGround, site frame), plus ``contact_offset_m``.
 
@@ -297,6 +324,8 @@ def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
     contact_offset_sigma_m²; dz/dv is taken by central difference at the contact pixel, so the
     cue widens on its own as the contact approaches the horizon. Invalid when the bottom is
     occluded or truncated by the border, or the ray (or its ±½ px neighbours) misses the ground.
+    ``contact``: this box's entry of ``ground_contacts`` (same camera, ground and
+    ``ground_sigma_m``), when the caller cast the frame's rays together.
     """
     name = "ground"
     if ground is None:
@@ -310,11 +339,9 @@ def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
     x1, y1, x2, y2 = _box(box)
     if y2 >= k.height - 0.5 - border_px:
         return invalid(name, "box touches the bottom image border (ground contact not visible)")
-    u = 0.5 * (x1 + x2)
-    uv = np.array([[u, y2 - 0.5], [u, y2], [u, y2 + 0.5]])
-    origin, dirs = camera.rays(uv)
-    hits = ground.intersect(origin, dirs)
-    z = _planar_depth(camera, hits)
+    if contact is None:
+        contact = ground_contacts([box], camera, ground, ground_sigma_m)[0]
+    z, z_low = contact
     if not np.isfinite(z[1]):
         return invalid(name, "ray through the box bottom misses the ground (at or above the horizon)")
     if z[1] <= 0:
@@ -322,8 +349,6 @@ def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
     if not np.all(np.isfinite(z)) or np.any(z <= 0):
         return invalid(name, "box bottom at the horizon: ground contact is ill-conditioned")
     dz_dv = z[2] - z[0]
-    raised = origin + np.array([0.0, 0.0, float(ground_sigma_m)])
-    z_low = _planar_depth(camera, ground.intersect(raised, dirs[1:2]), raised)[0]
     dz_ground = abs(z_low - z[1]) if np.isfinite(z_low) else abs(z[1])
     var = (dz_dv * pixel_sigma) ** 2 + dz_ground ** 2 + float(contact_offset_sigma_m) ** 2
     return _laplace(name, float(z[1]) + float(contact_offset_m), math.sqrt(var))
@@ -464,14 +489,16 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
            height_head: tuple[float, float] | None = None, fg_depth=None,
            anchor_residual: float = 0.05, bottom_occluded: bool = False,
            dsf: DistanceSensitivity = DEFAULT_DSF, edge_sigma: BoxEdgeSigma = LABEL_EDGE_SIGMA,
-           ground_sigma_m: float = 0.05, reject_sigma: float = REJECT_SIGMA,
-           network_rel_floor: float = 0.02) -> GcdrResult:
+           ground_sigma_m: float = GROUND_SIGMA_M, reject_sigma: float = REJECT_SIGMA,
+           network_rel_floor: float = 0.02, ground_contact: tuple[np.ndarray, float] | None = None
+           ) -> GcdrResult:
     """All three cues of one detection and their fusion.
 
     ``height_head`` = (H, log σ_H²) from a detector's 3D-height head takes precedence over the
     class height; ``fg_depth`` are the foreground metric depths from lifting (None: no depth
-    model); ``edge_sigma``: the σ of the box's edges (the detector's, or a labelled box's). A box
-    that is unusable as such gives z = NaN with the reason."""
+    model); ``edge_sigma``: the σ of the box's edges (the detector's, or a labelled box's);
+    ``ground_contact``: the box's ``ground_contacts`` entry, when the caller cast the frame's rays
+    together. A box that is unusable as such gives z = NaN with the reason."""
     prior = prior or ClassPrior()
     k = camera.intrinsics
     why = check_box(box, (k.width, k.height), MIN_ANY_BOX_PX)
@@ -490,7 +517,7 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
     if prior.ground_contact:
         g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
                        ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
-                       contact_offset_sigma_m=prior.contact_offset_sigma_m)
+                       contact_offset_sigma_m=prior.contact_offset_sigma_m, contact=ground_contact)
     else:
         g = invalid("ground", "an airborne class has no ground contact")
     n = network_cue(fg_depth, anchor_residual=anchor_residual, dsf=dsf, rel_floor=network_rel_floor)

@@ -21,7 +21,7 @@ from .finite import finite_or_none
 from .frame import Frame
 from .events import Level
 from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior, Cue,
-                   DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, refine,
+                   DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, ground_contacts, refine,
                    rescale_points)
 from .distance import DistanceReport
 from .hazard import HazardMeasurement, MeasureRequest, measure, measure_many
@@ -555,7 +555,9 @@ class Perception:
         each object's cloud on its own, then all the clearance queries of the frame together
         (hazard.measure_many: three passes over the site, the reach envelopes' pivots riding on
         the first), then each object's result and verdict."""
-        prepared = [self._prepare_object(det, metric, residual, oracle_depth) for det in boxes]
+        contacts = ground_contacts([det.box for det in boxes], self.camera, self.site.ground)
+        prepared = [self._prepare_object(det, metric, residual, oracle_depth, contact)
+                    for det, contact in zip(boxes, contacts)]
         prepared += [self._prepare_on_wire(w) for w in on_wires]
         requests = [req for _, req, _ in prepared if req is not None]
         pivots = [pv for _, req, pv in prepared if req is not None and pv is not None]
@@ -596,9 +598,11 @@ class Perception:
         return res
 
     def _prepare_object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
-                        oracle_depth: bool = False) -> tuple[ObjectResult, MeasureRequest | None, np.ndarray | None]:
+                        oracle_depth: bool = False, contact: tuple[np.ndarray, float] | None = None
+                        ) -> tuple[ObjectResult, MeasureRequest | None, np.ndarray | None]:
         """One object up to its clearance query: (result so far, the query — None when it was
-        skipped —, the reach envelope's pivot points or None)."""
+        skipped —, the reach envelope's pivot points or None). ``contact``: its entry of the
+        frame's ``ground_contacts``."""
         res = ObjectResult(det)
         prior = self._prior(det)
         rigid = prior.height_prior and math.isfinite(prior.height_m)   # a car, a person: size known
@@ -613,7 +617,7 @@ class Perception:
                    fg_depth=lifted.depth if lifted is not None and lifted.ok else None,
                    anchor_residual=residual, dsf=ORACLE_DSF if oracle_depth else model_dsf(self.depth_model),
                    edge_sigma=LABEL_EDGE_SIGMA if det.truth_id is not None else detector_edge_sigma(self.detector),
-                   network_rel_floor=ORACLE_DEPTH_RESIDUAL if oracle_depth else 0.02)
+                   network_rel_floor=ORACLE_DEPTH_RESIDUAL if oracle_depth else 0.02, ground_contact=contact)
         res.gcdr = g
         if not g.ok:
             res.skipped = g.reason or "no depth cue"

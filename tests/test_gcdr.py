@@ -9,8 +9,8 @@ import pytest
 
 from pipeline.camera import Camera, Intrinsics, Pose
 from pipeline.gcdr import (DEFAULT_DSF, ClassPrior, Cue, DistanceSensitivity, GcdrResult, fuse,
-                           ground_cue, height_cue, network_cue, refine, rescale_depth,
-                           rescale_points)
+                           ground_contacts, ground_cue, height_cue, network_cue, refine,
+                           rescale_depth, rescale_points)
 from pipeline.ground import PlaneGround
 
 INTR = Intrinsics(1280, 720, 1000.0, 1000.0, 639.5, 359.5)
@@ -116,6 +116,30 @@ def test_ground_cue_widens_with_range():
     assert far.sigma / far.z > 2 * near.sigma / near.z
     raw = ground_cue(standing_box(10.0), CAM, GROUND, contact_offset_m=0.5, contact_offset_sigma_m=0.2)
     assert raw.z == pytest.approx(near.z + 0.5) and raw.sigma > near.sigma
+
+
+def test_a_frames_ground_contacts_cast_together_are_each_boxs_own():
+    """Perception casts the ground-contact rays of a frame's boxes in one call; each box's cue is
+    the one it gets alone, with a lens, a tilted camera and boxes at every range, including boxes
+    whose rays miss the ground (above the horizon) and one past the image."""
+    cam = Camera(Intrinsics(640, 360, 500.0, 500.0, 319.5, 179.5, (-0.08, 0.02, 0.0, 0.0, 0.0)),
+                 Pose((0.0, 0.0, 10.0), 0.0, -4.0, 1.0))
+    rng = np.random.default_rng(3)
+    boxes = [(float(x), float(y), float(x + w), float(y + h))
+             for x, y, w, h in zip(rng.uniform(-20, 620, 40), rng.uniform(0, 350, 40),
+                                   rng.uniform(1, 60, 40), rng.uniform(1, 60, 40))]
+    together = ground_contacts(boxes, cam, GROUND)
+    assert ground_contacts(boxes, cam, None) == [None] * len(boxes) and ground_contacts([], cam, GROUND) == []
+    missed = 0
+    for box, contact in zip(boxes, together):
+        (z, z_low), (z1, z_low1) = contact, ground_contacts([box], cam, GROUND)[0]
+        np.testing.assert_allclose(z, z1, rtol=1e-12)
+        np.testing.assert_allclose(z_low, z_low1, rtol=1e-12)
+        a, b = ground_cue(box, cam, GROUND, contact=contact), ground_cue(box, cam, GROUND)
+        assert (a.valid, a.reason) == (b.valid, b.reason)
+        assert a.z == pytest.approx(b.z, rel=1e-12, nan_ok=True) and a.sigma == pytest.approx(b.sigma, rel=1e-12, nan_ok=True)
+        missed += not b.valid
+    assert 0 < missed < len(boxes)
 
 
 def test_height_head_uses_the_gupnet_log_variance():
