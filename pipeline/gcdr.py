@@ -295,12 +295,16 @@ def ground_contacts(boxes, camera: Camera, ground, ground_sigma_m: float = GROUN
     through the box's bottom centre (½ px above its bottom edge, at it, ½ px below) meet
     ``ground``, and the depth at the contact were the ground ``ground_sigma_m`` lower. One ray
     cast for a frame's boxes, the same figures as one box at a time: three rays a box cost more
-    in numpy calls than in arithmetic. None per box without a ground model."""
+    in numpy calls than in arithmetic. None per box without a ground model; a box that is not four
+    numbers casts NaN rays (``ground_cue`` refuses it by ``check_box`` before reading them)."""
     if ground is None or len(boxes) == 0:
         return [None] * len(boxes)
     uv = np.empty((3 * len(boxes), 2))
     for i, box in enumerate(boxes):
-        x1, _, x2, y2 = _box(box)
+        try:
+            x1, _, x2, y2 = _box(box)
+        except (TypeError, ValueError):
+            x1 = x2 = y2 = math.nan
         u = 0.5 * (x1 + x2)
         uv[3 * i:3 * i + 3] = [[u, y2 - 0.5], [u, y2], [u, y2 + 0.5]]
     origin, dirs = camera.rays(uv)
