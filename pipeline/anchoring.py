@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit
 
 from .camera import Camera
+from .depth_map import MetricDepth
 
 
 def _planar(camera: Camera, t: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -77,19 +78,25 @@ def background_depth(site, camera: Camera | None = None, size: tuple[int, int] |
 
 @dataclass(frozen=True)
 class AnchorResult:
-    """Fit 1/z = a·r + b (a = 1, b = 0 for metric models), the metric depth map (NaN where the
-    fit predicts no positive depth), the robust relative residual on the background
-    (1.4826 · median |z_pred / z_site − 1|), the share of background samples within the inlier
-    tolerance, and whether the anchor is good enough to use (else ``reason``)."""
+    """Fit 1/z = a·r + b (a = 1, b = 0 for metric models), the metric depth (NaN where the
+    fit predicts no positive depth; converted where it is read, ``depth_map``), the robust
+    relative residual on the background (1.4826 · median |z_pred / z_site − 1|), the share of
+    background samples within the inlier tolerance, and whether the anchor is good enough to
+    use (else ``reason``)."""
 
     a: float
     b: float
-    metric_depth: np.ndarray
+    depth: MetricDepth
     residual: float
     inlier_fraction: float
     ok: bool
     reason: str = ""
     n_samples: int = 0
+
+    @property
+    def metric_depth(self) -> np.ndarray:
+        """The whole metric map (H, W)."""
+        return self.depth.full()
 
 
 def box_mask(shape: tuple[int, int], boxes, margin_px: float = 0.0) -> np.ndarray:
@@ -113,8 +120,8 @@ def box_mask(shape: tuple[int, int], boxes, margin_px: float = 0.0) -> np.ndarra
     return m
 
 
-def _failed(shape, reason: str, n: int = 0, a=math.nan, b=math.nan, depth=None) -> AnchorResult:
-    md = np.full(shape, np.nan) if depth is None else depth
+def _failed(shape, reason: str, n: int = 0, a=math.nan, b=math.nan, depth: MetricDepth | None = None) -> AnchorResult:
+    md = MetricDepth.of(np.full(shape, np.nan)) if depth is None else depth
     return AnchorResult(a, b, md, math.nan if depth is None else math.inf, 0.0, False, reason, n)
 
 
@@ -168,11 +175,11 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     idx = _usable_first(r, np.asarray(samples, dtype=np.int64), excluded, metric, int(max_samples))
     n = int(idx.size)
     if metric:
-        depth = np.where(np.isfinite(r) & (r > 0), r, np.nan).astype(float)
+        depth = MetricDepth.metric(r)
         if n < min_samples:
             return _failed(r.shape, f"only {n} background pixels to check (need {min_samples})",
                            n, 1.0, 0.0, depth)
-        e = depth.ravel()[idx] / bg.ravel()[idx] - 1.0
+        e = np.asarray(r.ravel()[idx], dtype=float) / bg.ravel()[idx] - 1.0
         return _verdict(1.0, 0.0, depth, e, n, inlier_rel, max_residual, min_inlier_fraction)
     if n < min_samples:
         return _failed(r.shape, f"only {n} background pixels to fit (need {min_samples})", n)
@@ -191,8 +198,7 @@ def anchor(relative, background, exclude_boxes=(), *, metric: bool = False,
     a, b = _huber(x, y, a, b, inlier_rel)
     if not (math.isfinite(a) and math.isfinite(b) and a > 0):
         return _failed(r.shape, "robust refit degenerated (non-positive slope)", n)
-    depth = _metric_from_inverse(r, a, b)
-    return _verdict(a, b, depth, _rel_errors(a * x + b, y), n, inlier_rel, max_residual,
+    return _verdict(a, b, MetricDepth.inverse(r, a, b), _rel_errors(a * x + b, y), n, inlier_rel, max_residual,
                     min_inlier_fraction)
 
 
@@ -276,17 +282,6 @@ def _consensus(a, b, x, y, tol):
                 n += 1
         counts[k] = n
     return counts
-
-
-@njit(cache=True, nogil=True)
-def _metric_from_inverse(r, a, b):
-    """Planar depth 1 / (a·r + b), NaN where that is not a finite positive number."""
-    out = np.empty(r.shape)
-    flat, src = out.reshape(-1), r.reshape(-1)
-    for i in range(src.size):
-        inv = a * np.float64(src[i]) + b
-        flat[i] = 1.0 / inv if np.isfinite(inv) and inv > 0 else np.nan
-    return out
 
 
 def _huber(x, y, a, b, tol: float, iterations: int = 10) -> tuple[float, float]:

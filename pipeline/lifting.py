@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit
 
 from .camera import Camera
+from .depth_map import MetricDepth
 from .finite import finite_rows
 
 MAX_FPS_CANDIDATES = 4096
@@ -171,8 +172,9 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     """Foreground pseudo points of the detection ``box`` (x1, y1, x2, y2; pixel centres inside
     it) from the frame's ``metric_depth`` (H, W; planar, m). ``background`` (H, W) is the site's
     background depth (NaN = sky: anything finite there is in front); without it only the depth
-    mode separates object from background. Never raises on bad input: empty result + reason."""
-    d = np.asarray(metric_depth, dtype=float)
+    mode separates object from background. ``metric_depth`` may be a ``MetricDepth``, which
+    converts only the box's window. Never raises on bad input: empty result + reason."""
+    d = MetricDepth.of(metric_depth)
     w, h = camera.size
     if d.shape != (h, w):
         return _empty(f"depth map {d.shape} does not match the camera's {(h, w)}")
@@ -189,7 +191,7 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     r0, r1 = max(0, math.ceil(y1)), min(h - 1, math.floor(y2))
     if c1 < c0 or r1 < r0:
         return _empty("box holds no pixel centre inside the image")
-    crop = d[r0:r1 + 1, c0:c1 + 1]
+    crop = d.window(r0, r1 + 1, c0, c1 + 1)
     b = bg[r0:r1 + 1, c0:c1 + 1] if bg is not None else crop
     rows, cols, n_depth = _foreground(crop, b, bg is not None, float(margin_abs), float(margin_rel))
     if n_depth == 0:

@@ -17,6 +17,7 @@ import numpy as np
 from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth, background_samples
 from .box3d import Box3D, fit_box, highest_point
 from .camera import Camera
+from .depth_map import MetricDepth
 from .finite import finite_or_none
 from .frame import Frame
 from .events import Level
@@ -456,7 +457,7 @@ class Perception:
         metric = None
         anchor_result = None
         if depth is not None:
-            metric = np.asarray(depth, dtype=np.float64)
+            metric = MetricDepth.of(np.asarray(depth, dtype=np.float64))
         elif inference.depth is not None:
             out = inference.depth
             anchor_result = anchor(out.values, self.background, [b.box for b in boxes],
@@ -464,7 +465,7 @@ class Perception:
                                    min_inlier_fraction=self.settings.min_anchor_inliers)
             timer.lap("anchor")
             if anchor_result.ok:
-                metric = anchor_result.metric_depth
+                metric = anchor_result.depth
             else:
                 faults.append("DEPTH_ANCHOR_FAILED")
         timer.reset()
@@ -549,7 +550,7 @@ class Perception:
         return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,
                           unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
 
-    def _objects(self, boxes: list[DetectionInput], metric: np.ndarray | None, residual: float,
+    def _objects(self, boxes: list[DetectionInput], metric: MetricDepth | None, residual: float,
                  oracle_depth: bool, on_wires: list[WireObject] = ()) -> list[ObjectResult]:
         """Every detection of the frame, and every object the wire watch found on a conductor:
         each object's cloud on its own, then all the clearance queries of the frame together
@@ -597,7 +598,7 @@ class Perception:
             res.unmeasured = res.gcdr.conflict
         return res
 
-    def _prepare_object(self, det: DetectionInput, metric: np.ndarray | None, residual: float,
+    def _prepare_object(self, det: DetectionInput, metric: MetricDepth | None, residual: float,
                         oracle_depth: bool = False, contact: tuple[np.ndarray, float] | None = None
                         ) -> tuple[ObjectResult, MeasureRequest | None, np.ndarray | None]:
         """One object up to its clearance query: (result so far, the query — None when it was

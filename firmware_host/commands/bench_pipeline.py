@@ -329,9 +329,12 @@ class _Baseline:
             model_ms = 0.0
         else:
             a = out.result.anchor
+            t0 = time.perf_counter()
+            # the whole map converted to metres: the unit converts only its boxes, the baseline lifts every pixel
             depth = a.metric_depth if a is not None and a.ok else None
+            convert_ms = 1000.0 * (time.perf_counter() - t0)
             self.source = "depth model, anchored"
-            model_ms = out.result.stage_ms.get("depth", 0.0) + out.result.stage_ms.get("anchor", 0.0)
+            model_ms = out.result.stage_ms.get("depth", 0.0) + out.result.stage_ms.get("anchor", 0.0) + convert_ms
         if depth is None or np.size(depth) != len(self.uv):
             self.skipped += 1
             return
