@@ -698,6 +698,9 @@ class SiteDistances:
         sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
         idxs = [finite_rows(p) for p in sets]
         qs = [p if len(i) == len(p) else p[i] for p, i in zip(sets, idxs)]
+        if self._columns is not None:
+            rows, d, p = self._arrays(qs)
+            return [self._report_arrays(q, i, r, dd, pp) for q, i, r, dd, pp in zip(qs, idxs, rows, d, p)]
         live = [g for g, i in enumerate(idxs) if i.size]
         done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in sets]
         if live:
@@ -727,20 +730,40 @@ class SiteDistances:
             raise ValueError("query_many_arrays needs every site element indexed (SiteDistances.indexed)")
         sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
         idxs = [finite_rows(p) for p in sets]
-        G, E = len(sets), len(self._elements)
+        return (idxs, *self._arrays([p if len(i) == len(p) else p[i] for p, i in zip(sets, idxs)]))
+
+    def _arrays(self, qs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``query_many_arrays``' figures for sets of finite points (every element indexed)."""
+        G, E = len(qs), len(self._elements)
         rows = np.full((G, E), -1, dtype=np.int64)
         d = np.full((G, E), math.inf)
         p = np.full((G, E, 3), math.nan)
-        live = np.array([g for g, i in enumerate(idxs) if i.size], dtype=np.intp)
+        live = np.array([g for g, q in enumerate(qs) if len(q)], dtype=np.intp)
         if live.size:
-            q = np.concatenate([sets[g] if len(idxs[g]) == len(sets[g]) else sets[g][idxs[g]] for g in live])
-            starts = np.cumsum([0] + [len(idxs[g]) for g in live[:-1]]).astype(np.intp)
+            q = np.concatenate([qs[g] for g in live])
+            starts = np.cumsum([0] + [len(qs[g]) for g in live[:-1]]).astype(np.intp)
             for index, cols in zip((self._wire_index, self._solid_index), self._columns):
                 if index is not None:
                     r, dd, pp = index[1].arrays(q, starts)
                     at = np.ix_(live, cols)
                     rows[at], d[at], p[at] = r, dd, pp
-        return idxs, rows, d, p
+        return rows, d, p
+
+    def _report_arrays(self, q: np.ndarray, idx: np.ndarray, rows: np.ndarray, d: np.ndarray,
+                       p: np.ndarray) -> DistanceReport:
+        """``_report`` from one set's row of ``_arrays``: the same figures, built from a few
+        array operations instead of some for each element."""
+        if idx.size == 0 or (rows < 0).any():
+            done = {eid: (int(k), float(x), pt.copy()) for (eid, _, _), k, x, pt in zip(self._elements, rows, d, p)
+                    if k >= 0}
+            return self._report(q, idx, done, fast=True)
+        obj = q[rows]
+        horizontal = np.hypot(p[:, 0] - obj[:, 0], p[:, 1] - obj[:, 1]).tolist()
+        vertical = (p[:, 2] - obj[:, 2]).tolist()
+        report = DistanceReport()
+        report.elements = [ElementDistance(eid, kind, dist, k, o, e, h, v) for (eid, kind, _), dist, k, o, e, h, v
+                           in zip(self._elements, d.tolist(), idx[rows].tolist(), obj, p, horizontal, vertical)]
+        return report
 
     def _query(self, points, fast: bool) -> DistanceReport:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
