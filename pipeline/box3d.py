@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .finite import finite_points
 
@@ -53,3 +54,31 @@ def highest_point(points: np.ndarray) -> np.ndarray | None:
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     p = finite_points(p)
     return None if len(p) == 0 else p[int(np.argmax(p[:, 2]))].copy()
+
+
+def footprint_centre(points: np.ndarray) -> tuple[float, float]:
+    """Median x and y of a cloud (N, 3), each over its non-NaN values (NaN when there are
+    none): ``np.nanmedian(points, axis=0)[:2]``, without numpy's per-call overhead, which
+    cost more than the medians themselves on a few hundred points an object."""
+    x, y = _median_xy(np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 3)))
+    return float(x), float(y)
+
+
+@njit(cache=True, nogil=True)
+def _median_xy(p):
+    out = np.empty(2)
+    buf = np.empty(p.shape[0])
+    for col in range(2):
+        n = 0
+        for i in range(p.shape[0]):
+            v = p[i, col]
+            if not np.isnan(v):
+                buf[n] = v
+                n += 1
+        if n == 0:
+            out[col] = np.nan
+            continue
+        vals = np.sort(buf[:n])
+        h = n // 2
+        out[col] = vals[h] if n % 2 == 1 else (vals[h - 1] + vals[h]) / 2.0
+    return out[0], out[1]
