@@ -15,6 +15,7 @@ polyline off any vertical plane, a solid of other shapes) keeps the exact search
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -22,11 +23,20 @@ from typing import Literal
 import numpy as np
 
 from pipeline.catenary import Catenary
-from pipeline.distance_kernels import solids_nearest, wires_nearest
+from pipeline.distance_kernels import fill_plane_bounds, solids_nearest, wires_nearest
 from pipeline.finite import finite_rows
 from pipeline.structures import KeepOut, Tower
 
 _BLOCK = 16
+# the conductors' in-plane bound grids (_ConductorIndex._plane_grids): cells of this size, this far
+# beyond the curves, at most this many cells a conductor (a longer or taller span gets larger cells)
+GRID_CELL_M = 0.5
+GRID_MARGIN_M = 20.0
+GRID_MAX_CELLS = 250_000
+# the grids of the last few conductor sets, by content: a process that loads the same site again
+# (a config reload, the tests) does not rebuild them (a few tenths of a second each)
+_PLANE_GRIDS: dict[bytes, tuple] = {}
+_PLANE_GRIDS_KEPT = 8
 _BOUND_ELEMS = 1 << 20
 
 ElementKind = Literal["conductor", "tower", "keepout"]
@@ -479,6 +489,7 @@ class _ConductorIndex:
         self.seg_zlo = np.minimum(self.seg_a[:, 2], z_next)
         self.seg_zhi = np.maximum(self.seg_a[:, 2], z_next)
         self._blocks()
+        self._plane_grids()
         ref = [bd if bd is not None else (None, None) for bd in bands]
         self.has_band = np.array([bd is not None for bd in bands])
         self.b_p1 = np.array([np.asarray(l.p1, float) if l is not None else np.zeros(3) for l, _ in ref])
@@ -514,6 +525,46 @@ class _ConductorIndex:
         self.block_slo, self.block_shi, self.block_zlo, self.block_zhi = (
             np.asarray(v, dtype=np.float64) for v in (slo, shi, zlo, zhi))
 
+    def _plane_grids(self) -> None:
+        """Per conductor, a grid over its vertical plane (span coordinate × height, GRID_MARGIN_M
+        beyond its curves) of lower bounds on the in-plane distance to its curves
+        (``fill_plane_bounds``): a point's offset from the plane in quadrature with its cell's bound
+        bounds its distance, so the search measures exactly only the points near the nearest."""
+        vz = np.ascontiguousarray(self.seg_a[:, 2])
+        key = hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes() for a in (
+            self.vs, vz, self.curve_start, self.curve_end, self.vend, self.block_start, self.block_end,
+            self.block_seg, np.array([GRID_CELL_M, GRID_MARGIN_M, GRID_MAX_CELLS], dtype=float)))).digest()
+        if key not in _PLANE_GRIDS:
+            _PLANE_GRIDS[key] = self._build_plane_grids(vz)
+            while len(_PLANE_GRIDS) > _PLANE_GRIDS_KEPT:
+                _PLANE_GRIDS.pop(next(iter(_PLANE_GRIDS)))
+        (self.g_s0, self.g_z0, self.g_ns, self.g_nz, self.g_off, self.g_cell, self.grid) = _PLANE_GRIDS[key]
+
+    def _build_plane_grids(self, vz: np.ndarray) -> tuple:
+        s0, z0, ns, nz, off, parts = [], [], [], [], [], []
+        spans = []
+        for c in range(self.C):
+            k0, k1 = int(self.curve_start[c]), int(self.curve_end[c])
+            lo_s, hi_s = self.smin[k0:k1].min() - GRID_MARGIN_M, self.smax[k0:k1].max() + GRID_MARGIN_M
+            lo_z, hi_z = self.zmin[k0:k1].min() - GRID_MARGIN_M, self.zmax[k0:k1].max() + GRID_MARGIN_M
+            spans.append((k0, k1, lo_s, lo_z, hi_s - lo_s, hi_z - lo_z))
+        cell = max([GRID_CELL_M] + [math.sqrt(ds * dz / GRID_MAX_CELLS) for *_, ds, dz in spans])
+        n = 0
+        for k0, k1, lo_s, lo_z, ds, dz in spans:
+            g = np.empty((max(int(math.ceil(ds / cell)), 1), max(int(math.ceil(dz / cell)), 1)), dtype=np.float32)
+            fill_plane_bounds(g, lo_s, lo_z, cell, k0, k1, self.vend, self.vs, vz, self.block_start,
+                              self.block_end, self.block_seg, self.block_slo, self.block_shi, self.block_zlo,
+                              self.block_zhi)
+            s0.append(lo_s)
+            z0.append(lo_z)
+            ns.append(g.shape[0])
+            nz.append(g.shape[1])
+            off.append(n)
+            parts.append(g.reshape(-1))
+            n += g.size
+        return (np.asarray(s0, dtype=np.float64), np.asarray(z0, dtype=np.float64),
+                *(np.asarray(v, dtype=np.int64) for v in (ns, nz, off)), float(cell), np.concatenate(parts))
+
     def query(self, q: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
         """Per conductor: (row, distance, closest point), the exact query's figures."""
         return self.query_many(q, np.zeros(1, dtype=np.int64))[0]
@@ -535,7 +586,8 @@ class _ConductorIndex:
                       self.seg_a, self.seg_ab, self.seg_ab2, self.seg_zlo, self.seg_zhi,
                       self.block_start, self.block_end, self.block_seg, self.block_slo, self.block_shi,
                       self.block_zlo, self.block_zhi, self.has_band, self.b_p1, self.b_u, self.b_span, self.b_C, self.b_s0,
-                      self.b_zlo, self.b_zhi, rows, d, p)
+                      self.b_zlo, self.b_zhi, self.g_s0, self.g_z0, self.g_ns, self.g_nz, self.g_off, self.g_cell,
+                      self.grid, rows, d, p)
         return rows, d, p
 
 

@@ -3,9 +3,10 @@
 An object's cloud is a few thousand points; in numpy the per-frame clearance queries cost
 about forty array passes each, and the count of calls, not the arithmetic, set the time. These
 loops measure each point against each element with branch and bound instead: a point goes on to
-a conductor's segments only if its bounding-box distance can beat the best found so far, the
-segments are passed over in blocks whose box cannot, and the scan along a curve stops where the
-gap along the span alone exceeds it. The distances are the exact ones (the same formulas as ``point_segment_distance``, ``band_distance`` and
+a conductor's segments only if a lower bound on its distance (from a grid of the conductor's
+plane built at start-up, or a bounding box) can beat the best found so far, the segments are
+passed over in blocks whose box cannot, and the scan along a curve stops where the gap along the
+span alone exceeds it. The distances are the exact ones (the same formulas as ``point_segment_distance``, ``band_distance`` and
 ``Prism.distance``); ties go to the first point in row order, as the exact search takes them.
 
 Compiled on first use and cached on disk (``NUMBA_CACHE_DIR``, else beside this file).
@@ -29,28 +30,139 @@ def _catenary_z(z1, C, s0, s):
 
 
 @njit(cache=True, nogil=True)
+def _curves_distance_2d(s, z, k0, k1, vend, vs, vz, block_start, block_end, block_seg, block_slo,
+                        block_shi, block_zlo, block_zhi):
+    """In-plane distance from (s, z) to the polylines k0 … k1 − 1 (vertices sorted along s, at
+    heights vz), scanned in the search's blocks: a block whose box is farther than the best so
+    far is passed over, and the scan stops where the gap along the span alone exceeds it."""
+    best2 = np.inf
+    for k in range(k0, k1):
+        lo, hi = block_start[k], block_end[k] - 1
+        jb = lo + np.searchsorted(block_slo[lo:hi + 1], s, side="right") - 1
+        jb = min(max(jb, lo), hi)
+        for direction in (1, -1):
+            b = jb if direction == 1 else jb - 1
+            while lo <= b <= hi:
+                gs = max(block_slo[b] - s, s - block_shi[b], 0.0)
+                if gs * gs > best2:
+                    break
+                gz = max(block_zlo[b] - z, z - block_zhi[b], 0.0)
+                if gs * gs + gz * gz <= best2:
+                    v_end = block_seg[b + 1] if b < hi else vend[k] - 1
+                    for v in range(block_seg[b], v_end):
+                        bs, bz = vs[v + 1] - vs[v], vz[v + 1] - vz[v]
+                        t = ((s - vs[v]) * bs + (z - vz[v]) * bz) / max(bs * bs + bz * bz, 1e-300)
+                        t = min(max(t, 0.0), 1.0)
+                        ds, dz = s - vs[v] - t * bs, z - vz[v] - t * bz
+                        best2 = min(best2, ds * ds + dz * dz)
+                b += direction
+    return math.sqrt(best2)
+
+
+@njit(cache=True, nogil=True)
+def fill_plane_bounds(out, s0, z0, cell, k0, k1, vend, vs, vz, block_start, block_end, block_seg,
+                      block_slo, block_shi, block_zlo, block_zhi):
+    """``out[i, j]``: a lower bound on the in-plane distance from any point of the cell
+    [s0 + i·cell, s0 + (i + 1)·cell) × [z0 + j·cell, …) to the polylines k0 … k1 − 1: the
+    distance from its centre less half its diagonal (and a little for rounding), never more
+    than the float32 it is stored in."""
+    ns, nz = out.shape
+    half = 0.5 * cell * math.sqrt(2.0)
+    for i in range(ns):
+        for j in range(nz):
+            d = _curves_distance_2d(s0 + (i + 0.5) * cell, z0 + (j + 0.5) * cell, k0, k1, vend, vs, vz,
+                                    block_start, block_end, block_seg, block_slo, block_shi, block_zlo, block_zhi)
+            lb = max(d - half - 1e-9 * (1.0 + d), 0.0)
+            f = np.float32(lb)
+            if f > lb:
+                f = np.nextafter(f, np.float32(0.0))
+            out[i, j] = f
+
+
+@njit(cache=True, nogil=True)
+def _point_nearest(px, py, pz, s, wl2, cut, k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a, seg_ab,
+                   seg_ab2, seg_zlo, seg_zhi, block_start, block_end, block_seg, block_slo, block_shi,
+                   block_zlo, block_zhi):
+    """One point's nearest segment of curves k0 … k1 − 1 among those that can come within
+    √cut: (squared distance, curve, segment, parameter); curve −1 when none can. Ties go to the
+    lowest curve, then segment."""
+    pbest2, pcurve, pseg, pt = np.inf, -1, -1, 0.0
+    for k in range(k0, k1):
+        sg = max(smin[k] - s, s - smax[k], 0.0)
+        zg = max(zmin[k] - pz, pz - zmax[k], 0.0)
+        if sg * sg + wl2 + zg * zg > cut:
+            continue
+        lo, hi = block_start[k], block_end[k] - 1          # blocks lo..hi
+        jb = lo + np.searchsorted(block_slo[lo:hi + 1], s, side="right") - 1
+        jb = min(max(jb, lo), hi)
+        for direction in (1, -1):
+            b = jb if direction == 1 else jb - 1
+            while lo <= b <= hi:
+                sg = max(block_slo[b] - s, s - block_shi[b], 0.0)
+                if sg * sg + wl2 > cut:
+                    break
+                zg = max(block_zlo[b] - pz, pz - block_zhi[b], 0.0)
+                if sg * sg + wl2 + zg * zg <= cut:
+                    v_end = block_seg[b + 1] if b < hi else vend[k] - 1
+                    for v in range(block_seg[b], v_end):
+                        sg = max(vs[v] - s, s - vs[v + 1], 0.0)
+                        zg = max(seg_zlo[v] - pz, pz - seg_zhi[v], 0.0)
+                        if sg * sg + wl2 + zg * zg > cut:
+                            continue
+                        ax, ay, az = px - seg_a[v, 0], py - seg_a[v, 1], pz - seg_a[v, 2]
+                        bx, by, bz = seg_ab[v, 0], seg_ab[v, 1], seg_ab[v, 2]
+                        t = (ax * bx + ay * by + az * bz) / seg_ab2[v]
+                        t = min(max(t, 0.0), 1.0)
+                        ax -= t * bx
+                        ay -= t * by
+                        az -= t * bz
+                        d2 = ax * ax + ay * ay + az * az
+                        if d2 < pbest2 or (d2 == pbest2 and (k, v) < (pcurve, pseg)):
+                            pbest2, pcurve, pseg, pt = d2, k, v, t
+                            cut = min(cut, pbest2 * (1.0 + _REL) + _ABS)
+                b += direction
+    return pbest2, pcurve, pseg, pt
+
+
+@njit(cache=True, nogil=True)
 def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin, smax, zmin, zmax,
                   vstart, vend, vs, seg_a, seg_ab, seg_ab2, seg_zlo, seg_zhi,
                   block_start, block_end, block_seg, block_slo, block_shi, block_zlo, block_zhi,
                   has_band, b_p1, b_u, b_span, b_C, b_s0, b_zlo, b_zhi,
+                  g_s0, g_z0, g_ns, g_nz, g_off, g_cell, grid,
                   out_row, out_d, out_p):
     """Per group g (rows starts[g]:ends[g] of q) and conductor c: the nearest point's row (in
     the group), its distance and the conductor's closest point, over the conductor's polylines
     (segments v → v + 1 of each curve's vertices, sorted along the span coordinate vs) and its
     envelope sheet where it has one. Row −1 where the group had no point.
 
-    A curve's segments are scanned in blocks (curve k's blocks block_start[k]:block_end[k], block
-    b's first segment block_seg[b], its span and height ranges): a block whose box cannot beat
-    the best so far is passed over whole, and the scan stops at the first block that the gap
-    along the span alone rules out."""
+    Two passes over a group's points. The first measures the sheet and gives each point a
+    lower bound on its distance to the polylines: its offset from their plane, beyond their
+    own, in quadrature with the in-plane bound of its cell of conductor c's start-up grid
+    (``fill_plane_bounds``: cells of g_cell metres from (g_s0[c], g_z0[c]), g_ns[c] × g_nz[c]
+    of them at grid[g_off[c]:]), or of the curves' bounding boxes off the grid. The point with
+    the least bound is measured exactly; the second pass measures, in row order, only the
+    points whose bound does not exceed the best so far, that distance and the sheet's.
+
+    A point's polylines are scanned in blocks (curve k's blocks block_start[k]:block_end[k],
+    block b's first segment block_seg[b], its span and height ranges): a block whose box cannot
+    beat the best so far is passed over whole, and the scan stops at the first block that the
+    gap along the span alone rules out."""
     G = starts.shape[0]
     C = origin.shape[0]
+    n_max = 0
+    for g in range(G):
+        n_max = max(n_max, ends[g] - starts[g])
+    S = np.empty(n_max)
+    W2 = np.empty(n_max)
+    LB = np.empty(n_max)
+    inv_cell = 1.0 / g_cell
     for g in range(G):
         for c in range(C):
-            best2 = np.inf
-            brow, bseg, bt = -1, -1, 0.0
-            band_d, band_row, band_s = np.inf, -1, 0.0
             ux, uy = u[c, 0], u[c, 1]
+            k0, k1 = curve_start[c], curve_end[c]
+            band_d, band_row, band_s = np.inf, -1, 0.0
+            lb_min, seed_row = np.inf, -1
             for i in range(starts[g], ends[g]):
                 px, py, pz = q[i, 0], q[i, 1], q[i, 2]
                 if has_band[c]:
@@ -62,53 +174,49 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                             if (pz >= _catenary_z(b_p1[c, 2], b_C[c, 0], b_s0[c, 0], sb)
                                     and pz <= _catenary_z(b_p1[c, 2], b_C[c, 1], b_s0[c, 1], sb)):
                                 band_d, band_row, band_s = ob, i, sb
-                cut = best2
-                if band_d < np.inf:
-                    bb = band_d * (1.0 + _REL)
-                    cut = min(cut, bb * bb)
-                cut = cut * (1.0 + _REL) + _ABS
                 rx, ry = px - origin[c, 0], py - origin[c, 1]
                 s = rx * ux + ry * uy
                 wl = max(abs(rx * -uy + ry * ux) - woff[c], 0.0)
-                wl2 = wl * wl
-                if wl2 > cut:
+                fi = (s - g_s0[c]) * inv_cell
+                fj = (pz - g_z0[c]) * inv_cell
+                if fi >= 0.0 and fj >= 0.0 and fi < g_ns[c] and fj < g_nz[c]:
+                    gd = np.float64(grid[g_off[c] + int(fi) * g_nz[c] + int(fj)])
+                    lb = gd * gd
+                else:
+                    lb = np.inf
+                    for k in range(k0, k1):
+                        sg = max(smin[k] - s, s - smax[k], 0.0)
+                        zg = max(zmin[k] - pz, pz - zmax[k], 0.0)
+                        lb = min(lb, sg * sg + zg * zg)
+                j = i - starts[g]
+                S[j] = s
+                W2[j] = wl * wl
+                LB[j] = lb + wl * wl
+                if LB[j] < lb_min:
+                    lb_min, seed_row = LB[j], i
+            cut0 = np.inf
+            if band_d < np.inf:
+                bb = band_d * (1.0 + _REL)
+                cut0 = bb * bb
+            if seed_row >= 0:
+                j = seed_row - starts[g]
+                seed = _point_nearest(q[seed_row, 0], q[seed_row, 1], q[seed_row, 2], S[j], W2[j], np.inf,
+                                      k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a, seg_ab, seg_ab2,
+                                      seg_zlo, seg_zhi, block_start, block_end, block_seg, block_slo,
+                                      block_shi, block_zlo, block_zhi)[0]
+                cut0 = min(cut0, seed)
+            best2 = np.inf
+            brow, bseg, bt = -1, -1, 0.0
+            for i in range(starts[g], ends[g]):
+                j = i - starts[g]
+                cut = min(best2, cut0) * (1.0 + _REL) + _ABS
+                if LB[j] > cut:
                     continue
-                # this point's nearest segment (ties to the lowest curve, then segment)
-                pbest2, pcurve, pseg, pt = np.inf, -1, -1, 0.0
-                for k in range(curve_start[c], curve_end[c]):
-                    sg = max(smin[k] - s, s - smax[k], 0.0)
-                    zg = max(zmin[k] - pz, pz - zmax[k], 0.0)
-                    if sg * sg + wl2 + zg * zg > cut:
-                        continue
-                    lo, hi = block_start[k], block_end[k] - 1          # blocks lo..hi
-                    jb = lo + np.searchsorted(block_slo[lo:hi + 1], s, side="right") - 1
-                    jb = min(max(jb, lo), hi)
-                    for direction in (1, -1):
-                        b = jb if direction == 1 else jb - 1
-                        while lo <= b <= hi:
-                            sg = max(block_slo[b] - s, s - block_shi[b], 0.0)
-                            if sg * sg + wl2 > cut:
-                                break
-                            zg = max(block_zlo[b] - pz, pz - block_zhi[b], 0.0)
-                            if sg * sg + wl2 + zg * zg <= cut:
-                                v_end = block_seg[b + 1] if b < hi else vend[k] - 1
-                                for v in range(block_seg[b], v_end):
-                                    sg = max(vs[v] - s, s - vs[v + 1], 0.0)
-                                    zg = max(seg_zlo[v] - pz, pz - seg_zhi[v], 0.0)
-                                    if sg * sg + wl2 + zg * zg > cut:
-                                        continue
-                                    ax, ay, az = px - seg_a[v, 0], py - seg_a[v, 1], pz - seg_a[v, 2]
-                                    bx, by, bz = seg_ab[v, 0], seg_ab[v, 1], seg_ab[v, 2]
-                                    t = (ax * bx + ay * by + az * bz) / seg_ab2[v]
-                                    t = min(max(t, 0.0), 1.0)
-                                    ax -= t * bx
-                                    ay -= t * by
-                                    az -= t * bz
-                                    d2 = ax * ax + ay * ay + az * az
-                                    if d2 < pbest2 or (d2 == pbest2 and (k, v) < (pcurve, pseg)):
-                                        pbest2, pcurve, pseg, pt = d2, k, v, t
-                                        cut = min(cut, pbest2 * (1.0 + _REL) + _ABS)
-                            b += direction
+                pbest2, pcurve, pseg, pt = _point_nearest(q[i, 0], q[i, 1], q[i, 2], S[j], W2[j], cut,
+                                                          k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a,
+                                                          seg_ab, seg_ab2, seg_zlo, seg_zhi, block_start,
+                                                          block_end, block_seg, block_slo, block_shi,
+                                                          block_zlo, block_zhi)
                 if pcurve >= 0 and pbest2 < best2:
                     best2, brow, bseg, bt = pbest2, i, pseg, pt
             d = math.sqrt(best2) if brow >= 0 else np.inf

@@ -522,3 +522,31 @@ def test_curves_inside_the_sag_envelope_add_nothing_beside_its_sheet(name):
             a = five.query_exact(chunk).elements
             b = site.distances.query_exact(chunk).elements
             assert [e.distance for e in b] == pytest.approx([e.distance for e in a], abs=1e-9)
+
+
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_plane_grid_never_exceeds_the_in_plane_distance_of_any_point_of_its_cell(site_file):
+    """The conductors' start-up grid (issue 14): each cell's value bounds from below the
+    in-plane distance to the conductor's curves of every point in the cell, measured here by
+    brute force over every segment; and it is tight to within the cell's diagonal, or it would
+    prune nothing."""
+    site = load_site_text((SITES / site_file).read_text(), site_file)
+    idx = site.distances._wire_index[1]
+    vz = idx.seg_a[:, 2]
+    rng = np.random.default_rng(7)
+    for c in range(idx.C):
+        segs = [(idx.vs[v], vz[v], idx.vs[v + 1], vz[v + 1])
+                for k in range(idx.curve_start[c], idx.curve_end[c]) for v in range(idx.vstart[k], idx.vend[k] - 1)]
+        a = np.array([[s0, z0] for s0, z0, _, _ in segs])
+        b = np.array([[s1, z1] for _, _, s1, z1 in segs])
+        ns, nz = int(idx.g_ns[c]), int(idx.g_nz[c])
+        grid = idx.grid[idx.g_off[c]:idx.g_off[c] + ns * nz].reshape(ns, nz).astype(float)
+        cells = rng.integers(0, [ns, nz], size=(3000, 2))
+        pts = np.column_stack([idx.g_s0[c], idx.g_z0[c]]) + (cells + rng.uniform(0, 1, (3000, 2))) * idx.g_cell
+        ab = b - a
+        r = pts[:, None, :] - a[None]
+        t = np.clip(np.einsum("nmk,mk->nm", r, ab) / np.einsum("mk,mk->m", ab, ab), 0, 1)
+        d = np.linalg.norm(r - t[..., None] * ab, axis=-1).min(axis=1)
+        bound = grid[cells[:, 0], cells[:, 1]]
+        assert (bound <= d).all(), (c, float((bound - d).max()))
+        assert (d - bound).max() <= 2 * math.sqrt(2) * idx.g_cell + 1e-6
