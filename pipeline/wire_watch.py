@@ -177,8 +177,11 @@ class WireWatch:
         c = self.corridor
         if len(c) == 0 or tuple(image.shape[1::-1]) != c.size:
             return []          # nothing to watch, or not a frame of this camera (a test's stand-in)
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        values = grey[c.rows, c.cols].astype(np.float32)
+        # only the corridor's bounding window is converted to grey: a seventh of the frame here
+        c0, r0, c1, r1 = c.bounds
+        window = image[r0:r1, c0:c1]
+        grey = window if window.ndim == 2 else cv2.cvtColor(window, cv2.COLOR_BGR2GRAY)
+        values = grey[c.rows - r0, c.cols - c0].astype(np.float32)
         if self.background is None:
             self._learn_from(t, values)
             return []

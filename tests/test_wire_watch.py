@@ -197,3 +197,19 @@ def test_a_frame_of_another_size_is_not_watched_and_does_not_fail(corridor):
     watch = WireWatch(corridor)
     assert watch.update(0.0, np.zeros((8, 8, 3), np.uint8)) == []
     assert watch.background is None          # it learnt nothing from it either
+
+
+def test_a_colour_frame_is_read_as_its_grey_conversion(corridor):
+    """Only the corridor's window of a colour frame is converted to grey; the watch must read
+    the values a conversion of the whole frame gives at every corridor pixel."""
+    import cv2
+
+    rng = np.random.default_rng(11)
+    w, h = corridor.size
+    frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(3)]
+    colour, grey = WireWatch(corridor), WireWatch(corridor)
+    for k, img in enumerate(frames):
+        colour.update(0.1 * k, img)
+        grey.update(0.1 * k, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+        np.testing.assert_array_equal(colour.background, grey.background)
+        np.testing.assert_array_equal(colour.deviation, grey.deviation)
