@@ -797,7 +797,7 @@ class SiteDistances:
             for index, cols in zip((self._wire_index, self._solid_index), self._columns):
                 if index is not None:
                     r, dd, pp = index[1].arrays(q, starts)
-                    at = np.ix_(live, cols)
+                    at = (slice(None), cols) if live.size == G else np.ix_(live, cols)
                     rows[at], d[at], p[at] = r, dd, pp
         return rows, d, p
 

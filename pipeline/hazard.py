@@ -6,6 +6,7 @@ how much the distance changes; alarms use d_low = d − k·σ, which errs toward
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -287,6 +288,6 @@ def _squared_distances(pts: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 
 def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan")) -> ElementClearance:
-    d_low = max(e.distance - k_sigma * sigma, 0.0) if np.isfinite(sigma) else (0.0 if np.isfinite(e.distance) else np.inf)
+    d_low = max(e.distance - k_sigma * sigma, 0.0) if math.isfinite(sigma) else (0.0 if math.isfinite(e.distance) else math.inf)
     return ElementClearance(e.element_id, e.kind, e.distance, sigma, d_low, e.point_object,
                             e.point_element, e.horizontal, e.vertical, nominal_m)
