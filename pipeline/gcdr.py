@@ -294,8 +294,9 @@ def ground_contacts(boxes, camera: Camera, ground, ground_sigma_m: float = GROUN
     """Per box, what ``ground_cue`` reads from the ground model: the planar depths where the rays
     through the box's bottom centre (½ px above its bottom edge, at it, ½ px below) meet
     ``ground``, and the depth at the contact were the ground ``ground_sigma_m`` lower. One ray
-    cast for a frame's boxes, the same figures as one box at a time: three rays a box cost more
-    in numpy calls than in arithmetic. None per box without a ground model; a box that is not four
+    cast for a frame's boxes: three rays a box cost more in numpy calls than in arithmetic. On a
+    plane the figures are one box at a time's; on a DEM (``HeightmapGround``) the rays are
+    bisected together until all are within its 0.5 mm, so a hit may move by up to that. None per box without a ground model; a box that is not four
     numbers casts NaN rays (``ground_cue`` refuses it by ``check_box`` before reading them)."""
     if ground is None or len(boxes) == 0:
         return [None] * len(boxes)
