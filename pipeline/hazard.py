@@ -236,11 +236,31 @@ def _candidates(pts: np.ndarray, base: DistanceReport, reach_m: float, limit: in
         return pts[np.zeros(len(pts), dtype=bool)]
     # one pass from every distinct nearest point (elements often share one)
     at = np.asarray(at, dtype=np.int64)
-    mask = _near_mask(np.ascontiguousarray(pts, dtype=np.float64), at, float(reach_m) * float(reach_m), int(limit))
-    if not nearest_first:
-        return pts[mask]
-    mask[at] = False
-    return np.concatenate([pts[at], pts[mask]])
+    p = np.ascontiguousarray(pts, dtype=np.float64)
+    return _gather(p, at, _near_mask(p, at, float(reach_m) * float(reach_m), int(limit)), bool(nearest_first))
+
+
+@njit(cache=True, nogil=True)
+def _gather(pts, at, mask, nearest_first):
+    """``pts[mask]``; with ``nearest_first`` the rows ``at`` (sorted, in ``mask``) first, then
+    the rest of the mask, each in row order. One compiled copy instead of three numpy calls."""
+    n = 0
+    for i in range(mask.shape[0]):
+        n += mask[i]
+    out = np.empty((n, 3))
+    k = 0
+    if nearest_first:
+        for r in range(at.shape[0]):
+            mask[at[r]] = False
+            for j in range(3):
+                out[k, j] = pts[at[r], j]
+            k += 1
+    for i in range(pts.shape[0]):
+        if mask[i]:
+            for j in range(3):
+                out[k, j] = pts[i, j]
+            k += 1
+    return out
 
 
 @njit(cache=True, nogil=True)
