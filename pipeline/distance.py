@@ -530,17 +530,17 @@ class _ConductorIndex:
         beyond its curves) of lower bounds on the in-plane distance to its curves
         (``fill_plane_bounds``): a point's offset from the plane in quadrature with its cell's bound
         bounds its distance, so the search measures exactly only the points near the nearest."""
-        vz = np.ascontiguousarray(self.seg_a[:, 2])
         key = hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes() for a in (
-            self.vs, vz, self.curve_start, self.curve_end, self.vend, self.block_start, self.block_end,
-            self.block_seg, np.array([GRID_CELL_M, GRID_MARGIN_M, GRID_MAX_CELLS], dtype=float)))).digest()
+            self.origin, self.u, self.woff, self.vs, self.seg_a, self.curve_start, self.curve_end, self.vend,
+            self.block_start, self.block_end, self.block_seg,
+            np.array([GRID_CELL_M, GRID_MARGIN_M, GRID_MAX_CELLS], dtype=float)))).digest()
         if key not in _PLANE_GRIDS:
-            _PLANE_GRIDS[key] = self._build_plane_grids(vz)
+            _PLANE_GRIDS[key] = self._build_plane_grids()
             while len(_PLANE_GRIDS) > _PLANE_GRIDS_KEPT:
                 _PLANE_GRIDS.pop(next(iter(_PLANE_GRIDS)))
         (self.g_s0, self.g_z0, self.g_ns, self.g_nz, self.g_off, self.g_cell, self.grid) = _PLANE_GRIDS[key]
 
-    def _build_plane_grids(self, vz: np.ndarray) -> tuple:
+    def _build_plane_grids(self) -> tuple:
         s0, z0, ns, nz, off, parts = [], [], [], [], [], []
         spans = []
         for c in range(self.C):
@@ -550,9 +550,11 @@ class _ConductorIndex:
             spans.append((k0, k1, lo_s, lo_z, hi_s - lo_s, hi_z - lo_z))
         cell = max([GRID_CELL_M] + [math.sqrt(ds * dz / GRID_MAX_CELLS) for *_, ds, dz in spans])
         n = 0
-        for k0, k1, lo_s, lo_z, ds, dz in spans:
+        for c, (k0, k1, lo_s, lo_z, ds, dz) in enumerate(spans):
             g = np.empty((max(int(math.ceil(ds / cell)), 1), max(int(math.ceil(dz / cell)), 1)), dtype=np.float32)
-            fill_plane_bounds(g, lo_s, lo_z, cell, k0, k1, self.vend, self.vs, vz, self.block_start,
+            fill_plane_bounds(g, lo_s, lo_z, cell, self.origin[c], self.u[c], float(self.woff[c]), k0, k1,
+                              self.smin, self.smax, self.zmin, self.zmax, self.vend, self.vs, self.seg_a,
+                              self.seg_ab, self.seg_ab2, self.seg_zlo, self.seg_zhi, self.block_start,
                               self.block_end, self.block_seg, self.block_slo, self.block_shi, self.block_zlo,
                               self.block_zhi)
             s0.append(lo_s)

@@ -30,56 +30,6 @@ def _catenary_z(z1, C, s0, s):
 
 
 @njit(cache=True, nogil=True)
-def _curves_distance_2d(s, z, k0, k1, vend, vs, vz, block_start, block_end, block_seg, block_slo,
-                        block_shi, block_zlo, block_zhi):
-    """In-plane distance from (s, z) to the polylines k0 … k1 − 1 (vertices sorted along s, at
-    heights vz), scanned in the search's blocks: a block whose box is farther than the best so
-    far is passed over, and the scan stops where the gap along the span alone exceeds it."""
-    best2 = np.inf
-    for k in range(k0, k1):
-        lo, hi = block_start[k], block_end[k] - 1
-        jb = lo + np.searchsorted(block_slo[lo:hi + 1], s, side="right") - 1
-        jb = min(max(jb, lo), hi)
-        for direction in (1, -1):
-            b = jb if direction == 1 else jb - 1
-            while lo <= b <= hi:
-                gs = max(block_slo[b] - s, s - block_shi[b], 0.0)
-                if gs * gs > best2:
-                    break
-                gz = max(block_zlo[b] - z, z - block_zhi[b], 0.0)
-                if gs * gs + gz * gz <= best2:
-                    v_end = block_seg[b + 1] if b < hi else vend[k] - 1
-                    for v in range(block_seg[b], v_end):
-                        bs, bz = vs[v + 1] - vs[v], vz[v + 1] - vz[v]
-                        t = ((s - vs[v]) * bs + (z - vz[v]) * bz) / max(bs * bs + bz * bz, 1e-300)
-                        t = min(max(t, 0.0), 1.0)
-                        ds, dz = s - vs[v] - t * bs, z - vz[v] - t * bz
-                        best2 = min(best2, ds * ds + dz * dz)
-                b += direction
-    return math.sqrt(best2)
-
-
-@njit(cache=True, nogil=True)
-def fill_plane_bounds(out, s0, z0, cell, k0, k1, vend, vs, vz, block_start, block_end, block_seg,
-                      block_slo, block_shi, block_zlo, block_zhi):
-    """``out[i, j]``: a lower bound on the in-plane distance from any point of the cell
-    [s0 + i·cell, s0 + (i + 1)·cell) × [z0 + j·cell, …) to the polylines k0 … k1 − 1: the
-    distance from its centre less half its diagonal (and a little for rounding), never more
-    than the float32 it is stored in."""
-    ns, nz = out.shape
-    half = 0.5 * cell * math.sqrt(2.0)
-    for i in range(ns):
-        for j in range(nz):
-            d = _curves_distance_2d(s0 + (i + 0.5) * cell, z0 + (j + 0.5) * cell, k0, k1, vend, vs, vz,
-                                    block_start, block_end, block_seg, block_slo, block_shi, block_zlo, block_zhi)
-            lb = max(d - half - 1e-9 * (1.0 + d), 0.0)
-            f = np.float32(lb)
-            if f > lb:
-                f = np.nextafter(f, np.float32(0.0))
-            out[i, j] = f
-
-
-@njit(cache=True, nogil=True)
 def _point_nearest(px, py, pz, s, wl2, cut, k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a, seg_ab,
                    seg_ab2, seg_zlo, seg_zhi, block_start, block_end, block_seg, block_slo, block_shi,
                    block_zlo, block_zhi):
@@ -122,6 +72,33 @@ def _point_nearest(px, py, pz, s, wl2, cut, k0, k1, smin, smax, zmin, zmax, vend
                             cut = min(cut, pbest2 * (1.0 + _REL) + _ABS)
                 b += direction
     return pbest2, pcurve, pseg, pt
+
+
+@njit(cache=True, nogil=True)
+def fill_plane_bounds(out, s0, z0, cell, origin, u, woff, k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a,
+                      seg_ab, seg_ab2, seg_zlo, seg_zhi, block_start, block_end, block_seg, block_slo,
+                      block_shi, block_zlo, block_zhi):
+    """``out[i, j]``: a lower bound on the in-plane distance from any point of the cell
+    [s0 + i·cell, s0 + (i + 1)·cell) × [z0 + j·cell, …) to the polylines k0 … k1 − 1 of the
+    conductor whose plane runs from ``origin`` along ``u``: the search's distance from the cell's
+    centre on the plane, less the vertices' largest offset from it (``woff``) and half the cell's
+    diagonal (and a little for rounding), never more than the float32 it is stored in."""
+    ns, nz = out.shape
+    half = 0.5 * cell * math.sqrt(2.0)
+    for i in range(ns):
+        s = s0 + (i + 0.5) * cell
+        px, py = origin[0] + s * u[0], origin[1] + s * u[1]
+        for j in range(nz):
+            z = z0 + (j + 0.5) * cell
+            d2 = _point_nearest(px, py, z, s, 0.0, np.inf, k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a,
+                                seg_ab, seg_ab2, seg_zlo, seg_zhi, block_start, block_end, block_seg,
+                                block_slo, block_shi, block_zlo, block_zhi)[0]
+            d = math.sqrt(d2)
+            lb = max(d - woff - half - 1e-9 * (1.0 + d), 0.0)
+            f = np.float32(lb)
+            if f > lb:
+                f = np.nextafter(f, np.float32(0.0))
+            out[i, j] = f
 
 
 @njit(cache=True, nogil=True)

@@ -138,6 +138,8 @@ class WireCorridor:
             self.bounds = (int(self.cols.min()), int(self.rows.min()), int(self.cols.max()) + 1, int(self.rows.max()) + 1)
         else:
             self.bounds = (0, 0, 0, 0)
+        # the pixels inside the bounding window, which is all of a frame the watch converts to grey
+        self.window_rows, self.window_cols = self.rows - self.bounds[1], self.cols - self.bounds[0]
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -181,7 +183,7 @@ class WireWatch:
         c0, r0, c1, r1 = c.bounds
         window = image[r0:r1, c0:c1]
         grey = window if window.ndim == 2 else cv2.cvtColor(window, cv2.COLOR_BGR2GRAY)
-        values = grey[c.rows - r0, c.cols - c0].astype(np.float32)
+        values = grey[c.window_rows, c.window_cols].astype(np.float32)
         if self.background is None:
             self._learn_from(t, values)
             return []
