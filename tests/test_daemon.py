@@ -113,14 +113,23 @@ def test_missing_site_file_is_named(tmp_path, short_recording):
     assert p.returncode == 2 and "nowhere.toml" in err and "not found" in err
 
 
+def accepts(port: int) -> bool:
+    """Whether something listens on 127.0.0.1:``port`` (the unit's Modbus server once it runs)."""
+    import socket
+
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
 def test_sigterm_stops_cleanly_and_keeps_events(tmp_path, short_recording):
-    cfg = unit_toml(tmp_path, short_recording, realtime=True, mport=free_port())
+    mport = free_port()
+    cfg = unit_toml(tmp_path, short_recording, realtime=True, mport=mport)
     p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth")
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not (tmp_path / "state" / "outbox.sqlite").exists():
-            time.sleep(0.1)
-        time.sleep(2.0)
+    try:   # running: its links are up, whatever start-up cost on this machine
+        assert wait_for(lambda: p.poll() is not None or accepts(mport), 90, step=0.1)
+        assert p.poll() is None
+        time.sleep(1.0)
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         p.wait(timeout=10)
@@ -131,6 +140,24 @@ def test_sigterm_stops_cleanly_and_keeps_events(tmp_path, short_recording):
             p.kill()
     _, err = p.communicate()
     assert "unit stopped" in err
+
+
+def test_sigterm_during_start_up_stops_cleanly(tmp_path, short_recording):
+    """A SIGTERM while the unit is still being built (the outbox is made before the site's
+    distance grids and the links) is a clean stop, not a kill by the default handler."""
+    mport = free_port()
+    cfg = unit_toml(tmp_path, short_recording, realtime=True, mport=mport)
+    p = towerwatch("run", "--config", str(cfg), "--oracle-boxes", "--oracle-depth")
+    try:
+        assert wait_for(lambda: p.poll() is not None or (tmp_path / "state" / "outbox.sqlite").exists(), 60)
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=60)
+        assert p.returncode == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    _, err = p.communicate()
+    assert "unit stopped" in err and "Traceback" not in err
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ import argparse
 import logging
 import signal
 import sys
+import threading
 
 from comms.config_store import ConfigStore
 from firmware_host.commands.config import DEFAULT_CONFIG
@@ -27,19 +28,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the handlers go in before anything is built: start-up (models, the site's distance grids,
+    # a cold compile cache) takes seconds, and a SIGTERM then must stop the unit as cleanly as one
+    # while it runs, not kill it half-built
+    stop_event = threading.Event()
+
+    def stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        stop_event.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     try:
         store = ConfigStore(args.config, state_dir=args.state_dir)
         daemon = Daemon(store, source_uri=args.source, fast=args.fast, oracle_boxes=args.oracle_boxes,
-                        oracle_depth=args.oracle_depth)
+                        oracle_depth=args.oracle_depth, stop_event=stop_event)
     except (ConfigError, ValueError, OSError) as exc:
         print(f"towerwatch run: {exc}", file=sys.stderr)
         return 2
     daemon.exit_at_end = args.exit_at_end
-
-    def stop(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        daemon.stop_event.set()
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
     return daemon.run()

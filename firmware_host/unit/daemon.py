@@ -60,7 +60,8 @@ class Daemon:
     def __init__(self, store: ConfigStore, *, source_uri: str | None = None, fast: bool = False,
                  oracle_boxes: bool = False, oracle_depth: bool = False,
                  dai_factory: Callable[[], Any] | None = None,
-                 notify: Callable[..., bool] = sdnotify.notify, overlap: bool | None = None):
+                 notify: Callable[..., bool] = sdnotify.notify, overlap: bool | None = None,
+                 stop_event: threading.Event | None = None):
         self.store = store
         self.notify = notify
         cfg = store.config
@@ -90,7 +91,7 @@ class Daemon:
         self.bus = Bus(self.links, self.outbox, state_source=self.state)
         self.services = Services(store, self.outbox)
         self.watchdog = sdnotify.Watchdog()
-        self.stop_event = threading.Event()
+        self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.faults: set[str] = set()
         self._last: dict[str, Any] = {"unit_level": Level.NONE, "nearest": None, "track_count": 0}
         self._last_event: tuple[int | None, float | None] = (None, None)
