@@ -119,7 +119,9 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
     (``fill_plane_bounds``: cells of g_cell metres from (g_s0[c], g_z0[c]), g_ns[c] × g_nz[c]
     of them at grid[g_off[c]:]), or of the curves' bounding boxes off the grid. The point with
     the least bound is measured exactly; the second pass measures, in row order, only the
-    points whose bound does not exceed the best so far, that distance and the sheet's.
+    points whose bound does not exceed the best so far, that distance and the sheet's, nor a
+    tighter one taken then: the cell centre's distance less the point's own distance to the
+    centre (the in-plane distance is 1-Lipschitz) instead of the cell's half-diagonal.
 
     A point's polylines are scanned in blocks (curve k's blocks block_start[k]:block_end[k],
     block b's first segment block_seg[b], its span and height ranges): a block whose box cannot
@@ -134,6 +136,7 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
     W2 = np.empty(n_max)
     LB = np.empty(n_max)
     inv_cell = 1.0 / g_cell
+    half = 0.5 * g_cell * math.sqrt(2.0)
     for g in range(G):
         for c in range(C):
             ux, uy = u[c, 0], u[c, 1]
@@ -189,6 +192,20 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                 cut = min(best2, cut0) * (1.0 + _REL) + _ABS
                 if LB[j] > cut:
                     continue
+                # a tighter bound before the exact search: from the cell centre's distance less
+                # the point's own distance to the centre, not the cell's half-diagonal (a cell
+                # whose bound was clamped at 0 says nothing of its centre)
+                pz = q[i, 2]
+                fi = (S[j] - g_s0[c]) * inv_cell
+                fj = (pz - g_z0[c]) * inv_cell
+                if fi >= 0.0 and fj >= 0.0 and fi < g_ns[c] and fj < g_nz[c]:
+                    ci, cj = int(fi), int(fj)
+                    gd = np.float64(grid[g_off[c] + ci * g_nz[c] + cj])
+                    if gd > 0.0:
+                        off = math.hypot(S[j] - (g_s0[c] + (ci + 0.5) * g_cell), pz - (g_z0[c] + (cj + 0.5) * g_cell))
+                        li = max(gd + half - off - 1e-9 * (1.0 + gd), 0.0)
+                        if li * li + W2[j] > cut:
+                            continue
                 pbest2, pcurve, pseg, pt = _point_nearest(q[i, 0], q[i, 1], q[i, 2], S[j], W2[j], cut,
                                                           k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a,
                                                           seg_ab, seg_ab2, seg_zlo, seg_zhi, block_start,
