@@ -27,3 +27,18 @@ def test_footprint_centre_of_an_even_count_is_the_mean_of_the_middle_two() -> No
     p = np.array([[0.0, 5.0, 0.0], [10.0, 1.0, 0.0], [4.0, np.nan, 0.0], [2.0, 3.0, 0.0]])
     assert footprint_centre(p) == (3.0, 3.0)
     assert all(np.isnan(footprint_centre(np.full((3, 3), np.nan))))
+
+
+def test_footprint_centre_on_large_sorted_and_tied_clouds() -> None:
+    """The selection that replaced a sort, on an object's sizes and on the orders that break a
+    naive quickselect: sorted, reversed, all equal, few distinct values."""
+    rng = np.random.default_rng(4)
+    clouds = []
+    for n in (999, 1000, 4096):
+        base = rng.standard_normal((n, 3)) * 30
+        clouds += [base, np.sort(base, axis=0), np.sort(base, axis=0)[::-1].copy(), np.full((n, 3), 7.5),
+                   rng.integers(0, 3, (n, 3)).astype(float)]
+    for p in clouds:
+        p = p.copy()
+        p[rng.random(p.shape) < 0.05] = np.nan
+        np.testing.assert_array_equal(footprint_centre(p), np.nanmedian(p, axis=0)[:2])
