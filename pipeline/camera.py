@@ -12,6 +12,10 @@ import numpy as np
 from numba import njit
 
 
+UNDISTORT_ITERATIONS = 60
+UNDISTORT_TOL = 1e-14
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Image size, focal lengths and principal point in pixels, OpenCV distortion coefficients
@@ -60,8 +64,8 @@ class Intrinsics:
         yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
         return xd, yd
 
-    def undistort(self, xd: np.ndarray, yd: np.ndarray, iterations: int = 60,
-                  tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
+    def undistort(self, xd: np.ndarray, yd: np.ndarray, iterations: int = UNDISTORT_ITERATIONS,
+                  tol: float = UNDISTORT_TOL) -> tuple[np.ndarray, np.ndarray]:
         """Inverse of ``distort`` by fixed-point iteration (converges for lens models of
         surveillance cameras; each point stops once it moved less than ``tol``)."""
         if not self.has_distortion:
@@ -72,6 +76,20 @@ class Intrinsics:
         x, y = _undistort(np.ascontiguousarray(xd).reshape(-1), np.ascontiguousarray(yd).reshape(-1),
                           self.dist_array, iterations, tol)
         return x.reshape(xd.shape), y.reshape(yd.shape)
+
+
+@njit(cache=True, nogil=True)
+def _ray_points(u, v, z, fx, fy, cx, cy, dist, distorted):
+    """Camera-frame points of pixel (u, v) at planar depths z: ``unproject_camera``'s
+    arithmetic for one pixel, its lens inverted once."""
+    xd, yd = np.empty(1), np.empty(1)
+    xd[0], yd[0] = (u - cx) / fx, (v - cy) / fy
+    if distorted:
+        xd, yd = _undistort(xd, yd, dist, UNDISTORT_ITERATIONS, UNDISTORT_TOL)
+    out = np.empty((z.shape[0], 3))
+    for i in range(z.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = xd[0] * z[i], yd[0] * z[i], z[i]
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -233,6 +251,14 @@ class Camera:
     def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) with planar depth (N,) -> site-frame points (N, 3)."""
         return self.camera_to_world(self.unproject_camera(uv, depth))
+
+    def unproject_ray(self, u: float, v: float, depth: np.ndarray) -> np.ndarray:
+        """``unproject`` of one pixel at planar depths (N,) -> (N, 3): the same points, without
+        building an array per step (an articulated object's reach pivots, every frame)."""
+        k = self.intrinsics
+        z = np.ascontiguousarray(np.asarray(depth, dtype=float).reshape(-1))
+        return self.camera_to_world(_ray_points(float(u), float(v), z, k.fx, k.fy, k.cx, k.cy, k.dist_array,
+                                                k.has_distortion))
 
     def unproject_pixels(self, cols: np.ndarray, rows: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """``unproject`` of whole pixel centres (integer ``cols``, ``rows``): the same points (to

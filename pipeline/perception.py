@@ -672,7 +672,7 @@ class Perception:
         x1, _, x2, y2 = det.box
         k = self.settings.k_sigma
         zs = np.array([max(g.z - k * g.sigma, 0.1 * g.z), g.z, g.z + k * g.sigma])
-        base = self.camera.unproject(np.repeat([[0.5 * (x1 + x2), y2]], 3, axis=0), zs)
+        base = self.camera.unproject_ray(0.5 * (x1 + x2), y2, zs)
         gz = self.site.ground.height(base[:, 0], base[:, 1])
         base[:, 2] = np.where(np.isfinite(gz), gz, base[:, 2]) + prior.pivot_height_m
         return base

@@ -118,3 +118,15 @@ def test_unproject_pixels_is_unproject_of_whole_pixels(lens):
         assert big._pixel_normalised is None
     finally:
         camera_module.PIXEL_TABLE_MAX_PX = old
+
+
+@pytest.mark.parametrize("lens", LENSES)
+def test_unproject_ray_is_unproject_of_one_pixel(lens):
+    """One pixel at several depths (the reach pivots) gives ``unproject``'s points exactly."""
+    cam = camera(LENSES[lens])
+    rng = np.random.default_rng(4)
+    for u, v in rng.uniform([-20, -20], [1300, 740], (50, 2)):
+        depth = rng.uniform(0.5, 600.0, 3)
+        ref = cam.unproject(np.repeat([[u, v]], 3, axis=0), depth)
+        assert np.array_equal(cam.unproject_ray(u, v, depth), ref)
+    assert cam.unproject_ray(640.0, 360.0, np.array([])).shape == (0, 3)
