@@ -17,6 +17,7 @@ from numba import njit
 
 from .camera import Camera
 from .depth_map import MetricDepth
+from .finite import box_floats
 
 
 def _planar(camera: Camera, t: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -106,7 +107,7 @@ def box_mask(shape: tuple[int, int], boxes, margin_px: float = 0.0) -> np.ndarra
     m = np.zeros((h, w), dtype=bool)
     for box in boxes:
         try:
-            x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+            x1, y1, x2, y2 = box_floats(box)
         except (TypeError, ValueError):
             continue
         if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):

@@ -1,5 +1,5 @@
-"""Numbers that may be missing: the one ``finite_or_none`` every reader and JSON writer uses, and
-the one filter of a point cloud's finite rows."""
+"""Numbers that may be missing: the one ``finite_or_none`` every reader and JSON writer uses, the
+one filter of a point cloud's finite rows, and the one reading of a box's four numbers."""
 from __future__ import annotations
 
 import math
@@ -33,3 +33,14 @@ def finite_points(points: np.ndarray) -> np.ndarray:
     (callers must not write into the result)."""
     p = np.asarray(points)
     return p if np.isfinite(p).all() else p[np.isfinite(p).all(axis=1)]
+
+
+def box_floats(box: Any) -> tuple[float, float, float, float]:
+    """A box (x1, y1, x2, y2) as four Python floats, as ``np.asarray(box, dtype=float)`` reads it
+    (TypeError or ValueError when it cannot). A tuple of floats, what detections carry, is read
+    without building an array: every object's box is read half a dozen times a frame."""
+    if type(box) is tuple and len(box) == 4 and all(isinstance(v, float) for v in box):
+        x1, y1, x2, y2 = box
+        return float(x1), float(y1), float(x2), float(y2)
+    x1, y1, x2, y2 = np.asarray(box, dtype=float).reshape(4).tolist()
+    return x1, y1, x2, y2

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 from numba import njit
 
 from .camera import Camera, Intrinsics
-from .finite import finite_or_none
+from .finite import box_floats, finite_or_none
 
 SQRT2 = math.sqrt(2.0)
 PIXEL_SIGMA = 1.5
@@ -175,7 +175,7 @@ LABEL_EDGE_SIGMA = BoxEdgeSigma()
 def truncated_sides(box, image_size: tuple[int, int], border_px: float = BORDER_PX) -> tuple[str, ...]:
     """The image sides a box (x1, y1, x2, y2) touches: ("left", "top", "right", "bottom") subset."""
     try:
-        x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+        x1, y1, x2, y2 = box_floats(box)
     except (TypeError, ValueError):
         return ()
     w, h = image_size
@@ -195,7 +195,7 @@ def check_box(box, image_size: tuple[int, int], min_box_px: float = MIN_BOX_PX) 
     """Empty string for a usable box (x1, y1, x2, y2) in an image of (width, height); otherwise
     why not (non-finite, inverted, outside the image, too small)."""
     try:
-        x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+        x1, y1, x2, y2 = box_floats(box)
     except (TypeError, ValueError):
         return f"box must be 4 numbers (x1, y1, x2, y2), got {box!r}"
     if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):
@@ -211,7 +211,7 @@ def check_box(box, image_size: tuple[int, int], min_box_px: float = MIN_BOX_PX) 
 
 
 def _box(box) -> tuple[float, float, float, float]:
-    x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+    x1, y1, x2, y2 = box_floats(box)
     return x1, y1, x2, y2
 
 
@@ -347,11 +347,12 @@ def ground_cue(box, camera: Camera, ground, *, bottom_occluded: bool = False,
     if contact is None:
         contact = ground_contacts([box], camera, ground, ground_sigma_m)[0]
     z, z_low = contact
-    if not np.isfinite(z[1]):
+    zs = z.tolist()
+    if not math.isfinite(zs[1]):
         return invalid(name, "ray through the box bottom misses the ground (at or above the horizon)")
-    if z[1] <= 0:
+    if zs[1] <= 0:
         return invalid(name, "ground hit lies behind the camera")
-    if not np.all(np.isfinite(z)) or np.any(z <= 0):
+    if not all(math.isfinite(v) and v > 0 for v in zs):
         return invalid(name, "box bottom at the horizon: ground contact is ill-conditioned")
     dz_dv = z[2] - z[0]
     dz_ground = abs(z_low - z[1]) if np.isfinite(z_low) else abs(z[1])

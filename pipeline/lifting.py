@@ -17,7 +17,7 @@ from numba import njit
 
 from .camera import Camera
 from .depth_map import MetricDepth
-from .finite import finite_rows
+from .finite import box_floats, finite_rows
 
 MAX_FPS_CANDIDATES = 4096
 """Foreground pixels beyond this are thinned to a regular pixel sub-grid before sampling (the paper's
@@ -182,7 +182,7 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
     if bg is not None and bg.shape != d.shape:
         return _empty(f"background depth {bg.shape} does not match the depth map {d.shape}")
     try:
-        x1, y1, x2, y2 = (float(v) for v in np.asarray(box, dtype=float).reshape(4))
+        x1, y1, x2, y2 = box_floats(box)
     except (TypeError, ValueError):
         return _empty(f"box must be 4 numbers, got {box!r}")
     if not all(math.isfinite(v) for v in (x1, y1, x2, y2)):
@@ -208,7 +208,8 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
             rows, cols, z = rows[own], cols[own], z[own]
     mask = np.zeros(crop.shape, dtype=bool)
     mask[rows, cols] = True
-    uv = np.stack([cols + c0, rows + r0], axis=1).astype(float)
+    uv = np.empty((len(z), 2))
+    uv[:, 0], uv[:, 1] = cols + c0, rows + r0
     cand = np.arange(len(z))
     step = 1
     while len(cand) > MAX_FPS_CANDIDATES:
