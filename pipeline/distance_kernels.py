@@ -143,24 +143,32 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
             k0, k1 = curve_start[c], curve_end[c]
             band_d, band_row, band_s = np.inf, -1, 0.0
             lb_min, seed_row = np.inf, -1
-            for i in range(starts[g], ends[g]):
+            # the conductor's figures as locals: the loop writes S, W2 and LB, which the
+            # compiler cannot tell from these arrays, and would read them again every point
+            banded = has_band[c]
+            bx, by, bux, buy = b_p1[c, 0], b_p1[c, 1], b_u[c, 0], b_u[c, 1]
+            bz1, bzlo, bzhi, bspan = b_p1[c, 2], b_zlo[c], b_zhi[c], b_span[c]
+            ox, oy, wo = origin[c, 0], origin[c, 1], woff[c]
+            gs0, gz0, gns, gnz, goff = g_s0[c], g_z0[c], g_ns[c], g_nz[c], g_off[c]
+            a0 = starts[g]
+            for i in range(a0, ends[g]):
                 px, py, pz = q[i, 0], q[i, 1], q[i, 2]
-                if has_band[c]:
-                    rx, ry = px - b_p1[c, 0], py - b_p1[c, 1]
-                    ob = abs(rx * -b_u[c, 1] + ry * b_u[c, 0])
-                    if ob < band_d and pz >= b_zlo[c] and pz <= b_zhi[c]:
-                        sb = rx * b_u[c, 0] + ry * b_u[c, 1]
-                        if sb >= 0.0 and sb <= b_span[c]:
-                            if (pz >= _catenary_z(b_p1[c, 2], b_C[c, 0], b_s0[c, 0], sb)
-                                    and pz <= _catenary_z(b_p1[c, 2], b_C[c, 1], b_s0[c, 1], sb)):
+                if banded:
+                    rx, ry = px - bx, py - by
+                    ob = abs(rx * -buy + ry * bux)
+                    if ob < band_d and pz >= bzlo and pz <= bzhi:
+                        sb = rx * bux + ry * buy
+                        if sb >= 0.0 and sb <= bspan:
+                            if (pz >= _catenary_z(bz1, b_C[c, 0], b_s0[c, 0], sb)
+                                    and pz <= _catenary_z(bz1, b_C[c, 1], b_s0[c, 1], sb)):
                                 band_d, band_row, band_s = ob, i, sb
-                rx, ry = px - origin[c, 0], py - origin[c, 1]
+                rx, ry = px - ox, py - oy
                 s = rx * ux + ry * uy
-                wl = max(abs(rx * -uy + ry * ux) - woff[c], 0.0)
-                fi = (s - g_s0[c]) * inv_cell
-                fj = (pz - g_z0[c]) * inv_cell
-                if fi >= 0.0 and fj >= 0.0 and fi < g_ns[c] and fj < g_nz[c]:
-                    gd = np.float64(grid[g_off[c] + int(fi) * g_nz[c] + int(fj)])
+                wl = max(abs(rx * -uy + ry * ux) - wo, 0.0)
+                fi = (s - gs0) * inv_cell
+                fj = (pz - gz0) * inv_cell
+                if fi >= 0.0 and fj >= 0.0 and fi < gns and fj < gnz:
+                    gd = np.float64(grid[goff + int(fi) * gnz + int(fj)])
                     lb = gd * gd
                 else:
                     lb = np.inf
@@ -168,12 +176,14 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                         sg = max(smin[k] - s, s - smax[k], 0.0)
                         zg = max(zmin[k] - pz, pz - zmax[k], 0.0)
                         lb = min(lb, sg * sg + zg * zg)
-                j = i - starts[g]
+                j = i - a0
+                w2 = wl * wl
                 S[j] = s
-                W2[j] = wl * wl
-                LB[j] = lb + wl * wl
-                if LB[j] < lb_min:
-                    lb_min, seed_row = LB[j], i
+                W2[j] = w2
+                lbj = lb + w2
+                LB[j] = lbj
+                if lbj < lb_min:
+                    lb_min, seed_row = lbj, i
             cut0 = np.inf
             if band_d < np.inf:
                 bb = band_d * (1.0 + _REL)
@@ -196,13 +206,13 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                 # the point's own distance to the centre, not the cell's half-diagonal (a cell
                 # whose bound was clamped at 0 says nothing of its centre)
                 pz = q[i, 2]
-                fi = (S[j] - g_s0[c]) * inv_cell
-                fj = (pz - g_z0[c]) * inv_cell
-                if fi >= 0.0 and fj >= 0.0 and fi < g_ns[c] and fj < g_nz[c]:
+                fi = (S[j] - gs0) * inv_cell
+                fj = (pz - gz0) * inv_cell
+                if fi >= 0.0 and fj >= 0.0 and fi < gns and fj < gnz:
                     ci, cj = int(fi), int(fj)
-                    gd = np.float64(grid[g_off[c] + ci * g_nz[c] + cj])
+                    gd = np.float64(grid[goff + ci * gnz + cj])
                     if gd > 0.0:
-                        off = math.hypot(S[j] - (g_s0[c] + (ci + 0.5) * g_cell), pz - (g_z0[c] + (cj + 0.5) * g_cell))
+                        off = math.hypot(S[j] - (gs0 + (ci + 0.5) * g_cell), pz - (gz0 + (cj + 0.5) * g_cell))
                         li = max(gd + half - off - 1e-9 * (1.0 + gd), 0.0)
                         if li * li + W2[j] > cut:
                             continue
