@@ -18,6 +18,7 @@ from numba import njit
 from .camera import Camera
 from .depth_map import MetricDepth
 from .finite import box_floats
+from .selection import abs_median_near
 
 
 def _planar(camera: Camera, t: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -296,18 +297,27 @@ def _huber(x, y, a, b, tol: float, iterations: int = 10) -> tuple[float, float]:
     return float(a), float(b)
 
 
+# the bracket around the last iteration's median residual within which the next is selected
+# (a speed setting only: outside it the median is selected from every residual, the same value)
+IRLS_MEDIAN_BRACKET = 0.03
+
+
 @njit(cache=True, nogil=True)
 def _irls(xs, ys, a, b, iterations):
     """Huber-weighted least squares of (a·x + b)/y ≈ 1 from (a, b): the normal equations of
-    the two unknowns solved in closed form each iteration, the scale from the median residual."""
+    the two unknowns solved in closed form each iteration, the scale from the median residual
+    (selected near the last iteration's, which it seldom leaves)."""
     n = len(xs)
     A0 = xs / ys
     A1 = 1.0 / ys
     res = np.empty(n)
+    buf = np.empty(n)
+    med = np.nan
     for _ in range(iterations):
         for i in range(n):
             res[i] = A0[i] * a + A1[i] * b - 1.0
-        scale = max(1.4826 * np.median(np.abs(res)), 1e-6)
+        med = abs_median_near(res, buf, med, IRLS_MEDIAN_BRACKET)
+        scale = max(1.4826 * med, 1e-6)
         k = 1.345 * scale
         m00 = m01 = m11 = r0 = r1 = 0.0
         for i in range(n):

@@ -8,6 +8,7 @@ import numpy as np
 from numba import njit
 
 from .finite import finite_points
+from .selection import select
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ def _median_xy(p):
             out[col] = np.nan
             continue
         h = n // 2
-        hi = _select(buf, n, h)
+        hi = select(buf, n, h)
         if n % 2 == 1:
             out[col] = hi
         else:   # the largest of the lower half, which the selection left below h
@@ -89,37 +90,3 @@ def _median_xy(p):
                     lo = buf[i]
             out[col] = (lo + hi) / 2.0
     return out[0], out[1]
-
-
-@njit(cache=True, nogil=True)
-def _select(a, n, k):
-    """The k-th smallest of a[:n] (no NaN), reordering a[:n] so that a[:k] ≤ a[k] ≤ a[k + 1:n]:
-    Hoare's selection with a median-of-three pivot, linear on average where a sort (numba's
-    np.sort, the old way) cost four to six times as much on an object's thousand points."""
-    lo, hi = 0, n - 1
-    while hi > lo:
-        x, y, z = a[lo], a[(lo + hi) // 2], a[hi]
-        if x > y:
-            x, y = y, x
-        if y > z:
-            y = z
-            if x > y:
-                y = x
-        pivot = y
-        i, j = lo, hi
-        while i <= j:
-            while a[i] < pivot:
-                i += 1
-            while a[j] > pivot:
-                j -= 1
-            if i <= j:
-                a[i], a[j] = a[j], a[i]
-                i += 1
-                j -= 1
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            break
-    return a[k]
