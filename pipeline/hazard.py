@@ -15,6 +15,7 @@ from numba import njit
 
 from .distance import DistanceReport, ElementDistance, SiteDistances
 from .finite import finite_or_none, finite_points
+from .selection import select
 
 ALARM_KINDS = ("conductor", "tower")
 
@@ -266,45 +267,44 @@ def _gather(pts, at, mask, nearest_first):
 @njit(cache=True, nogil=True)
 def _near_mask(pts, at, reach2, limit):
     """Mask of the points within sqrt(reach2) of any point pts[at[r]], at most ``limit``
-    nearest (ties by row order) from each, and the points at[r] themselves."""
-    d2 = _squared_distances(pts, at)
-    keep = np.zeros(pts.shape[0], dtype=np.bool_)
+    nearest (ties by row order) from each, and the points at[r] themselves. One pass over the
+    points per row ``at[r]``; the squared distances are summed in numpy's order."""
+    n = pts.shape[0]
+    keep = np.zeros(n, dtype=np.bool_)
+    d2 = np.empty(n)
+    close = np.empty(n, dtype=np.int64)
+    vals = np.empty(n)
     for r in range(at.shape[0]):
-        row = d2[r]
-        close = np.flatnonzero(row <= reach2)
-        if close.shape[0] <= limit:
-            for j in close:
-                keep[j] = True
+        ax, ay, az = pts[at[r], 0], pts[at[r], 1], pts[at[r], 2]
+        m = 0
+        for j in range(n):
+            dx, dy, dz = pts[j, 0] - ax, pts[j, 1] - ay, pts[j, 2] - az
+            d2[j] = dx * dx + dy * dy + dz * dz
+            if d2[j] <= reach2:
+                close[m] = j
+                m += 1
+        if m <= limit:
+            for t in range(m):
+                keep[close[t]] = True
         else:
             # the first ``limit`` of a stable sort by distance, by selection: every point nearer
             # than the limit-th distance, then the ties at it in row order
-            kth = np.partition(row[close], limit - 1)[limit - 1]
+            for t in range(m):
+                vals[t] = d2[close[t]]
+            kth = select(vals, m, limit - 1)
             room = limit
-            for j in close:
-                if row[j] < kth:
-                    keep[j] = True
+            for t in range(m):
+                if d2[close[t]] < kth:
+                    keep[close[t]] = True
                     room -= 1
-            for j in close:
+            for t in range(m):
                 if room == 0:
                     break
-                if row[j] == kth:
-                    keep[j] = True
+                if d2[close[t]] == kth:
+                    keep[close[t]] = True
                     room -= 1
         keep[at[r]] = True
     return keep
-
-
-@njit(cache=True, nogil=True)
-def _squared_distances(pts: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """(len(at), N): squared distance from each point pts[at[r]] to every point, summed in
-    numpy's order (the same figures as the broadcast, without its (len(at), N, 3) temporary)."""
-    out = np.empty((at.shape[0], pts.shape[0]))
-    for r in range(at.shape[0]):
-        ax, ay, az = pts[at[r], 0], pts[at[r], 1], pts[at[r], 2]
-        for j in range(pts.shape[0]):
-            dx, dy, dz = pts[j, 0] - ax, pts[j, 1] - ay, pts[j, 2] - az
-            out[r, j] = dx * dx + dy * dy + dz * dz
-    return out
 
 
 def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan")) -> ElementClearance:
