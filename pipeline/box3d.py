@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from .finite import finite_points
-from .selection import select
+from .selection import middle
 
 
 @dataclass(frozen=True)
@@ -79,14 +79,5 @@ def _median_xy(p):
         if n == 0:
             out[col] = np.nan
             continue
-        h = n // 2
-        hi = select(buf, n, h)
-        if n % 2 == 1:
-            out[col] = hi
-        else:   # the largest of the lower half, which the selection left below h
-            lo = buf[0]
-            for i in range(1, h):
-                if buf[i] > lo:
-                    lo = buf[i]
-            out[col] = (lo + hi) / 2.0
+        out[col] = middle(buf, n, n // 2, n % 2 == 0)
     return out[0], out[1]

@@ -189,7 +189,7 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                 bb = band_d * (1.0 + _REL)
                 cut0 = bb * bb
             if seed_row >= 0:
-                j = seed_row - starts[g]
+                j = seed_row - a0
                 seed = _point_nearest(q[seed_row, 0], q[seed_row, 1], q[seed_row, 2], S[j], W2[j], np.inf,
                                       k0, k1, smin, smax, zmin, zmax, vend, vs, seg_a, seg_ab, seg_ab2,
                                       seg_zlo, seg_zhi, block_start, block_end, block_seg, block_slo,
@@ -197,8 +197,8 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                 cut0 = min(cut0, seed)
             best2 = np.inf
             brow, bseg, bt = -1, -1, 0.0
-            for i in range(starts[g], ends[g]):
-                j = i - starts[g]
+            for i in range(a0, ends[g]):
+                j = i - a0
                 cut = min(best2, cut0) * (1.0 + _REL) + _ABS
                 if LB[j] > cut:
                     continue
@@ -225,13 +225,13 @@ def wires_nearest(q, starts, ends, origin, u, woff, curve_start, curve_end, smin
                     best2, brow, bseg, bt = pbest2, i, pseg, pt
             d = math.sqrt(best2) if brow >= 0 else np.inf
             if band_row >= 0 and band_d < d:
-                out_row[g, c] = band_row - starts[g]
+                out_row[g, c] = band_row - a0
                 out_d[g, c] = band_d
                 out_p[g, c, 0] = b_p1[c, 0] + band_s * b_u[c, 0]
                 out_p[g, c, 1] = b_p1[c, 1] + band_s * b_u[c, 1]
                 out_p[g, c, 2] = q[band_row, 2]
             elif brow >= 0:
-                out_row[g, c] = brow - starts[g]
+                out_row[g, c] = brow - a0
                 out_d[g, c] = d
                 for a in range(3):
                     out_p[g, c, a] = seg_a[bseg, a] + bt * seg_ab[bseg, a]

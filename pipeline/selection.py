@@ -43,6 +43,20 @@ def select(a, n, k):
 
 
 @njit(cache=True, nogil=True)
+def middle(a, n, k, pair):
+    """A median's last step: the k-th smallest of a[:n], or with ``pair`` the mean of the
+    (k − 1)-th and k-th (k ≥ 1), reordering a[:n]."""
+    top = select(a, n, k)
+    if not pair:
+        return top
+    low = a[0]              # the largest of the k values the selection left below a[k]
+    for i in range(1, k):
+        if a[i] > low:
+            low = a[i]
+    return (low + top) / 2
+
+
+@njit(cache=True, nogil=True)
 def abs_median_near(r, buf, guess, rel):
     """``np.median(np.abs(r))`` (the mean of the middle two of an even count), reading ``r`` once
     when the median lies within ``rel`` of ``guess`` and no value is NaN: only the values in that
@@ -68,14 +82,7 @@ def abs_median_near(r, buf, guess, rel):
             elif not a > hi:
                 nan = True
         if not nan and below <= first and h < below + m:
-            top = select(buf, m, h - below)
-            if n % 2 == 1:
-                return top
-            low = buf[0]            # the largest of the values the selection left below it
-            for i in range(1, h - below):
-                if buf[i] > low:
-                    low = buf[i]
-            return (low + top) / 2
+            return middle(buf, m, h - below, n % 2 == 0)
     for i in range(n):
         buf[i] = abs(r[i])
     return np.median(buf[:n])

@@ -179,7 +179,8 @@ class WireWatch:
         c = self.corridor
         if len(c) == 0 or tuple(image.shape[1::-1]) != c.size:
             return []          # nothing to watch, or not a frame of this camera (a test's stand-in)
-        # only the corridor's bounding window is converted to grey: a seventh of the frame here
+        # only the corridor's bounding window is converted to grey (a fourteenth of the 110 kV
+        # example's frame)
         c0, r0, c1, r1 = c.bounds
         window = image[r0:r1, c0:c1]
         grey = window if window.ndim == 2 else cv2.cvtColor(window, cv2.COLOR_BGR2GRAY)
