@@ -436,10 +436,27 @@ class _PackedSolid:
             self.inv_slope = self.e[:, 0] / self.e[:, 1]
 
 
-def _groups(q: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _groups(q: np.ndarray, starts: np.ndarray, ends: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernels' arguments: contiguous points, and each group's first row and end (int64);
+    ``ends`` by default each next group's start, the last group's the end of ``q``."""
     q = np.ascontiguousarray(q, dtype=np.float64)
     starts = np.asarray(starts, dtype=np.int64)
-    return q, starts, np.append(starts[1:], len(q)).astype(np.int64)
+    if ends is None:
+        ends = np.append(starts[1:], len(q)).astype(np.int64)
+    return q, starts, np.asarray(ends, dtype=np.int64)
+
+
+def _finite_sets(point_sets) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray | None]:
+    """Each point set (N, 3) as its finite rows, with their indices in the set, and all of them
+    concatenated when every row was finite (None otherwise): a frame's sets are checked in one
+    pass, which settles the usual case, not one pass a set."""
+    sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
+    whole = np.concatenate(sets) if sets else None
+    if whole is not None and np.isfinite(whole).all():
+        return sets, [np.arange(len(p)) for p in sets], whole
+    idxs = [finite_rows(p) for p in sets]
+    return [p if len(i) == len(p) else p[i] for p, i in zip(sets, idxs)], idxs, None
 
 
 def _unpack(rows: np.ndarray, d: np.ndarray, p: np.ndarray) -> list[list[tuple[int, float, np.ndarray]]]:
@@ -575,10 +592,11 @@ class _ConductorIndex:
         """``query`` of each group of rows ``q[starts[g]:starts[g + 1]]`` (none empty)."""
         return _unpack(*self.arrays(q, starts))
 
-    def arrays(self, q: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def arrays(self, q: np.ndarray, starts: np.ndarray, ends: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``query_many`` as (groups, conductors) arrays: row in the group, distance, and
         (groups, conductors, 3) the closest point."""
-        q, starts, ends = _groups(q, starts)
+        q, starts, ends = _groups(q, starts, ends)
         G = len(starts)
         rows = np.empty((G, self.C), dtype=np.int64)
         d = np.empty((G, self.C))
@@ -626,9 +644,10 @@ class _SolidIndex:
         the group's nearest row (its first minimum in row order), distance and closest point."""
         return _unpack(*self.arrays(q, starts))
 
-    def arrays(self, q: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def arrays(self, q: np.ndarray, starts: np.ndarray, ends: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``query_many`` as (groups, solids) arrays, as ``_ConductorIndex.arrays``."""
-        q, starts, ends = _groups(q, starts)
+        q, starts, ends = _groups(q, starts, ends)
         G, S = len(starts), len(self.packed)
         rows = np.empty((G, S), dtype=np.int64)
         d = np.empty((G, S))
@@ -749,14 +768,12 @@ class SiteDistances:
         site: the start-up bounds and the exact refinement run over all the sets' points at
         once, reduced per set. A frame's objects and their shifted copies (hazard.measure_many)
         are many small clouds, where the per-query overhead, not the arithmetic, was the cost."""
-        sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
-        idxs = [finite_rows(p) for p in sets]
-        qs = [p if len(i) == len(p) else p[i] for p, i in zip(sets, idxs)]
+        qs, idxs, whole = _finite_sets(point_sets)
         if self._columns is not None:
-            rows, d, p = self._arrays(qs)
+            rows, d, p = self._arrays(qs, whole)
             return [self._report_arrays(q, i, r, dd, pp) for q, i, r, dd, pp in zip(qs, idxs, rows, d, p)]
         live = [g for g, i in enumerate(idxs) if i.size]
-        done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in sets]
+        done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in qs]
         if live:
             q = np.concatenate([qs[g] for g in live])
             starts = np.cumsum([0] + [len(qs[g]) for g in live[:-1]]).astype(np.intp)
@@ -782,24 +799,27 @@ class SiteDistances:
         Only where ``indexed``."""
         if self._columns is None:
             raise ValueError("query_many_arrays needs every site element indexed (SiteDistances.indexed)")
-        sets = [np.asarray(p, dtype=float).reshape(-1, 3) for p in point_sets]
-        idxs = [finite_rows(p) for p in sets]
-        return (idxs, *self._arrays([p if len(i) == len(p) else p[i] for p, i in zip(sets, idxs)]))
+        qs, idxs, whole = _finite_sets(point_sets)
+        return (idxs, *self._arrays(qs, whole))
 
-    def _arrays(self, qs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``query_many_arrays``' figures for sets of finite points (every element indexed)."""
+    def _arrays(self, qs: list[np.ndarray], whole: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``query_many_arrays``' figures for sets of finite points (every element indexed);
+        ``whole``: the sets already concatenated, where the caller has them."""
         G, E = len(qs), len(self._elements)
         rows = np.full((G, E), -1, dtype=np.int64)
         d = np.full((G, E), math.inf)
         p = np.full((G, E, 3), math.nan)
-        live = np.array([g for g, q in enumerate(qs) if len(q)], dtype=np.intp)
-        if live.size:
-            q = np.concatenate([qs[g] for g in live])
-            starts = np.cumsum([0] + [len(qs[g]) for g in live[:-1]]).astype(np.intp)
+        sizes = [len(q) for q in qs]
+        live = [g for g, n in enumerate(sizes) if n]
+        if live:
+            q = whole if whole is not None else np.concatenate([qs[g] for g in live])
+            ends = np.cumsum([sizes[g] for g in live], dtype=np.int64)
+            starts = ends - np.asarray([sizes[g] for g in live], dtype=np.int64)
             for index, cols in zip((self._wire_index, self._solid_index), self._columns):
                 if index is not None:
-                    r, dd, pp = index[1].arrays(q, starts)
-                    at = (slice(None), cols) if live.size == G else np.ix_(live, cols)
+                    r, dd, pp = index[1].arrays(q, starts, ends)
+                    at = (slice(None), cols) if len(live) == G else np.ix_(live, cols)
                     rows[at], d[at], p[at] = r, dd, pp
         return rows, d, p
 

@@ -15,6 +15,7 @@ reason (or an object result with z = NaN and a reason), never an exception.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from collections.abc import Iterable, Mapping
@@ -24,6 +25,7 @@ from numba import njit
 
 from .camera import Camera, Intrinsics
 from .finite import box_floats, finite_or_none
+from .selection import middle
 
 SQRT2 = math.sqrt(2.0)
 PIXEL_SIGMA = 1.5
@@ -138,6 +140,8 @@ class DistanceSensitivity:
 
     def factor(self, z):
         """Multiplier for depth(s) z; scalar in, float out."""
+        if isinstance(z, float):        # one object's depth: without numpy's per-call overhead
+            return float(self.factors[bisect.bisect_right(self.edges, z)])
         k = np.searchsorted(np.asarray(self.edges), np.asarray(z, dtype=float), side="right")
         out = np.asarray(self.factors, dtype=float)[k]
         return float(out) if np.ndim(out) == 0 else out
@@ -399,9 +403,10 @@ def _median_mad(d):
             n += 1
     if n == 0:
         return 0, np.nan, np.nan
-    good = keep[:n]
-    z = np.median(good)
-    return n, z, np.median(np.abs(good - z))
+    z = middle(keep, n, n // 2, n % 2 == 0)
+    for i in range(n):
+        keep[i] = abs(keep[i] - z)
+    return n, z, middle(keep, n, n // 2, n % 2 == 0)
 
 
 @dataclass(frozen=True)
@@ -439,6 +444,11 @@ class GcdrResult:
 def _combine(cues: list[Cue]) -> tuple[float, float, float]:
     """(inverse-variance mean, its variance, the weighted squared spread) of one to three cues,
     in Python floats: numpy's call overhead was most of fusion's cost."""
+    if len(cues) == 1:              # what the sums below give for one cue, without them
+        c = cues[0]
+        w = 1.0 / c.variance
+        zf = (w * c.z) / w
+        return zf, 1.0 / w, w * (c.z - zf) ** 2
     w = [1.0 / c.variance for c in cues]
     total = math.fsum(w)
     zf = math.fsum(wi * c.z for wi, c in zip(w, cues)) / total
@@ -537,8 +547,6 @@ def _guard(result: GcdrResult, sides: tuple[str, ...]) -> GcdrResult:
     A truncated box has already lost the cues it cannot use (height when the top or bottom is
     cut, ground contact when the bottom is); what is left is widened by TRUNCATION_REL_SIGMA per
     cut side. Valid cues more than CONFLICT_RATIO apart mark the result ``conflict``."""
-    from dataclasses import replace
-
     valid = [c for c in result.cues.values() if c.valid and math.isfinite(c.z) and c.z > 0]
     conflict = ""
     if len(valid) >= 2:
@@ -546,13 +554,15 @@ def _guard(result: GcdrResult, sides: tuple[str, ...]) -> GcdrResult:
         if hi.z > CONFLICT_RATIO * lo.z:
             conflict = (f"cues disagree beyond reason: {hi.name} {hi.z:.3g} m vs {lo.name} {lo.z:.3g} m "
                         f"(ratio > {CONFLICT_RATIO:g})")
-    if not result.ok:
-        return replace(result, truncated=sides,
-                       reason=result.reason + (f" (box cut by the {'/'.join(sides)} image border)" if sides else ""))
-    sigma = result.sigma
+    r = result
+    if not r.ok:
+        return GcdrResult(r.z, r.sigma, r.cues, r.used, r.dropped,
+                          r.reason + (f" (box cut by the {'/'.join(sides)} image border)" if sides else ""),
+                          sides, r.conflict)
+    sigma = r.sigma
     if sides:
-        sigma = math.hypot(sigma, TRUNCATION_REL_SIGMA * len(sides) * result.z)
-    return replace(result, sigma=sigma, truncated=sides, conflict=conflict)
+        sigma = math.hypot(sigma, TRUNCATION_REL_SIGMA * len(sides) * r.z)
+    return GcdrResult(r.z, sigma, r.cues, r.used, r.dropped, r.reason, sides, conflict)
 
 
 def rescale_points(points, fused_depth: float, camera: Camera | None = None

@@ -170,12 +170,25 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         r = requests[i]
         near, far = moved[2 * j], moved[2 * j + 1]
         at_nominal = dict(zip(nominal.element_ids, nominal_d[j])) if nominal is not None else {}
-        els = []
-        for e, dn, df in zip(base[i].elements, near, far):
-            s = float(np.hypot(max(abs(dn - e.distance), abs(df - e.distance), r.min_sigma_m), r.footprint_m))
-            els.append(_clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan"))))
-        out[i] = HazardMeasurement(tuple(els))
+        elements = base[i].elements
+        out[i] = HazardMeasurement(tuple(
+            _clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan")))
+            for e, s in zip(elements, _shift_sigmas([e.distance for e in elements], near, far, r))))
     return out, extra_reports
+
+
+def _shift_sigmas(d: list[float], near: list[float], far: list[float], r: MeasureRequest) -> list[float]:
+    """Per element, the larger change of its distance ``d`` when the object moves to depth
+    − σ (``near``) or + σ (``far``), floored at ``r.min_sigma_m`` and combined with the pixel
+    footprint: as arrays where every figure is finite (numpy's maximum and Python's max pick
+    the same value then), else one element at a time as Python's max takes NaN and ∞."""
+    if (math.isfinite(r.min_sigma_m) and all(map(math.isfinite, d)) and all(map(math.isfinite, near))
+            and all(map(math.isfinite, far))):
+        a, dn, df = np.array(d), np.array(near), np.array(far)
+        dev = np.maximum(np.maximum(np.abs(dn - a), np.abs(df - a)), r.min_sigma_m)
+        return np.hypot(dev, r.footprint_m).tolist()
+    return [float(np.hypot(max(abs(x - e), abs(y - e), r.min_sigma_m), r.footprint_m))
+            for e, x, y in zip(d, near, far)]
 
 
 def _distances(distances: SiteDistances | None, point_sets: list[np.ndarray], arrays: bool) -> list[list[float]]:

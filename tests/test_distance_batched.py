@@ -187,3 +187,30 @@ def test_measure_many_without_indexes_gives_the_same_figures(monkeypatch):
     assert not sd.indexed
     with pytest.raises(ValueError, match="indexed"):
         sd.query_many_arrays([wire[:3]])
+
+
+def test_shift_sigmas_arrays_equal_the_element_loop():
+    """The σ of each element from its shifted copies: the array form (every figure finite)
+    gives exactly the loop's figures; with NaN or ∞ among them the loop's rules hold."""
+    import math
+
+    from pipeline.hazard import _shift_sigmas
+
+    rng = np.random.default_rng(5)
+    r = MeasureRequest(np.zeros((1, 3)), np.zeros(3), 100.0, 5.0, footprint_m=0.21)
+
+    def loop(d, near, far, req):
+        return [float(np.hypot(max(abs(x - e), abs(y - e), req.min_sigma_m), req.footprint_m))
+                for e, x, y in zip(d, near, far)]
+
+    for _ in range(200):
+        d = rng.uniform(0.0, 40.0, 7)
+        near, far = d + rng.normal(0.0, 0.5, 7), d + rng.normal(0.0, 0.5, 7)
+        near[rng.integers(7)] = d[0]                       # no change at all: the floor holds
+        args = (d.tolist(), near.tolist(), far.tolist())
+        assert _shift_sigmas(*args, r) == loop(*args, r)
+    d, near, far = [3.0, math.inf, 5.0], [2.5, math.inf, math.nan], [3.5, 9.0, 5.1]
+    got, want = _shift_sigmas(d, near, far, r), loop(d, near, far, r)
+    assert got[0] == want[0] and all(math.isnan(g) == math.isnan(w) for g, w in zip(got, want))
+    odd = MeasureRequest(np.zeros((1, 3)), np.zeros(3), 100.0, 5.0, min_sigma_m=math.nan, footprint_m=0.21)
+    assert _shift_sigmas([3.0, 4.0], [2.9, 4.0], [3.1, 4.4], odd) == loop([3.0, 4.0], [2.9, 4.0], [3.1, 4.4], odd)

@@ -417,3 +417,49 @@ def test_rescale_and_far_tail_gate_agree_with_their_array_forms():
         assert moved == int(far.sum()) > 0
         np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-9)
         assert np.array_equal(np.isnan(got), np.isnan(out))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 64, 511, 512])
+def test_network_statistics_equal_numpy_median_and_mad(n):
+    """The network cue's median and MAD come from a selection: exactly numpy's figures, on odd
+    and even counts, ties, and with the values it must ignore (NaN, ∞, 0, negative)."""
+    from pipeline.gcdr import _median_mad
+
+    rng = np.random.default_rng(n)
+    for d in (rng.uniform(20.0, 200.0, n), np.round(rng.uniform(50.0, 52.0, n), 1), np.full(n, 80.0)):
+        bad = d.copy()
+        bad[rng.integers(n, size=max(1, n // 5))] = rng.choice([np.nan, np.inf, 0.0, -3.0])
+        for x in (d, bad):
+            good = x[np.isfinite(x) & (x > 0)]
+            count, z, mad = _median_mad(np.ascontiguousarray(x))
+            assert count == len(good)
+            if len(good):
+                assert z == np.median(good) and mad == np.median(np.abs(good - np.median(good)))
+            else:
+                assert math.isnan(z) and math.isnan(mad)
+
+
+def test_dsf_factor_of_one_depth_equals_the_table_lookup():
+    """A Python float takes the scalar path; it reads the same factor as numpy's lookup, at the
+    edges themselves, between them, beyond them, and for NaN and ∞ (the last bin)."""
+    dsf = DistanceSensitivity(edges=(10.0, 20.0, 40.0), factors=(1.0, 1.5, 2.5, 4.0))
+    for z in (0.0, 5.0, 10.0, 10.000001, 19.9, 20.0, 39.0, 40.0, 1e6, math.inf, math.nan, -1.0):
+        k = int(np.searchsorted(np.asarray(dsf.edges), np.float64(z), side="right"))
+        assert dsf.factor(z) == dsf.factors[k], z
+        assert dsf.factor(np.float64(z)) == dsf.factors[k], z
+    assert np.array_equal(dsf.factor(np.array([5.0, 25.0, 50.0])), [1.0, 2.5, 4.0])
+
+
+def test_fuse_of_one_cue_is_the_cue():
+    """One valid cue (the others invalid): the fused depth is that cue's, to the bit the
+    weighted sums give, and σ its σ."""
+    for z, b in ((87.3, 4.1), (12.0, 0.3), (431.7, 90.0)):
+        r = fuse([Cue("ground", z, b, True), invalid_cue("height"), invalid_cue("network")])
+        w = 1.0 / (2.0 * b * b)
+        assert r.used == ["ground"]
+        assert r.z == math.fsum([w * z]) / math.fsum([w])
+        assert r.sigma == math.sqrt(1.0 / math.fsum([w]))
+
+
+def invalid_cue(name):
+    return Cue(name, math.nan, math.nan, False, "not measured")
