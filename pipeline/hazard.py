@@ -74,8 +74,22 @@ class HazardMeasurement:
 
 
 def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> np.ndarray:
-    """Move points along their rays from the camera centre: planar depth times ``factor``."""
-    return centre + (points - centre) * factor
+    """Move points along their rays from the camera centre: planar depth times ``factor``
+    (``centre + (points - centre) * factor``, in one compiled pass)."""
+    return _scale_along_rays(_rows3(points), _rows3(centre).reshape(3), float(factor))
+
+
+def _rows3(a) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, 3))
+
+
+@njit(cache=True, nogil=True)
+def _scale_along_rays(p, c, f):
+    out = np.empty_like(p)
+    for i in range(p.shape[0]):
+        for j in range(3):
+            out[i, j] = c[j] + (p[i, j] - c[j]) * f
+    return out
 
 
 @dataclass(frozen=True)
@@ -201,10 +215,20 @@ def _distances(distances: SiteDistances | None, point_sets: list[np.ndarray], ar
 
 
 def push_back(points: np.ndarray, centre: np.ndarray, extent: float) -> np.ndarray:
-    """Points moved ``extent`` metres further along their viewing rays from ``centre``."""
-    rel = points - centre
-    r = np.linalg.norm(rel, axis=1, keepdims=True)
-    return centre + rel * (1.0 + extent / np.maximum(r, 1e-6))
+    """Points moved ``extent`` metres further along their viewing rays from ``centre``: each
+    point's offset from ``centre`` times 1 + extent / its length (at least 1 µm), in one
+    compiled pass with numpy's rounding."""
+    return _push_back(_rows3(points), _rows3(centre).reshape(3), float(extent))
+
+
+@njit(cache=True, nogil=True)
+def _push_back(p, c, extent):
+    out = np.empty_like(p)
+    for i in range(p.shape[0]):
+        rx, ry, rz = p[i, 0] - c[0], p[i, 1] - c[1], p[i, 2] - c[2]
+        k = 1.0 + extent / max(math.sqrt(rx * rx + ry * ry + rz * rz), 1e-6)
+        out[i, 0], out[i, 1], out[i, 2] = c[0] + rx * k, c[1] + ry * k, c[2] + rz * k
+    return out
 
 
 def _merge(a: DistanceReport, b: DistanceReport, offset: int) -> DistanceReport:
@@ -224,17 +248,19 @@ def _merge_arrays(a: DistanceReport, points: np.ndarray, idx: np.ndarray, rows: 
                   close: np.ndarray, offset: int) -> DistanceReport:
     """``_merge(a, query_many([points])[0], offset)`` from ``query_many_arrays``' row of
     ``points``: the report object is built only for the elements the points come nearer to."""
-    out = DistanceReport()
-    for j, ea in enumerate(a.elements):
-        d = float(dist[j])
-        if d < ea.distance:
-            k = int(idx[rows[j]])
-            obj, elem = points[k].copy(), close[j].copy()
-            (ox, oy, oz), (ex, ey, ez) = obj.tolist(), elem.tolist()
-            out.elements.append(ElementDistance(ea.element_id, ea.kind, d, k + offset, obj, elem,
-                                                float(np.hypot(ex - ox, ey - oy)), ez - oz))
-        else:
-            out.elements.append(ea)
+    nearer = [j for j, (ea, d) in enumerate(zip(a.elements, dist.tolist())) if d < ea.distance]
+    if not nearer:
+        return a
+    at = np.asarray(nearer)
+    ks = idx[rows[at]]
+    obj, elem = points[ks], close[at]
+    horizontal = np.hypot(elem[:, 0] - obj[:, 0], elem[:, 1] - obj[:, 1]).tolist()
+    vertical = (elem[:, 2] - obj[:, 2]).tolist()
+    out = DistanceReport(list(a.elements))
+    for n, (j, k) in enumerate(zip(nearer, ks.tolist())):
+        ea = a.elements[j]
+        out.elements[j] = ElementDistance(ea.element_id, ea.kind, float(dist[j]), k + offset, obj[n], elem[n],
+                                          horizontal[n], vertical[n])
     return out
 
 

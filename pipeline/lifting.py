@@ -193,15 +193,13 @@ def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 
         return _empty("box holds no pixel centre inside the image")
     crop = d.window(r0, r1 + 1, c0, c1 + 1)
     b = bg[r0:r1 + 1, c0:c1 + 1] if bg is not None else crop
-    rows, cols, n_depth = _foreground(crop, b, bg is not None, float(margin_abs), float(margin_rel))
+    rows, cols, z, n_depth = _foreground_mode(crop, b, bg is not None, float(margin_abs), float(margin_rel),
+                                              math.log1p(bin_rel), float(keep_frac), 1)
     if n_depth == 0:
         return _empty("no finite depth inside the box", np.zeros(crop.shape, dtype=bool), (c0, r0))
     if rows.size == 0:
         return _empty("no pixel in the box is in front of the background", np.zeros(crop.shape, dtype=bool),
                       (c0, r0))
-    z = crop[rows, cols]
-    mode = dominant_mode(z, bin_rel, keep_frac)
-    rows, cols, z = rows[mode], cols[mode], z[mode]
     if bg is not None and split_background:
         own = nearer_to_object(z, bg[r0:r1 + 1, c0:c1 + 1][rows, cols])
         if own.sum() >= max(3, MIN_OWN_FRACTION * len(z)):
@@ -246,3 +244,24 @@ def _foreground(crop, background, use_background, margin_abs, margin_rel):
             cols[n] = c
             n += 1
     return rows[:n], cols[:n], n_depth
+
+
+@njit(cache=True, nogil=True)
+def _foreground_mode(crop, background, use_background, margin_abs, margin_rel, width, keep_frac, gap_bins):
+    """``_foreground``'s pixels that are in the dominant mode of their depths (``dominant_mode``
+    with bins of log-width ``width``): rows, columns, depths, and how many pixels had a finite
+    positive depth. One compiled call where the steps between cost more than the steps."""
+    rows, cols, n_depth = _foreground(crop, background, use_background, margin_abs, margin_rel)
+    n = rows.shape[0]
+    z = np.empty(n)
+    for i in range(n):
+        z[i] = crop[rows[i], cols[i]]
+    if n == 0:
+        return rows, cols, z, n_depth
+    mode = _dominant_mode(z, width, keep_frac, gap_bins)
+    m = 0
+    for i in range(n):
+        if mode[i]:
+            rows[m], cols[m], z[m] = rows[i], cols[i], z[i]
+            m += 1
+    return rows[:m], cols[:m], z[:m], n_depth

@@ -165,3 +165,21 @@ def test_candidate_mask_keeps_the_nearest_points_ties_in_row_order():
         reach2, limit = float(rng.uniform(1, 40)), int(rng.integers(1, 60))
         got = _near_mask(np.ascontiguousarray(pts), at.astype(np.int64), reach2, limit)
         np.testing.assert_array_equal(got, reference(pts, at, reach2, limit))
+
+
+def test_compiled_ray_moves_equal_the_numpy_formulas():
+    """``scale_along_rays`` and ``push_back`` give numpy's figures bit for bit: the shifted and
+    pushed copies are what the σ and back-extent queries measure."""
+    from pipeline.hazard import push_back
+
+    rng = np.random.default_rng(3)
+    c = np.array([12.0, -4.0, 31.5])
+    for n in (0, 1, 7, 500):
+        p = c + rng.normal(0.0, 80.0, (n, 3))
+        if n:
+            p[0] = c                                  # a point at the centre: the 1 µm floor
+        for f in (0.1, 0.93, 1.0, 1.07):
+            assert np.array_equal(scale_along_rays(p, c, f), c + (p - c) * f)
+        rel = p - c
+        want = c + rel * (1.0 + 2.5 / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-6))
+        assert np.array_equal(push_back(p, c, 2.5), want)

@@ -2,6 +2,8 @@
 become site-frame points; farthest-point sampling is deterministic and covers the object."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -238,3 +240,28 @@ def test_dominant_mode_agrees_with_the_array_form():
         assert np.array_equal(dominant_mode(d, **kw), _dominant_mode_reference(d, **kw))
     assert dominant_mode(np.array([7.0])).tolist() == [True]
     assert dominant_mode(np.empty(0)).shape == (0,)
+
+
+def test_foreground_mode_is_foreground_then_dominant_mode():
+    """The one compiled call gives the pixels, in order, that the foreground test and then the
+    dominant depth mode keep, on crops with sky, NaN, zeros, a background and two depth modes."""
+    from pipeline.lifting import _foreground, _foreground_mode, dominant_mode
+
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        h, w = rng.integers(1, 40, size=2)
+        crop = np.where(rng.random((h, w)) < 0.6, rng.normal(80.0, 1.5, (h, w)), rng.normal(120.0, 3.0, (h, w)))
+        crop[rng.random((h, w)) < 0.1] = np.nan
+        crop[rng.random((h, w)) < 0.05] = 0.0
+        bg = rng.uniform(90.0, 200.0, (h, w))
+        bg[rng.random((h, w)) < 0.2] = np.nan
+        use_bg = bool(trial % 2)
+        b = bg if use_bg else crop
+        rows, cols, n_depth = _foreground(crop, b, use_bg, 0.3, 0.05)
+        r2, c2, z2, n2 = _foreground_mode(crop, b, use_bg, 0.3, 0.05, math.log1p(0.02), 0.05, 1)
+        assert n2 == n_depth
+        if rows.size:
+            keep = dominant_mode(crop[rows, cols], 0.02, 0.05)
+            rows, cols = rows[keep], cols[keep]
+        assert np.array_equal(r2, rows) and np.array_equal(c2, cols)
+        assert np.array_equal(z2, crop[rows, cols])
