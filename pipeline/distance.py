@@ -752,6 +752,10 @@ class SiteDistances:
     def element_ids(self) -> list[str]:
         return [e[0] for e in self._elements]
 
+    @property
+    def element_kinds(self) -> list[str]:
+        return [e[1] for e in self._elements]
+
     def query(self, points) -> DistanceReport:
         """Nearest approach of the points (N, 3) to every element; non-finite points are ignored.
 
@@ -771,7 +775,7 @@ class SiteDistances:
         qs, idxs, whole = _finite_sets(point_sets)
         if self._columns is not None:
             rows, d, p = self._arrays(qs, whole)
-            return [self._report_arrays(q, i, r, dd, pp) for q, i, r, dd, pp in zip(qs, idxs, rows, d, p)]
+            return [self.report_from_arrays(q, i, r, dd, pp) for q, i, r, dd, pp in zip(qs, idxs, rows, d, p)]
         live = [g for g, i in enumerate(idxs) if i.size]
         done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in qs]
         if live:
@@ -823,9 +827,10 @@ class SiteDistances:
                     rows[at], d[at], p[at] = r, dd, pp
         return rows, d, p
 
-    def _report_arrays(self, q: np.ndarray, idx: np.ndarray, rows: np.ndarray, d: np.ndarray,
-                       p: np.ndarray) -> DistanceReport:
-        """``_report`` from one set's row of ``_arrays``: the same figures, built from a few
+    def report_from_arrays(self, q: np.ndarray, idx: np.ndarray, rows: np.ndarray, d: np.ndarray,
+                           p: np.ndarray) -> DistanceReport:
+        """One set's ``query_many`` report from its row of ``query_many_arrays`` (``q``: the
+        set's finite rows, ``idx`` their indices in it): the same figures, built from a few
         array operations instead of some for each element."""
         if idx.size == 0 or (rows < 0).any():
             done = {eid: (int(k), float(x), pt.copy()) for (eid, _, _), k, x, pt in zip(self._elements, rows, d, p)

@@ -134,10 +134,11 @@ def measure(distances: SiteDistances, points: np.ndarray, camera_centre: np.ndar
 
 def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
                  nominal: SiteDistances | None = None,
-                 extra: list[np.ndarray] = ()) -> tuple[list[HazardMeasurement], list[DistanceReport]]:
+                 extra: list[np.ndarray] = ()) -> tuple[list[HazardMeasurement], list[list[float]]]:
     """``measure`` of every request (a frame's objects), the same figures, in three passes over
     the site whatever the number of objects: (1) every cloud, and the ``extra`` point sets the
-    caller wants measured against ``distances`` (their reports are returned second); (2) every
+    caller wants measured against ``distances`` (returned second: each set's distance to every
+    element, in ``distances.element_ids`` order, inf where it has no finite point); (2) every
     pushed-back copy; (3) every cloud's σ-shifted copies, and its candidates against ``nominal``.
     Each pass is one ``SiteDistances.query_many``: the queries were small, so their number, not
     their points, was the cost."""
@@ -146,8 +147,14 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         p = np.asarray(r.points, dtype=float).reshape(-1, 3)
         pts.append(finite_points(p))
         centres.append(np.asarray(r.camera_centre, dtype=float))
-    first = distances.query_many(pts + list(extra))
-    base, extra_reports = first[:len(pts)], first[len(pts):]
+    n = len(pts)
+    if distances.indexed:       # reports for the clouds; the extra sets need only distances
+        idxs, rows, dist, close = distances.query_many_arrays(pts + list(extra))
+        base = [distances.report_from_arrays(pts[i], idxs[i], rows[i], dist[i], close[i]) for i in range(n)]
+        extra_d = dist[n:].tolist()
+    else:
+        first = distances.query_many(pts + list(extra))
+        base, extra_d = first[:n], [[e.distance for e in rep.elements] for rep in first[n:]]
     # the copies below need distances, not report objects: as arrays where the site is indexed
     arrays = distances.indexed and (nominal is None or nominal.indexed)
     pushing = [i for i, r in enumerate(requests) if r.back_extent_m > 0 and len(pts[i])]
@@ -188,7 +195,7 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         out[i] = HazardMeasurement(tuple(
             _clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan")))
             for e, s in zip(elements, _shift_sigmas([e.distance for e in elements], near, far, r))))
-    return out, extra_reports
+    return out, extra_d
 
 
 def _shift_sigmas(d: list[float], near: list[float], far: list[float], r: MeasureRequest) -> list[float]:

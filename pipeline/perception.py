@@ -24,7 +24,6 @@ from .events import Level
 from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior, Cue,
                    DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, ground_contacts, refine,
                    rescale_points)
-from .distance import DistanceReport
 from .hazard import HazardMeasurement, MeasureRequest, measure, measure_many
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
@@ -562,28 +561,29 @@ class Perception:
         prepared += [self._prepare_on_wire(w) for w in on_wires]
         requests = [req for _, req, _ in prepared if req is not None]
         pivots = [pv for _, req, pv in prepared if req is not None and pv is not None]
-        clearances, pivot_reports = measure_many(self.site.distances, requests,
-                                                 nominal=self.site.nominal_distances, extra=pivots)
-        clearances, pivot_reports = iter(clearances), iter(pivot_reports)
+        clearances, pivot_distances = measure_many(self.site.distances, requests,
+                                                   nominal=self.site.nominal_distances, extra=pivots)
+        clearances, pivot_distances = iter(clearances), iter(pivot_distances)
         out = []
         for res, req, pv in prepared:
             clearance = next(clearances) if req is not None else None
-            reach = next(pivot_reports) if req is not None and pv is not None else None
+            reach = next(pivot_distances) if req is not None and pv is not None else None
             out.append(self._verdict(self._measure_object(res, clearance, reach)))
         return out
 
     def _measure_object(self, res: ObjectResult, clearance: HazardMeasurement | None,
-                        reach: DistanceReport | None) -> ObjectResult:
+                        reach: list[float] | None) -> ObjectResult:
         """One object's measurement from the frame's batched queries: its clearances, the
-        keep-outs it entered, and its reach envelope's nearest approach (``reach``: the report of
-        its pivots, ``_reach_pivots``). A skipped object comes with neither."""
+        keep-outs it entered, and its reach envelope's nearest approach (``reach``: its pivots'
+        distance to each site element, ``_reach_pivots``). A skipped object comes with neither."""
         if clearance is None:
             return res
         res.clearance = clearance
         res.keepouts_entered = tuple(e.element_id for e in clearance.elements
                                      if e.kind == "keepout" and np.isfinite(e.d_low_m) and e.d_low_m <= 0.0)
         if reach is not None:
-            d = [e.distance for e in reach.elements if e.kind == "conductor" and np.isfinite(e.distance)]
+            d = [x for x, kind in zip(reach, self.site.distances.element_kinds)
+                 if kind == "conductor" and math.isfinite(x)]
             res.reach_d_low_m = float(min(d) - self._prior(res.detection).reach_m) if d else None
         return res
 

@@ -139,15 +139,18 @@ def test_measure_many_is_measure_per_object():
                                            footprint_m=float(rng.uniform(0, 0.1)),
                                            back_extent_m=float(rng.choice([0.0, 0.5, 2.0]))))
         extra = [rng.normal(c, 1.0, (3, 3)) for c in wire[rng.integers(len(wire), size=2)]]
+        extra[0][1] = np.nan                        # a pivot that missed the ground; one set with none
+        extra.append(np.full((2, 3), np.nan))
         for nominal in (site.nominal_distances, None):
-            many, extra_reports = measure_many(site.distances, requests, nominal, extra=extra)
+            many, extra_d = measure_many(site.distances, requests, nominal, extra=extra)
             for r, m in zip(requests, many):
                 _same_measurement(m, _measure_one_query_at_a_time(site.distances, r, nominal))
                 _same_measurement(m, measure(site.distances, r.points, r.camera_centre, r.depth_m,
                                              r.depth_sigma_m, r.k_sigma, r.min_sigma_m, r.footprint_m,
                                              nominal, r.back_extent_m))
-            for pts, rep in zip(extra, extra_reports):
-                _identical(rep, site.distances.query(pts))
+            assert len(extra_d) == len(extra)
+            for pts, d in zip(extra, extra_d):
+                assert d == [e.distance for e in site.distances.query(pts).elements]
 
 
 @pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
