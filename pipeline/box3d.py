@@ -41,14 +41,33 @@ def fit_box(points: np.ndarray, ground_z: float | None = None, min_size: float =
     p = finite_points(p)
     if len(p) < 3:
         return None
-    (cx, cy), (a, b), angle = cv2.minAreaRect(p[:, :2].astype(np.float32))
+    return _extrude(p[:, :2].astype(np.float32), float(p[:, 2].min()), float(p[:, 2].max()), ground_z, min_size)
+
+
+def _extrude(xy: np.ndarray, z_min: float, z_max: float, ground_z: float | None, min_size: float) -> Box3D:
+    """The box over the minimum-area rectangle of ``xy`` (float32), from the ground (or z_min) to z_max."""
+    (cx, cy), (a, b), angle = cv2.minAreaRect(xy)
     if a < b:
         a, b, angle = b, a, angle + 90.0
-    z_top = float(p[:, 2].max())
-    z_bottom = float(p[:, 2].min()) if ground_z is None else min(float(ground_z), float(p[:, 2].min()))
-    h = max(z_top - z_bottom, min_size)
+    z_bottom = z_min if ground_z is None else min(float(ground_z), z_min)
+    h = max(z_max - z_bottom, min_size)
     return Box3D(np.array([cx, cy, z_bottom + h / 2]), np.array([max(a, min_size), max(b, min_size), h]),
                  float(angle % 180.0))
+
+
+def fit_on_ground(points: np.ndarray, ground, min_size: float = 0.2) -> tuple[Box3D | None, np.ndarray | None]:
+    """``fit_box(points, ground_z=ground.height at footprint_centre(points))`` and
+    ``highest_point(points)``, the figures of those three calls, from one compiled pass over the
+    cloud (its finite rows, their z range and highest row, the footprint's medians): an object's
+    box cost more in the calls around ``cv2.minAreaRect`` than in it."""
+    p = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 3))
+    n, cx, cy, z_min, z_max, top = _cloud_summary(p)
+    ground_z = float(ground.height(np.array([cx]), np.array([cy]))[0])
+    top_point = None if n == 0 else p[top].copy()
+    if n < 3:
+        return None, top_point
+    finite = p if n == len(p) else finite_points(p)
+    return _extrude(finite[:, :2].astype(np.float32), z_min, z_max, ground_z, min_size), top_point
 
 
 def highest_point(points: np.ndarray) -> np.ndarray | None:
@@ -81,3 +100,20 @@ def _median_xy(p):
             continue
         out[col] = middle(buf, n, n // 2, n % 2 == 0)
     return out[0], out[1]
+
+
+@njit(cache=True, nogil=True)
+def _cloud_summary(p):
+    """(finite rows, median x, median y — each over its non-NaN values —, the finite rows'
+    least and greatest z, the row of the first greatest)."""
+    cx, cy = _median_xy(p)
+    n, top = 0, -1
+    z_min, z_max = np.inf, -np.inf
+    for i in range(p.shape[0]):
+        x, y, z = p[i, 0], p[i, 1], p[i, 2]
+        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+            n += 1
+            z_min = min(z_min, z)
+            if z > z_max:
+                z_max, top = z, i
+    return n, cx, cy, z_min, z_max, top

@@ -138,8 +138,13 @@ class HeightmapGround:
         return i, j, fx - i, fy - j
 
     def height(self, x, y):
-        """Bilinear ground z at (x, y), clamped to the grid edge; arrays broadcast."""
+        """Bilinear ground z at (x, y), clamped to the grid edge; arrays broadcast. NaN where x or
+        y is NaN (as a plane answers), not an index error."""
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        unknown = np.isnan(x) | np.isnan(y)
+        if unknown.any():
+            z = self.height(np.where(unknown, self.origin_xy[0], x), np.where(unknown, self.origin_xy[1], y))
+            return np.where(unknown, np.nan, z)
         i, j, tx, ty = self._cell(x, y)
         h = self.heights
         return ((1 - ty) * ((1 - tx) * h[j, i] + tx * h[j, i + 1])

@@ -15,7 +15,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from .anchoring import AnchorResult, CameraMotionDetector, MotionResult, anchor, background_depth, background_samples
-from .box3d import Box3D, fit_box, footprint_centre, highest_point
+from .box3d import Box3D, fit_on_ground, highest_point
 from .camera import Camera
 from .depth_map import MetricDepth
 from .finite import finite_or_none
@@ -636,10 +636,7 @@ class Perception:
             points = self.ppcdo.refine(points[farthest_point_sampling(points, self.ppcdo.points)])
         res.points = points
         res.n_points = len(points)
-        cx, cy = footprint_centre(points)
-        ground_z = float(self.site.ground.height(np.array([cx]), np.array([cy]))[0])
-        res.box3d = fit_box(points, ground_z=ground_z)
-        res.top = highest_point(points)
+        res.box3d, res.top = fit_on_ground(points, self.site.ground)
         query = points if len(points) >= 16 or res.box3d is None else np.vstack([points, res.box3d.corners()])
         footprint = g.z / self.camera.intrinsics.fx
         request = MeasureRequest(query, self.camera.pose.centre, g.z, g.sigma, self.settings.k_sigma,

@@ -42,3 +42,32 @@ def test_footprint_centre_on_large_sorted_and_tied_clouds() -> None:
         p = p.copy()
         p[rng.random(p.shape) < 0.05] = np.nan
         np.testing.assert_array_equal(footprint_centre(p), np.nanmedian(p, axis=0)[:2])
+
+
+def test_fit_on_ground_is_the_three_calls_it_replaces():
+    """``fit_on_ground`` gives exactly ``fit_box`` on the ground under ``footprint_centre`` and
+    ``highest_point``: clouds with NaN rows, ties for the top, too few points, none finite, on a
+    plane and on a DEM."""
+    from pipeline.box3d import fit_box, fit_on_ground, highest_point
+    from pipeline.ground import HeightmapGround, PlaneGround
+
+    X, Y = np.meshgrid(np.arange(40.0), np.arange(30.0))
+    grounds = (PlaneGround(), HeightmapGround((-200.0, -150.0), (10.0, 10.0), 2.0 + 0.01 * X - 0.02 * Y))
+    rng = np.random.default_rng(8)
+    clouds = [rng.normal([40.0, -12.0, 6.0], [6.0, 2.0, 3.0], (n, 3)) for n in (3, 17, 400, 999)]
+    tied = rng.normal(0.0, 1.0, (50, 3))
+    tied[[7, 20, 33], 2] = 9.0                                  # three rows share the top
+    holed = clouds[2].copy()
+    holed[[0, 5, 9], [2, 0, 1]] = np.nan
+    holed[11] = np.inf
+    clouds += [tied, holed, np.zeros((2, 3)), np.full((6, 3), np.nan), np.zeros((0, 3))]
+    for g in grounds:
+        for c in clouds:
+            cx, cy = footprint_centre(c)
+            want = fit_box(c, ground_z=float(g.height(np.array([cx]), np.array([cy]))[0]))
+            box, top = fit_on_ground(c, g)
+            assert np.array_equal(top, highest_point(c)) if top is not None else highest_point(c) is None
+            assert (box is None) == (want is None)
+            if box is not None:
+                assert np.array_equal(box.center, want.center) and np.array_equal(box.size, want.size)
+                assert box.yaw_deg == want.yaw_deg

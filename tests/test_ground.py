@@ -273,3 +273,13 @@ def test_plane_intersection_agrees_with_the_array_form():
     with pytest.raises(ValueError):
         g.intersect(np.zeros((3, 3)), np.ones((4, 3)))
     assert g.intersect(np.zeros(3), np.empty((0, 3))).shape == (0, 3)
+
+
+def test_heightmap_height_of_a_nan_position_is_nan():
+    """A position with a NaN coordinate (a cloud with no finite point, a ray that missed) has no
+    ground height: NaN, as a plane gives, beside the right heights of the others."""
+    X, Y = np.meshgrid(np.arange(20.0), np.arange(10.0))
+    g = HeightmapGround((0.0, 0.0), (5.0, 5.0), 1.0 + 0.1 * X + 0.2 * Y)
+    z = g.height(np.array([10.0, np.nan, 10.0]), np.array([5.0, 5.0, np.nan]))
+    assert z[0] == pytest.approx(g.height(10.0, 5.0)) and np.isnan(z[1]) and np.isnan(z[2])
+    assert np.isnan(PlaneGround().height(np.array([np.nan]), np.array([0.0]))[0])
