@@ -747,14 +747,17 @@ class SiteDistances:
         self._columns = (np.array([column[e] for e in wires], dtype=np.intp),
                          np.array([column[e] for e in solids], dtype=np.intp)) \
             if len(wires) + len(solids) == len(self._elements) else None
+        # read per object every frame (hazard.measure_many, perception): listed once here
+        self._ids = tuple(e[0] for e in self._elements)
+        self._kinds = tuple(e[1] for e in self._elements)
 
     @property
     def element_ids(self) -> list[str]:
-        return [e[0] for e in self._elements]
+        return list(self._ids)
 
     @property
     def element_kinds(self) -> list[str]:
-        return [e[1] for e in self._elements]
+        return list(self._kinds)
 
     def query(self, points) -> DistanceReport:
         """Nearest approach of the points (N, 3) to every element; non-finite points are ignored.
@@ -779,7 +782,7 @@ class SiteDistances:
         live = [g for g, i in enumerate(idxs) if i.size]
         done: list[dict[str, tuple[int, float, np.ndarray]]] = [{} for _ in qs]
         if live:
-            q = np.concatenate([qs[g] for g in live])
+            q = whole if whole is not None else np.concatenate([qs[g] for g in live])
             starts = np.cumsum([0] + [len(qs[g]) for g in live[:-1]]).astype(np.intp)
             for index in (self._wire_index, self._solid_index):
                 if index is None:
