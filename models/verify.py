@@ -28,7 +28,7 @@ import numpy as np
 
 MODELS_DIR = Path(__file__).resolve().parent
 MAX_ONNX_BYTES = 8 * 1024 * 1024        # the budget of each bundled model
-KINDS = ("detector", "depth", "ppcdo")
+KINDS = ("detector", "depth", "ppcdo", "edge")
 
 
 class VerifyInputError(ValueError):
@@ -36,7 +36,8 @@ class VerifyInputError(ValueError):
 
 
 def load_runner(path: str | Path, threads: int = 2, score_threshold: float | None = None):
-    """(manifest, runner) for a manifest file: Detector, DepthModel or Ppcdo."""
+    """(manifest, runner) for a manifest file: Detector, DepthModel, Ppcdo or EdgeModel."""
+    from pipeline.box_edge import EdgeModel
     from pipeline.depth_model import DepthModel
     from pipeline.detector import Detector
     from pipeline.manifest import parse_manifest
@@ -53,6 +54,8 @@ def load_runner(path: str | Path, threads: int = 2, score_threshold: float | Non
         return m, Detector(m, data, threads, score_threshold=score_threshold)
     if m.kind == "depth":
         return m, DepthModel(m, data, threads)
+    if m.kind == "edge":
+        return m, EdgeModel(m, data, threads)
     return m, Ppcdo(m, data, threads)
 
 
@@ -219,6 +222,18 @@ def verify_one(path: str | Path, threads: int = 2, bench: int = 0,
                               f"{out.kind} map {out.values.shape[1]}x{out.values.shape[0]}, "
                               f"{finite:.0%} finite, {vals.min():.3g}..{vals.max():.3g}"})
                 res["output"] = f"{out.kind} map {out.values.shape}, {finite:.0%} finite"
+        elif m.kind == "edge":
+            step = "run"
+            img = frame if frame is not None else real_frame()
+            h, w = img.shape[:2]
+            boxes = [(0.40 * w, 0.45 * h, 0.50 * w, 0.60 * h), (0.10 * w, 0.50 * h, 0.30 * w, 0.75 * h)]
+            fn = lambda: runner.refine(img, boxes)   # noqa: E731
+            out = fn()
+            if len(out) != len(boxes) or any(r is not None and not np.isfinite([r.y2, r.sigma_px]).all() for r in out):
+                raise ValueError(f"edge readings {out} not one finite reading (or none) per box")
+            res["output"] = ", ".join("no reading" if r is None else f"edge moved {r.shift_px:+.2f} px (σ {r.sigma_px:.2f})"
+                                      for r in out)
+            steps.append({"step": "run", "result": f"{len(boxes)} boxes on a {w}x{h} twin frame: {res['output']}"})
         else:
             step = "run"
             rng = np.random.default_rng(0)

@@ -506,14 +506,15 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
            anchor_residual: float = 0.05, bottom_occluded: bool = False,
            dsf: DistanceSensitivity = DEFAULT_DSF, edge_sigma: BoxEdgeSigma = LABEL_EDGE_SIGMA,
            ground_sigma_m: float = GROUND_SIGMA_M, reject_sigma: float = REJECT_SIGMA,
-           network_rel_floor: float = 0.02, ground_contact: tuple[np.ndarray, float] | None = None
-           ) -> GcdrResult:
+           network_rel_floor: float = 0.02, ground_contact: tuple[np.ndarray, float] | None = None,
+           bottom_edge_sigma: BoxEdgeSigma | None = None) -> GcdrResult:
     """All three cues of one detection and their fusion.
 
     ``height_head`` = (H, log σ_H²) from a detector's 3D-height head takes precedence over the
     class height; ``fg_depth`` are the foreground metric depths from lifting (None: no depth
     model); ``edge_sigma``: the σ of the box's edges (the detector's, or a labelled box's);
-    ``ground_contact``: the box's ``ground_contacts`` entry, when the caller cast the frame's rays
+    ``bottom_edge_sigma``: the bottom edge's alone, where it was read again (pipeline/box_edge.py)
+    and the ground cue stands on it (None: ``edge_sigma``); ``ground_contact``: the box's ``ground_contacts`` entry, when the caller cast the frame's rays
     together. A box that is unusable as such gives z = NaN with the reason."""
     prior = prior or ClassPrior()
     k = camera.intrinsics
@@ -531,7 +532,8 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
         h = height_cue(box, camera, prior.height_m, prior.height_sigma_m,
                        enabled=prior.height_prior, pixel_sigma=pixel_sigma)
     if prior.ground_contact:
-        g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=pixel_sigma,
+        bottom_sigma = pixel_sigma if bottom_edge_sigma is None else bottom_edge_sigma.px(y2 - y1)
+        g = ground_cue(box, camera, ground, bottom_occluded=bottom_occluded, pixel_sigma=bottom_sigma,
                        ground_sigma_m=ground_sigma_m, contact_offset_m=prior.contact_offset_m,
                        contact_offset_sigma_m=prior.contact_offset_sigma_m, contact=ground_contact)
     else:

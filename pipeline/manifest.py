@@ -88,6 +88,19 @@ Schema (JSON; every key listed is read, any other key is refused as a typo)::
       input           {name}: the [1, N, 3] normalised object points
       output          {name}: the [1, N, 3] per-point offsets
 
+    kind "edge" (a box's bottom edge read again from the frame, pipeline/box_edge.py)
+      input           table, required:
+        name            text, required: the [N, 3, rows, cols] windows
+        rows            integer >= 2, required: frame rows in a window
+        cols            integer >= 1, required: columns the box's width is resampled to
+        margin          number >= 0, required: of the box's width, taken either side
+      output          {name}: the [N, rows + 1] logits, one per boundary between rows
+      edge_sigma      table, optional: σ (px) of a refined bottom edge, measured on recordings
+                      the model was not trained on: √(floor_px² + (per_height · box height)²)
+        floor_px        number > 0, required
+        per_height      number >= 0, default 0
+                      (absent: the detector's box-edge σ stays)
+
 Example (a YOLOv8 detector)::
 
     {"name": "towerwatch-det-s", "version": "1.0.0", "kind": "detector", "file": "det_s.int8.onnx",
@@ -108,7 +121,7 @@ from typing import Any, Union
 
 from .schema import ConfigError, Node, Problems
 
-KINDS = ("detector", "depth", "ppcdo")
+KINDS = ("detector", "depth", "ppcdo", "edge")
 LAYOUTS = ("NCHW", "NHWC")
 COLOURS = ("rgb", "bgr")
 PAD_POSITIONS = ("centre", "top_left")
@@ -214,7 +227,21 @@ class PpcdoManifest(_Common):
     output_name: str
 
 
-Manifest = Union[DetectorManifest, DepthManifest, PpcdoManifest]
+@dataclass(frozen=True)
+class EdgeManifest(_Common):
+    """A box-edge model (pipeline/box_edge.py): ``rows`` × ``cols`` windows in, ``rows`` + 1
+    boundary logits out; ``margin`` of the box's width either side."""
+
+    rows: int
+    cols: int
+    margin: float
+    input_name: str
+    output_name: str
+    edge_sigma: tuple[float, float] | None = None
+    """(floor_px, per_height) of a refined bottom edge's σ, or None to keep the detector's."""
+
+
+Manifest = Union[DetectorManifest, DepthManifest, PpcdoManifest, EdgeManifest]
 
 
 def parse_manifest(text: str | bytes, source: str) -> Manifest:
@@ -246,6 +273,8 @@ def load_manifest(data: Any, source: str) -> Manifest:
         result = _depth(root, common)
     elif kind == "ppcdo":
         result = _ppcdo(root, common)
+    elif kind == "edge":
+        result = _edge(root, common)
     root.finish()
     problems.raise_if_any(source)
     assert result is not None
@@ -438,3 +467,26 @@ def _ppcdo(root: Node, common: dict[str, Any]) -> PpcdoManifest | None:
     if None in (points, in_name, out_name):
         return None
     return PpcdoManifest(**common, points=points, input_name=in_name, output_name=out_name)
+
+
+def _edge(root: Node, common: dict[str, Any]) -> EdgeManifest | None:
+    inp = root.table("input")
+    in_name = inp.string("name")
+    rows = inp.integer("rows", min=2)
+    cols = inp.integer("cols", min=1)
+    margin = inp.number("margin", min=0.0)
+    inp.finish()
+    out = root.table("output")
+    out_name = out.string("name")
+    out.finish()
+    sigma = None
+    if root.has("edge_sigma"):
+        node = root.table("edge_sigma")
+        floor = node.number("floor_px", min=0.0, exclusive_min=True, unit="px")
+        per_height = node.number("per_height", 0.0, min=0.0)
+        node.finish()
+        sigma = None if floor is None or per_height is None else (floor, per_height)
+    if None in (in_name, rows, cols, margin, out_name):
+        return None
+    return EdgeManifest(**common, rows=rows, cols=cols, margin=margin, input_name=in_name, output_name=out_name,
+                        edge_sigma=sigma)

@@ -107,6 +107,9 @@ class DetectionInput:
     height_m: float | None = None
     height_log_sigma: float | None = None
     truth_id: int | None = None
+    edge_shift_px: float | None = None
+    """How far the edge model (pipeline/box_edge.py) moved the detector's bottom edge; None
+    where it did not (no model, a truth box, or no reading)."""
 
 
 @dataclass
@@ -153,6 +156,7 @@ class ObjectResult:
         d = self.detection
         out: dict[str, Any] = {"class": d.class_name, "hazard": d.hazard, "score": round(d.score, 4),
                                "box2d": [round(float(v), 2) for v in d.box], "truth_id": d.truth_id,
+                               "edge_shift_px": finite_or_none(d.edge_shift_px),
                                "track_id": self.track_id, "skipped": self.skipped or None,
                                "n_points": self.n_points, "n_gated": self.n_gated,
                                "truncated": list(self.truncated), "unmeasured": self.unmeasured or None,
@@ -294,6 +298,13 @@ class DepthRunner(Protocol):
     def predict(self, image: np.ndarray) -> Any: ...
 
 
+class EdgeRefiner(Protocol):
+    """The box-edge model (pipeline.box_edge.EdgeModel): each box's bottom edge read again from
+    the frame, or None where it has no reading."""
+
+    def refine(self, image: np.ndarray, boxes: Sequence[Sequence[float]]) -> list[Any]: ...
+
+
 class PointRefiner(Protocol):
     """PPCDO (pipeline.ppcdo.Ppcdo): refines ``points`` (its input size) pseudo points at a time."""
 
@@ -317,7 +328,7 @@ class Perception:
 
     def __init__(self, site: Site, frame_size: tuple[int, int], classes: dict[str, HazardClass], *,
                  detector: DetectorRunner | None = None, depth_model: DepthRunner | None = None,
-                 ppcdo: PointRefiner | None = None,
+                 ppcdo: PointRefiner | None = None, edge: EdgeRefiner | None = None,
                  settings: PerceptionSettings = PerceptionSettings(), tracker: Tracker | None = None,
                  clock: Callable[[], float] = time.perf_counter):
         w, h = frame_size
@@ -330,6 +341,7 @@ class Perception:
         self.detector = detector
         self.depth_model = depth_model
         self.ppcdo = ppcdo
+        self.edge = edge
         self.settings = settings
         self.tracker = tracker or Tracker()
         self.clock = clock
@@ -366,13 +378,18 @@ class Perception:
 
     # -- stages ------------------------------------------------------------------------------------
     def _detect(self, image: np.ndarray) -> list[DetectionInput]:
+        found = [d for d in self.detector.detect(image) if d.hazard != "ignore"]
+        edges = self.edge.refine(image, [d.box for d in found]) if self.edge is not None and found else ()
         out = []
-        for d in self.detector.detect(image):
-            if d.hazard == "ignore":
-                continue
-            out.append(DetectionInput(tuple(float(v) - DETECTOR_BOX_ORIGIN_PX for v in d.box), d.class_name, d.hazard,
-                                      float(d.score),
-                                      d.height_m, d.height_log_sigma))
+        for i, d in enumerate(found):
+            x1, y1, x2, y2 = (float(v) for v in d.box)
+            e = edges[i] if i < len(edges) else None
+            if e is not None:
+                y2 = e.y2
+            o = DETECTOR_BOX_ORIGIN_PX
+            out.append(DetectionInput((x1 - o, y1 - o, x2 - o, y2 - o), d.class_name, d.hazard, float(d.score),
+                                      d.height_m, d.height_log_sigma,
+                                      edge_shift_px=None if e is None else e.shift_px))
         return out
 
     def _prior(self, det: DetectionInput) -> ClassPrior:
@@ -618,6 +635,7 @@ class Perception:
                    fg_depth=lifted.depth if lifted is not None and lifted.ok else None,
                    anchor_residual=residual, dsf=ORACLE_DSF if oracle_depth else model_dsf(self.depth_model),
                    edge_sigma=LABEL_EDGE_SIGMA if det.truth_id is not None else detector_edge_sigma(self.detector),
+                   bottom_edge_sigma=self._bottom_edge_sigma(det),
                    network_rel_floor=ORACLE_DEPTH_RESIDUAL if oracle_depth else 0.02, ground_contact=contact)
         res.gcdr = g
         if not g.ok:
@@ -673,6 +691,12 @@ class Perception:
         gz = self.site.ground.height(base[:, 0], base[:, 1])
         base[:, 2] = np.where(np.isfinite(gz), gz, base[:, 2]) + prior.pivot_height_m
         return base
+
+    def _bottom_edge_sigma(self, det: DetectionInput) -> BoxEdgeSigma | None:
+        """The σ the edge model states for a bottom edge it read again (None where it did not,
+        or states none: the bottom keeps the box's edge σ)."""
+        spec = getattr(self.edge, "edge_sigma", None) if det.edge_shift_px is not None else None
+        return BoxEdgeSigma(*spec) if spec else None
 
     def _back_extent(self, det: DetectionInput) -> float:
         known = self.classes.get(det.class_name)

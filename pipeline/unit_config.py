@@ -45,6 +45,7 @@ class ModelsSection:
     detector: str = ""
     depth: str = ""
     ppcdo: str = ""
+    edge: str = ""            # box-edge model (pipeline/box_edge.py); empty: the detector's bottom edge as it is
     intra_op_threads: int = 2
     score_threshold: float = 0.35
     max_objects: int = 16     # per-frame bound on detections (best score first): DETECTIONS_CAPPED
@@ -311,6 +312,7 @@ def _models(node: Node | None) -> ModelsSection:
         "detector": lambda n: n.string("detector", d.detector, nonempty=False),
         "depth": lambda n: n.string("depth", d.depth, nonempty=False),
         "ppcdo": lambda n: n.string("ppcdo", d.ppcdo, nonempty=False),
+        "edge": lambda n: n.string("edge", d.edge, nonempty=False),
         "intra_op_threads": lambda n: n.integer("intra_op_threads", d.intra_op_threads, min=1, max=64),
         "score_threshold": lambda n: n.number("score_threshold", d.score_threshold, min=0.01, max=0.99),
         "max_objects": lambda n: n.integer("max_objects", d.max_objects, min=1, max=256),

@@ -463,3 +463,19 @@ def test_fuse_of_one_cue_is_the_cue():
 
 def invalid_cue(name):
     return Cue(name, math.nan, math.nan, False, "not measured")
+
+
+def test_a_bottom_edge_read_again_narrows_the_ground_cue_and_leaves_the_height_cue_to_the_box():
+    """The edge model's σ (pipeline/box_edge.py) is the bottom edge's alone: the ground cue
+    stands on it, the height cue still spans the detector's top edge."""
+    from pipeline.gcdr import BoxEdgeSigma
+    box = standing_box(60.0)
+    kw = dict(prior=PRIOR, ground=GROUND, fg_depth=np.full(300, 63.0), anchor_residual=0.03,
+              edge_sigma=BoxEdgeSigma(3.0, 0.0))
+    det = refine(box, CAM, **kw)
+    read = refine(box, CAM, bottom_edge_sigma=BoxEdgeSigma(0.5, 0.0), **kw)
+    assert read.cues["ground"].z == pytest.approx(det.cues["ground"].z)
+    assert read.cues["ground"].sigma < 0.5 * det.cues["ground"].sigma
+    assert read.cues["height"].sigma == pytest.approx(det.cues["height"].sigma)
+    assert read.cues["network"].sigma == pytest.approx(det.cues["network"].sigma)
+    assert read.sigma < det.sigma

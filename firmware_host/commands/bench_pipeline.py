@@ -117,7 +117,7 @@ class _Processors:
     def inputs(self) -> str:
         if not self.oracle:
             m = self.store.config.models
-            names = ", ".join(Path(p).name for p in (m.detector, m.depth, m.ppcdo) if p)
+            names = ", ".join(Path(p).name for p in (m.detector, m.depth, m.ppcdo, m.edge) if p)
             whose = "bundled models" if self.config_path == Path(DEFAULT_CONFIG).resolve() else "the config's models"
             return f"{whose} ({names}; {self.config_path})"
         depth = "oracle depth" if self.oracle_depth else "no depth (recording has none)"

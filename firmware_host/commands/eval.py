@@ -204,7 +204,7 @@ def inputs_label(args: argparse.Namespace) -> str:
     if args.oracle_boxes or args.oracle_depth:
         parts = [p for p, on in (("truth boxes", args.oracle_boxes), ("truth depth", args.oracle_depth)) if on]
         return "ORACLE (" + " + ".join(parts) + "): a diagnostic of the geometry, not the product"
-    named = [f"{k} {getattr(args, k)}" for k in ("detector", "depth", "ppcdo") if getattr(args, k, None)]
+    named = [f"{k} {getattr(args, k)}" for k in ("detector", "depth", "ppcdo", "edge") if getattr(args, k, None)]
     if named:
         return "product path with " + ", ".join(named) + ("" if args.no_config_models else " (the rest from the config)")
     return "product path (the config's models)"

@@ -29,6 +29,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", help="detector manifest (default: the config's)")
     p.add_argument("--depth", help="depth model manifest (default: the config's)")
     p.add_argument("--ppcdo", help="PPCDO manifest (default: the config's)")
+    p.add_argument("--edge", help="box-edge model manifest (default: the config's)")
     p.add_argument("--no-config-models", action="store_true",
                    help="use only the models named on the command line")
     p.add_argument("--oracle-boxes", action="store_true", help="evaluation: truth 2D boxes instead of the detector")
@@ -51,7 +52,7 @@ def build_processor(args: argparse.Namespace, rec: Recording) -> UnitProcessor:
         raise ConfigError(["recording has no site.toml"], str(rec.path))
     site = load_site_text(rec.site_text, str(Path(rec.path) / "site.toml"))
     models = load_models(store.config.models, store.resolve, detector=args.detector, depth=args.depth,
-                         ppcdo=args.ppcdo, use_config=not (args.no_config_models or args.oracle_boxes))
+                         ppcdo=args.ppcdo, edge=args.edge, use_config=not (args.no_config_models or args.oracle_boxes))
     if args.oracle_boxes and args.detector is None:
         models.detector = None
     if args.oracle_depth and args.depth is None:

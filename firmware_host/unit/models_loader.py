@@ -12,7 +12,8 @@ from comms.config_store import read_toml
 from pipeline.depth_model import DepthModel
 from pipeline.detector import Detector
 from pipeline.gcdr import ClassPrior
-from pipeline.manifest import DepthManifest, DetectorManifest, PpcdoManifest, parse_manifest
+from pipeline.box_edge import EdgeModel
+from pipeline.manifest import DepthManifest, DetectorManifest, EdgeManifest, PpcdoManifest, parse_manifest
 from pipeline.onnx_session import ModelError
 from pipeline.schema import ConfigError
 from pipeline.perception import HazardClass, hazard_classes_from_dict
@@ -61,6 +62,11 @@ def load_ppcdo(path: str | Path, threads: int = 2) -> Ppcdo:
     return Ppcdo(m, read_model_bytes(m), threads)
 
 
+def load_edge(path: str | Path, threads: int = 2) -> EdgeModel:
+    m = read_manifest(path, EdgeManifest)
+    return EdgeModel(m, read_model_bytes(m), threads)
+
+
 def load_hazard_classes(path: str | Path = CLASSES_FILE, detector: Detector | None = None) -> dict[str, HazardClass]:
     """The class table, with the detector manifest's hazard kinds and height priors on top."""
     classes = hazard_classes_from_dict(read_toml(path), str(path))
@@ -82,6 +88,7 @@ class Models:
     detector: Detector | None = None
     depth: DepthModel | None = None
     ppcdo: Ppcdo | None = None
+    edge: EdgeModel | None = None
 
 
 def check_configured_models(section: Any, resolve: Any, source_size: tuple[int, int]
@@ -95,7 +102,7 @@ def check_configured_models(section: Any, resolve: Any, source_size: tuple[int, 
     problems: list[str] = []
     found: list[str] = []
     warnings: list[str] = []
-    loaders = {"detector": load_detector, "depth": load_depth, "ppcdo": load_ppcdo}
+    loaders = {"detector": load_detector, "depth": load_depth, "ppcdo": load_ppcdo, "edge": load_edge}
     fw, fh = source_size
     for key, loader in loaders.items():
         value = getattr(section, key, "")

@@ -14,11 +14,12 @@ from pipeline.site import Site
 from pipeline.unit import UnitStep
 from pipeline.unit_config import AlarmSection, ModelsSection
 
-from .models_loader import Models, load_depth, load_detector, load_hazard_classes, load_ppcdo
+from .models_loader import Models, load_depth, load_detector, load_edge, load_hazard_classes, load_ppcdo
 
 
 def load_models(section: ModelsSection, resolve, *, detector: str | None = None,
-                depth: str | None = None, ppcdo: str | None = None, use_config: bool = True) -> Models:
+                depth: str | None = None, ppcdo: str | None = None, edge: str | None = None,
+                use_config: bool = True) -> Models:
     """Runners from explicit manifest paths, else (``use_config``) from the unit config's."""
     def pick(explicit: str | None, configured: str) -> Path | None:
         if explicit:
@@ -36,6 +37,8 @@ def load_models(section: ModelsSection, resolve, *, detector: str | None = None,
         models.depth = load_depth(p, threads)
     if (p := pick(ppcdo, section.ppcdo)) is not None:
         models.ppcdo = load_ppcdo(p, threads)
+    if (p := pick(edge, section.edge)) is not None:
+        models.edge = load_edge(p, threads)
     return models
 
 
@@ -51,7 +54,7 @@ class UnitProcessor(UnitStep):
         self.table = table or load_clearance_file()
         classes = load_hazard_classes(detector=models.detector)
         perception = Perception(site, frame_size, classes, detector=models.detector,
-                                depth_model=models.depth, ppcdo=models.ppcdo,
+                                depth_model=models.depth, ppcdo=models.ppcdo, edge=models.edge,
                                 settings=PerceptionSettings(k_sigma=alarm.k_sigma, wire_watch=wire_watch))
         policy = AlarmPolicy(lambda a, c: thresholds_for(a, self.table, site.voltage_kv, c), alarm,
                              sequence or EventSequence(1), site.site_id, site.unit_id)

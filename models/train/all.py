@@ -16,7 +16,8 @@ checkpoints/depth_fg.pt, what ships), depth_fg2 (an experiment, not in the defau
 recipe again from depth_fg.pt on train scenes 1600-3199, checkpoints/depth_fg2.pt; nearer the truth
 near the wire, rejected on the tuning seeds' unsafe share and over-alarm), depth_span (an
 experiment: the same recipe on the span scenes, DEPTH_SPAN, rejected the same way), ppcdo_pairs, ppcdo,
-bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
+edge (the box-edge model, models/train/edge.py: its own 640x360 scenes, EDGE; bundled, not on in
+the default config), bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
 with the bundled config's models, scored frame by frame). Training stages resume from
 models/checkpoints/*.pt with --resume. Results land in models/eval.json (not a manifest) and the
 model cards (models/*.md) quote them.
@@ -36,7 +37,7 @@ from .data import DATA_DIR, FOCUS_SEED, build, load_frames, parse_per_seed
 
 DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
-STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "bundle", "e2e")
+STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "edge", "bundle", "e2e")
 # not in the default run: fine-tunes measured and rejected on the tuning seeds (docs/models.md)
 EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
@@ -57,6 +58,10 @@ DEPTH_FG = {"steps": 3000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400}
 # fine-tune; 2500-3199 fresh to every run), 2000 steps, --max-minutes 58: it stopped at step 1896
 DEPTH_FG2 = {"steps": 2000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400, "scenes": "1:1600-3200"}
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
+# the box-edge model (models/train/edge.py): its own scenes at the unit's 640x360, the train
+# seed's random scenes and the span mix (actors 10-450 m along the span), 4 frames each
+EDGE = {"scenes": "1:674,4:661", "heldout_scenes": 40, "steps": 3300, "batch": 128, "size": (640, 360)}
+EDGE_DIR = REPO / "out" / "edge_data"
 
 
 def calib_recordings(count: int = 48) -> Path:
@@ -252,6 +257,14 @@ def main(argv=None) -> int:
     if "ppcdo" in stages:
         from . import ppcdo
         ppcdo.main(["--steps", "5000"] + common)
+    if "edge" in stages:
+        from . import edge
+        for seed, (start, stop) in parse_per_seed(EDGE["scenes"]).items():
+            build(EDGE_DIR, "train", scenes=stop - start, frames=4, start=start, seed=seed, size=EDGE["size"])
+        build(EDGE_DIR, "heldout", scenes=EDGE["heldout_scenes"], frames=4, size=EDGE["size"])
+        edge.main(["--data", str(EDGE_DIR / "train"), "--heldout", str(EDGE_DIR / "heldout"),
+                   "--scenes", EDGE["scenes"], "--steps", str(EDGE["steps"]), "--batch", str(EDGE["batch"]),
+                   "--export"] + common)
     if "bundle" in stages:
         path = MODELS_DIR / "eval.json"
         fns = {"detector": bundle_detector, "depth": bundle_depth, "ppcdo": bundle_ppcdo}

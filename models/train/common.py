@@ -94,6 +94,17 @@ def export_onnx(model, example, path: str | Path, input_names, output_names,
     return path
 
 
+def add_run_arguments(ap, *, log_every: int, save_every: int) -> None:
+    """The options every trainer's run takes: threads, time budget, checkpoint and log cadence,
+    resuming, and scoring without training."""
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-minutes", type=float, default=None)
+    ap.add_argument("--save-every", type=int, default=save_every)
+    ap.add_argument("--log-every", type=int, default=log_every)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--eval-only", action="store_true")
+
+
 def write_json(path: str | Path, data: dict) -> Path:
     path = Path(path)
     path.write_text(json.dumps(data, indent=1) + "\n")

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, count_params, export_onnx, load_weights,
-                     resume, setup, torch_or_exit)
+from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, add_run_arguments, count_params, export_onnx,
+                     load_weights, resume, setup, torch_or_exit)
 from .data import CLASSES, DATA_DIR, HELDOUT_SEED, TRAIN_SEED, generator_version
 
 torch = torch_or_exit()
@@ -357,12 +357,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--log-every", type=int, default=10)
-    ap.add_argument("--save-every", type=int, default=50)
-    ap.add_argument("--max-minutes", type=float, default=None)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--eval-only", action="store_true")
+    add_run_arguments(ap, log_every=10, save_every=50)
     ap.add_argument("--export", action="store_true", help="write models/ppcdo.onnx")
     a = ap.parse_args(argv)
     if a.build_pairs:
