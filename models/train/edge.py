@@ -178,9 +178,9 @@ def score_on_detector(edge_manifest: Path, recordings: list[Path], detector_mani
     on twin recordings with truth (every ``every``-th frame): untruncated boxes matched at IoU >= 0.5.
     Offsets in frame pixels, + = below the truth (reads the object nearer), far = more than 1 px
     above it (reads it farther: the unsafe side)."""
-    from firmware_host.unit.models_loader import load_detector, load_edge
+    from models.verify import load_runner
     from storage.recording import Recording
-    det, edge = load_detector(detector_manifest, 1), load_edge(edge_manifest, 1)
+    (_, det), (_, edge) = load_runner(detector_manifest, 1), load_runner(edge_manifest, 1)
     before, after, per, heights = [], [], {}, []
     for rp in recordings:
         rec = Recording(rp)
