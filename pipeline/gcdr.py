@@ -514,8 +514,8 @@ def refine(box, camera: Camera, *, prior: ClassPrior | None = None, ground=None,
     class height; ``fg_depth`` are the foreground metric depths from lifting (None: no depth
     model); ``edge_sigma``: the σ of the box's edges (the detector's, or a labelled box's);
     ``bottom_edge_sigma``: the bottom edge's alone, where it was read again (pipeline/box_edge.py)
-    and the ground cue stands on it (None: ``edge_sigma``); ``ground_contact``: the box's ``ground_contacts`` entry, when the caller cast the frame's rays
-    together. A box that is unusable as such gives z = NaN with the reason."""
+    and the ground cue stands on it (None: ``edge_sigma``); ``ground_contact``: the box's
+    ``ground_contacts`` entry, when the caller cast the frame's rays together. A box that is unusable as such gives z = NaN with the reason."""
     prior = prior or ClassPrior()
     k = camera.intrinsics
     why = check_box(box, (k.width, k.height), MIN_ANY_BOX_PX)

@@ -119,7 +119,7 @@ import posixpath
 from dataclasses import dataclass
 from typing import Any, Union
 
-from .schema import ConfigError, Node, Problems
+from .schema import REQUIRED, ConfigError, Node, Problems
 
 KINDS = ("detector", "depth", "ppcdo", "edge")
 LAYOUTS = ("NCHW", "NHWC")
@@ -379,6 +379,18 @@ def _detector_output(node: Node) -> DetectorOutput | None:
     return DetectorOutput(name, decoder, decoded, strides, columns)
 
 
+def _edge_sigma(root: Node, key: str, per_height_default: Any = REQUIRED) -> tuple[bool, tuple[float, float] | None]:
+    """An optional box-edge σ table {floor_px > 0, per_height >= 0}: (valid, (floor, per_height) or None)."""
+    node = root.table(key, required=False)
+    if node is None:
+        return True, None
+    floor = node.number("floor_px", min=0, exclusive_min=True)
+    per = node.number("per_height", per_height_default, min=0)
+    node.finish()
+    ok = None not in (floor, per)
+    return ok, (float(floor), float(per)) if ok else None
+
+
 def _detector(root: Node, common: dict[str, Any]) -> DetectorManifest | None:
     inp = _input(root.table("input"))
     output = _detector_output(root.table("output"))
@@ -387,14 +399,7 @@ def _detector(root: Node, common: dict[str, Any]) -> DetectorManifest | None:
     iou = root.number("nms_iou", 0.45, min=0, max=1, exclusive_min=True)
     agnostic = root.number("agnostic_nms_iou", None, min=0, max=1, exclusive_min=True)
     max_det = root.integer("max_detections", 100, min=1)
-    edge_ok, edge = True, None
-    enode = root.table("box_edge_sigma", required=False)
-    if enode is not None:
-        floor = enode.number("floor_px", min=0, exclusive_min=True)
-        per = enode.number("per_height", min=0)
-        enode.finish()
-        edge_ok = None not in (floor, per)
-        edge = (float(floor), float(per)) if edge_ok else None
+    edge_ok, edge = _edge_sigma(root, "box_edge_sigma")
     head: HeightHead | None = None
     head_ok = True
     hnode = root.table("height_head", required=False)
@@ -479,14 +484,8 @@ def _edge(root: Node, common: dict[str, Any]) -> EdgeManifest | None:
     out = root.table("output")
     out_name = out.string("name")
     out.finish()
-    sigma = None
-    if root.has("edge_sigma"):
-        node = root.table("edge_sigma")
-        floor = node.number("floor_px", min=0.0, exclusive_min=True, unit="px")
-        per_height = node.number("per_height", 0.0, min=0.0)
-        node.finish()
-        sigma = None if floor is None or per_height is None else (floor, per_height)
-    if None in (in_name, rows, cols, margin, out_name):
+    sigma_ok, sigma = _edge_sigma(root, "edge_sigma", per_height_default=0.0)
+    if None in (in_name, rows, cols, margin, out_name) or not sigma_ok:
         return None
     return EdgeManifest(**common, rows=rows, cols=cols, margin=margin, input_name=in_name, output_name=out_name,
                         edge_sigma=sigma)

@@ -342,6 +342,7 @@ class Perception:
         self.depth_model = depth_model
         self.ppcdo = ppcdo
         self.edge = edge
+        self._refined_edge_sigma = edge_model_sigma(edge)
         self.settings = settings
         self.tracker = tracker or Tracker()
         self.clock = clock
@@ -695,8 +696,7 @@ class Perception:
     def _bottom_edge_sigma(self, det: DetectionInput) -> BoxEdgeSigma | None:
         """The σ the edge model states for a bottom edge it read again (None where it did not,
         or states none: the bottom keeps the box's edge σ)."""
-        spec = getattr(self.edge, "edge_sigma", None) if det.edge_shift_px is not None else None
-        return BoxEdgeSigma(*spec) if spec else None
+        return self._refined_edge_sigma if det.edge_shift_px is not None else None
 
     def _back_extent(self, det: DetectionInput) -> float:
         known = self.classes.get(det.class_name)
@@ -739,6 +739,12 @@ def detector_edge_sigma(detector: Any) -> BoxEdgeSigma:
     """The box-edge σ its manifest states for ``detector``; a labelled box's without one."""
     spec = getattr(getattr(detector, "manifest", None), "box_edge_sigma", None)
     return BoxEdgeSigma(*spec) if spec else LABEL_EDGE_SIGMA
+
+
+def edge_model_sigma(edge: Any) -> BoxEdgeSigma | None:
+    """The σ its manifest states for a bottom edge ``edge`` read again; None without one."""
+    spec = getattr(edge, "edge_sigma", None)
+    return BoxEdgeSigma(*spec) if spec else None
 
 
 def model_dsf(depth_model: Any) -> DistanceSensitivity:

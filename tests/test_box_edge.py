@@ -147,9 +147,9 @@ class _Edge:
 
 
 def _perception(detector, edge):
-    from pipeline.perception import Perception
-    p = Perception.__new__(Perception)          # _detect reads only these two
-    p.detector, p.edge = detector, edge
+    from pipeline.perception import Perception, edge_model_sigma
+    p = Perception.__new__(Perception)          # _detect and _bottom_edge_sigma read only these
+    p.detector, p.edge, p._refined_edge_sigma = detector, edge, edge_model_sigma(edge)
     return p
 
 

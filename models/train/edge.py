@@ -73,8 +73,7 @@ class EdgeNet(nn.Module):
 class Samples:
     """Frames (JPEG-coded once) and the objects whose bottom edge is a target."""
 
-    def __init__(self, files: list[Path], rng: np.random.Generator, appearance_share: float = 0.5,
-                 limit_frames: int | None = None):
+    def __init__(self, files: list[Path], rng: np.random.Generator, appearance_share: float = 0.5):
         from .detector import appearance
         frames, objs, cls = [], [], []
         for f in files:
@@ -94,8 +93,6 @@ class Samples:
                     continue
                 objs.append((base + int(fr[k]), x1, y1, x2, y2))
                 cls.append(int(oc[k]))
-            if limit_frames and len(frames) >= limit_frames:
-                break
         self.frames = frames
         self.objs = np.asarray(objs, dtype=np.float64).reshape(-1, 5)
         self.cls = np.asarray(cls, dtype=np.int64)
@@ -163,15 +160,6 @@ def evaluate(net, samples: Samples, n: int = 4000, seed: int = 7) -> dict:
     return out
 
 
-def _iou(a, b) -> float:
-    w = min(a[2], b[2]) - max(a[0], b[0])
-    h = min(a[3], b[3]) - max(a[1], b[1])
-    if w <= 0 or h <= 0:
-        return 0.0
-    inter = w * h
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
-
-
 def score_on_detector(edge_manifest: Path, recordings: list[Path], detector_manifest: Path,
                       every: int = 2) -> dict:
     """The bundled detector's bottom edges against the truth's, before and after the edge model,
@@ -180,6 +168,8 @@ def score_on_detector(edge_manifest: Path, recordings: list[Path], detector_mani
     above it (reads it farther: the unsafe side)."""
     from models.verify import load_runner
     from storage.recording import Recording
+
+    from .detector import _iou_matrix
     (_, det), (_, edge) = load_runner(detector_manifest, 1), load_runner(edge_manifest, 1)
     before, after, per, heights = [], [], {}, []
     for rp in recordings:
@@ -190,11 +180,13 @@ def score_on_detector(edge_manifest: Path, recordings: list[Path], detector_mani
             truth = [o for o in f.truth.get("objects", []) if o.get("visible") and o.get("box2d")
                      and not o.get("truncated")]
             boxes = [d.box for d in det.detect(f.image) if d.hazard != "ignore"]
-            readings = edge.refine(f.image, boxes)
-            for b, r in zip(boxes, readings):
-                match = max(truth, key=lambda o: _iou(b, _corner(o["box2d"])), default=None)
-                if match is None or _iou(b, _corner(match["box2d"])) < 0.5:
+            if not (boxes and truth):
+                continue
+            ious = _iou_matrix(boxes, [_corner(o["box2d"]) for o in truth])
+            for b, r, row in zip(boxes, edge.refine(f.image, boxes), ious):
+                if row.max() < 0.5:
                     continue
+                match = truth[int(row.argmax())]
                 ty2 = match["box2d"][3] + 1.0
                 heights.append(b[3] - b[1])
                 before.append(b[3] - ty2)
@@ -208,11 +200,11 @@ def score_on_detector(edge_manifest: Path, recordings: list[Path], detector_mani
                 "near": float(np.mean(v > 1.0)), "sigma_px": float(np.percentile(np.abs(v), 68.27))}
     if not before:
         return {"n": 0}
+    heights, after_a = np.asarray(heights), np.asarray(after)
+    bands = [(lo, hi, (heights >= lo) & (heights < hi)) for lo, hi in ((0, 20), (20, 40), (40, 80), (80, 10000))]
     return {"detector": str(detector_manifest.name), "recordings": [Path(r).name for r in recordings], "every": every,
             "before": stats(before), "after": stats(after),
-            "after_by_height": {f"{lo}-{hi} px": stats(np.asarray(after)[(np.asarray(heights) >= lo) & (np.asarray(heights) < hi)])
-                                for lo, hi in ((0, 20), (20, 40), (40, 80), (80, 10000))
-                                if np.any((np.asarray(heights) >= lo) & (np.asarray(heights) < hi))},
+            "after_by_height": {f"{lo}-{hi} px": stats(after_a[m]) for lo, hi, m in bands if m.any()},
             "per_scene_class": {k: {"n": len(v), "before_median_px": float(np.median([a for a, _ in v])),
                                     "after_median_px": float(np.median([b for _, b in v])),
                                     "before_mean_abs_px": float(np.mean([abs(a) for a, _ in v])),
