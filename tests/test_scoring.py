@@ -134,6 +134,30 @@ def test_distance_errors_sigma_coverage_and_unsafe_share():
     assert d["rel_error_5m_plus"]["n"] == 162 and d["rel_error_5m_plus"]["median"] == pytest.approx(0.0)
 
 
+def test_the_operator_distance_is_the_nearest_reading_not_the_acting_elements():
+    """An object read right against wire A (20 m, as the truth) whose tower distance has the
+    smallest d_low (σ 8 m along a ray pointing at the tower) is scored by its 20 m, not by the
+    tower's 35 m against wire A's truth: that would call a correct reading 15 m unsafe."""
+    n = 50
+    rows = {}
+    for i in range(n):
+        rows[i + 1] = {"seq": i + 1, "objects": [{"box2d": BOX, "class": "mobile_crane", "truth_id": None, "distances": {
+            "A": {"element": "A", "kind": "conductor", "distance_m": 20.0, "nominal_m": 20.0,
+                  "sigma_m": 0.5, "d_low_m": 19.0},
+            "T1": {"element": "T1", "kind": "tower", "distance_m": 35.0, "nominal_m": 35.0,
+                   "sigma_m": 8.0, "d_low_m": 19.0 - 2.0 * (i % 2)}}}]}
+    d = score([20.0] * n, [], results=rows)["distance"]
+    assert d["abs_error_m"]["median"] == pytest.approx(0.0)
+    assert d["unsafe_share"] == 0.0
+    assert d["sigma2_coverage"] == 1.0                 # wire A's σ, the element read
+    rep = scoring.reported(rows[2]["objects"], ELEMENTS.alarm_ids)
+    assert rep["element"] == "A" and rep["d_low"] == pytest.approx(17.0)   # the unit acts on T1's d_low
+    # of two boxes on one actor, the one the unit acts on (smaller d_low) is scored
+    near = {"box2d": BOX, "distances": {"A": {"distance_m": 12.0, "d_low_m": 11.0, "sigma_m": 0.5}}}
+    far = {"box2d": BOX, "distances": {"A": {"distance_m": 9.0, "d_low_m": 12.0, "sigma_m": 1.5}}}
+    assert scoring.reported([far, near], ("A",))["d"] == 12.0
+
+
 def test_coverage_by_box_height_shows_which_sizes_the_unit_misses():
     small = [100.0, 100.0, 106.0, 108.0]        # 8 px tall
     truth = truth_rows(BREACH)

@@ -127,19 +127,24 @@ def true_distance(obj: dict, ids: Iterable[str]) -> float:
 
 def reported(objs: list[dict], ids: tuple[str, ...]) -> dict | None:
     """What the unit reported for one actor: of its result objects, the one with the smallest
-    d_low to the ``ids`` elements (the one the unit acts on), with its operator distance (to the
-    sag envelope), its nearest nominal-curve distance and σ. None when no object has a distance."""
+    d_low to the ``ids`` elements (the one the unit acts on), and of that object its nearest
+    reading over those elements (the operator distance: how near the line the unit reads it),
+    with that element's σ and the nearest nominal-curve distance. The truth it is scored against
+    is the actor's nearest element too, so the two need not be the same element: an object read
+    right against wire B whose tower has the smallest d_low (a wide σ along the ray that points at
+    the tower) is scored by its wire-B reading, not by its tower distance against wire B's truth.
+    None when no object has a distance."""
     best = None
     for o in objs:
         dists = o.get("distances") or {}
         elems = [dists[k] for k in ids if isinstance(dists.get(k), dict) and _finite(dists[k].get("distance_m"))]
         if not elems:
             continue
-        d_low = lambda e: e["d_low_m"] if _finite(e.get("d_low_m")) else e["distance_m"]  # noqa: E731
-        e = min(elems, key=d_low)
-        if best is None or d_low(e) < best["d_low"]:
+        d_low = min(e["d_low_m"] if _finite(e.get("d_low_m")) else e["distance_m"] for e in elems)
+        if best is None or d_low < best["d_low"]:
+            e = min(elems, key=lambda x: x["distance_m"])
             nominal = min(x["nominal_m"] if _finite(x.get("nominal_m")) else x["distance_m"] for x in elems)
-            best = {"d": float(e["distance_m"]), "d_low": float(d_low(e)), "element": e.get("element"),
+            best = {"d": float(e["distance_m"]), "d_low": float(d_low), "element": e.get("element"),
                     "nominal": float(nominal),
                     "sigma": float(e["sigma_m"]) if _finite(e.get("sigma_m")) else None}
     return best
