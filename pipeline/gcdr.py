@@ -667,6 +667,52 @@ def _gate(p, origin, axis, z, limit, near_limit):
     return moved
 
 
+def bound_to_reach(points, origin, pivot, radius_m: float) -> tuple[np.ndarray, int]:
+    """Move site-frame ``points`` along their rays from ``origin`` (the camera centre) into the
+    sphere of ``radius_m`` about ``pivot``: an articulated machine's working parts cannot lie
+    farther from its slewing centre than its reach, in front of it as well as behind, so a
+    pixel's depth is taken where its ray meets that envelope (its near or far side, whichever
+    the network's depth overshot), or where the ray passes closest to the pivot when it misses
+    the envelope. The pixel stays the object's; only how far along its ray it lies changes.
+    Unlike a planar bound this is tight where the parts are high: a boom-tip pixel 25 m above
+    the pivot of a 33 m boom can lie only about ±22 m either side of it, not 36 m behind.
+    Returns the points and how many moved."""
+    p = np.array(points, dtype=float).reshape(-1, 3)
+    r = float(radius_m)
+    c = np.asarray(pivot, dtype=float).reshape(3)
+    if len(p) == 0 or not (math.isfinite(r) and r > 0 and np.all(np.isfinite(c))):
+        return p, 0
+    moved = _into_sphere(p, np.asarray(origin, dtype=float).reshape(3), c, r)
+    return p, moved
+
+
+@njit(cache=True, nogil=True)
+def _into_sphere(p, o, c, r):
+    """``bound_to_reach``'s move, in place on ``p``. Returns how many moved."""
+    moved = 0
+    oc0, oc1, oc2 = o[0] - c[0], o[1] - c[1], o[2] - c[2]
+    k = oc0 * oc0 + oc1 * oc1 + oc2 * oc2 - r * r
+    for i in range(p.shape[0]):
+        d0, d1, d2 = p[i, 0] - o[0], p[i, 1] - o[1], p[i, 2] - o[2]
+        t = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if not (np.isfinite(t) and t > 0):
+            continue
+        d0, d1, d2 = d0 / t, d1 / t, d2 / t
+        b = d0 * oc0 + d1 * oc1 + d2 * oc2
+        disc = b * b - k
+        if disc >= 0:
+            s = math.sqrt(disc)
+            lo, hi = -b - s, -b + s
+            target = min(max(t, lo), hi)
+        else:
+            target = -b
+        if target <= 0 or target == t:
+            continue
+        p[i, 0], p[i, 1], p[i, 2] = o[0] + d0 * target, o[1] + d1 * target, o[2] + d2 * target
+        moved += 1
+    return moved
+
+
 RIGID_EXTENT_FACTOR = 1.5
 """A rigid object of known height H (a class with a height prior: car, person) reaches at most
 this many H in depth either side of its fused depth: a car is about three times as long as it is

@@ -22,8 +22,8 @@ from .finite import finite_or_none
 from .frame import Frame
 from .events import Level
 from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior, Cue,
-                   DistanceSensitivity, GcdrResult, bound_rigid_depth, gate_far_tail, ground_contacts, refine,
-                   rescale_points)
+                   DistanceSensitivity, GcdrResult, bound_rigid_depth, bound_to_reach, gate_far_tail, ground_contacts,
+                   refine, rescale_points)
 from .hazard import HazardMeasurement, MeasureRequest, measure, measure_many
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
@@ -124,8 +124,9 @@ class ObjectResult:
     track_id: int | None = None
     skipped: str = ""
     n_gated: int = 0
-    """Points pulled in from far behind the object (gcdr.gate_far_tail): a measure of how much
-    the depth map smeared it."""
+    """Points moved along their rays back to the object: from far behind it (gcdr.gate_far_tail),
+    beyond a rigid class's size (bound_rigid_depth) or outside an articulated class's reach of its
+    pivot (bound_to_reach); a measure of how much the depth map smeared it."""
     unmeasured: str = ""
     """Why this hazard cannot be trusted to be ranged ("" when it can): skipped, a non-finite σ,
     cues that disagree beyond reason. The alarm policy makes it at least WARNING."""
@@ -642,12 +643,16 @@ class Perception:
         if not g.ok:
             res.skipped = g.reason or "no depth cue"
             return res, None, None
+        pivots = self._reach_pivots(det, g)
         if lifted is not None and lifted.ok:
             points, _ = rescale_points(lifted.points, g.z, self.camera)
             points, res.n_gated = gate_far_tail(points, g.z, det.box, self.camera,
                                                 max_behind_m=_reach_behind(prior))
             if rigid:
                 points, n = bound_rigid_depth(points, g.z, RIGID_EXTENT_FACTOR * prior.height_m, self.camera)
+                res.n_gated += n
+            if pivots is not None:      # the middle pivot stands at the fused depth
+                points, n = bound_to_reach(points, self.camera.pose.centre, pivots[1], _reach_behind(prior))
                 res.n_gated += n
         else:
             points = self._box_plane(det.box, g.z)
@@ -660,7 +665,7 @@ class Perception:
         footprint = g.z / self.camera.intrinsics.fx
         request = MeasureRequest(query, self.camera.pose.centre, g.z, g.sigma, self.settings.k_sigma,
                                  footprint_m=footprint, back_extent_m=self._back_extent(det))
-        return res, request, self._reach_pivots(det, g)
+        return res, request, pivots
 
     def _prepare_on_wire(self, w: WireObject) -> tuple[ObjectResult, MeasureRequest, None]:
         """An object the wire watch found on a conductor, ranged where its pixels' rays meet the
@@ -724,6 +729,7 @@ def compile_loops(site: Site) -> None:
             anchor(bg.astype(dtype), bg, metric=True, samples=samples)
     Camera(replace(site.camera.intrinsics, dist=(1e-3, 0.0, 0.0, 0.0)), site.camera.pose).normalised(np.zeros((1, 2)))
     farthest_point_sampling(bg.reshape(-1, 4)[:, :3], 8)
+    bound_to_reach(np.array([[0.0, 10.0, 0.0]]) + centre, centre, centre + np.array([0.0, 10.0, 0.0]), 1.0)
 
 
 def _reach_behind(prior: ClassPrior) -> float:

@@ -386,6 +386,43 @@ def test_box_edge_sigma_grows_with_the_box_and_widens_the_ground_cue_only_by_its
     assert label.z < det.z < 63.0
 
 
+def test_reach_bound_moves_points_along_their_rays_onto_the_envelope():
+    """An articulated machine's points lie within its reach of the pivot: a point the network put
+    behind or in front of that sphere goes along its ray to the sphere's far or near side, one
+    whose ray misses it to where the ray passes closest; points inside, and NaN rows, stay."""
+    from pipeline.gcdr import bound_to_reach
+    o = np.asarray(CAM.pose.centre, float)
+    axis = CAM.pose.R_cw[:, 2]
+    pivot = o + 100.0 * axis
+    r = 12.0
+    uv = np.array([[640.0, 360.0], [640.0, 360.0], [650.0, 350.0], [640.0, 40.0], [645.0, 365.0]])
+    depth = np.array([150.0, 60.0, 104.0, 100.0, 95.0])
+    pts = CAM.unproject(uv, depth)
+    pts = np.vstack([pts, [np.nan, np.nan, np.nan]])
+    out, moved = bound_to_reach(pts, o, pivot, r)
+    assert moved == 3
+    back, _ = CAM.project(out[:5])
+    np.testing.assert_allclose(back, uv, atol=1e-6)               # every pixel stays
+    dist = np.linalg.norm(out[:5] - pivot, axis=1)
+    assert dist[0] == pytest.approx(r) and dist[1] == pytest.approx(r)   # far side, near side
+    assert np.linalg.norm(out[0] - o) > np.linalg.norm(pivot - o) > np.linalg.norm(out[1] - o)
+    np.testing.assert_allclose(out[[2, 4]], pts[[2, 4]])            # inside: real relief
+    ray = (pts[3] - o) / np.linalg.norm(pts[3] - o)                 # a ray that misses the sphere
+    closest = o + ray * float(ray @ (pivot - o))
+    assert np.linalg.norm(closest - pivot) > r
+    np.testing.assert_allclose(out[3], closest, atol=1e-9)
+    assert np.isnan(out[5]).all()
+    # a boom-tip pixel high above the pivot is bounded far tighter than depth ± reach
+    tip = CAM.unproject(np.array([[640.0, 300.0]]), np.array([130.0]))
+    got, _ = bound_to_reach(tip, o, pivot, r)
+    assert float((got[0] - o) @ axis) < 100.0 + r - 1.0
+    for bad in (math.nan, 0.0, -1.0, math.inf):
+        same, none = bound_to_reach(pts, o, pivot, bad)
+        assert none == 0 and np.array_equal(same, pts, equal_nan=True)
+    same, none = bound_to_reach(pts, o, np.array([np.nan, 0.0, 0.0]), r)
+    assert none == 0
+
+
 def test_rescale_and_far_tail_gate_agree_with_their_array_forms():
     """The compiled rescale and far-tail gate (issue 14) against the numpy they replaced, on
     clouds with non-finite rows and points behind the camera."""

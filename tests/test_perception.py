@@ -198,6 +198,40 @@ def test_an_articulated_class_reaches_behind_itself_by_its_reach_and_footprint_o
     assert _reach_behind(car) == math.inf        # no reach: the box's extent bounds it
 
 
+def test_an_articulated_machines_cloud_stays_within_its_reach_of_its_pivot():
+    """A boom the depth network smears towards the camera (its top rows read at a third of its
+    foot's depth): a mobile crane's points are moved along their rays into its reach envelope
+    about the pivot over its ground contact, and keep their pixels; a class without a reach
+    (tower crane) keeps the smear."""
+    from pipeline.site import load_site_text
+    from conftest import SITES_DIR
+
+    site = load_site_text((SITES_DIR / "span_220kv.toml").read_text())
+    perception = Perception(site, (640, 360), CLASSES)
+    cam = perception.camera
+    box = (300.0, 150.0, 340.0, 230.0)
+    metric = np.where(np.isfinite(perception.background_solid), 0.9 * perception.background_solid, 400.0)
+    ground = [o.gcdr.z for o in perception._objects([DetectionInput(box, "tower_crane", "machine")], metric,
+                                                    0.02, False)][0]
+    rows = np.arange(150, 231)
+    ramp = ground * np.exp(np.log(0.35) * (230 - rows) / 80.0)       # 0.35 × at the top row
+    metric[150:231, 300:341] = ramp[:, None]
+    crane, tower = perception._objects([DetectionInput(box, "mobile_crane", "machine"),
+                                        DetectionInput(box, "tower_crane", "machine")], metric, 0.02, False)
+    assert crane.ranged and tower.ranged
+    prior = CLASSES["mobile_crane"].prior
+    pivot = perception._reach_pivots(crane.detection, crane.gcdr)[1]
+    radius = prior.reach_m + 2.0 * prior.contact_offset_m
+    reach = np.linalg.norm(crane.points - pivot, axis=1)
+    assert reach.max() <= radius + 1e-6
+    assert perception._reach_pivots(tower.detection, tower.gcdr) is None
+    tower_pivot = perception._reach_pivots(crane.detection, tower.gcdr)[1]    # where a crane's would be
+    assert np.linalg.norm(tower.points - tower_pivot, axis=1).max() > radius + 5.0
+    uv, _ = cam.project(crane.points)
+    assert np.all((uv[:, 0] > 299.0) & (uv[:, 0] < 341.0) & (uv[:, 1] > 149.0) & (uv[:, 1] < 231.0))
+    assert crane.n_gated > tower.n_gated
+
+
 def test_the_first_hazard_compiles_nothing():
     """Start-up warms every compiled loop of the per-object path for the camera's arrays, so the
     first frame with a hazard does not stall the loop (and the watchdog) while numba compiles."""
