@@ -713,6 +713,55 @@ def _into_sphere(p, o, c, r):
     return moved
 
 
+SLEW_PLANE_STEP_DEG = 2.0
+SLEW_PLANE_MIN_INCIDENCE_DEG = 15.0
+SLEW_PLANE_LOSS_CAP = 0.1
+SLEW_PLANE_ABOVE_PIVOT_M = 1.5
+"""The vertical-plane fit of an articulated machine's working parts (``snap_to_slewing_plane``):
+azimuths tried every 2°; a ray meeting the plane at less than 15° keeps its point (the plane
+says little about where along it); each point's log-depth residual counts at most 0.1 (10 %),
+so the smeared tail of a boom cannot outvote the rest; points more than 1.5 m above the pivot
+(above a cab or a carrier's deck) are the working parts. Not fitted: round figures set before
+the fit was measured. Off by default (``models.slewing_plane``, docs/evaluation.md)."""
+
+
+def snap_to_slewing_plane(points, origin, pivot, above_m: float, radius_m: float
+                          ) -> tuple[np.ndarray, int, float]:
+    """Move the working-part points of an articulated machine (those more than ``above_m``
+    above its ``pivot``) along their rays onto one vertical plane through the pivot: a boom, its
+    jib, the load line, an excavator's arm and bucket all lie in the vertical plane of the
+    slewing centre. The plane's azimuth is the one whose ray intersections agree best with the
+    points' own depths (a capped log-depth loss: robust to the network's smear); a point whose
+    ray meets the plane at a grazing angle, behind the camera, or outside ``radius_m`` of the
+    pivot keeps its place. Returns the points, how many moved and the azimuth (deg, NaN when
+    fewer than 8 points qualify)."""
+    p = np.array(points, dtype=float).reshape(-1, 3)
+    o = np.asarray(origin, dtype=float).reshape(3)
+    c = np.asarray(pivot, dtype=float).reshape(3)
+    if len(p) == 0 or not (np.all(np.isfinite(c)) and math.isfinite(above_m)):
+        return p, 0, math.nan
+    sel = np.flatnonzero(np.all(np.isfinite(p), axis=1) & (p[:, 2] > c[2] + float(above_m)))
+    if len(sel) < 8:
+        return p, 0, math.nan
+    d = p[sel] - o
+    t = np.linalg.norm(d, axis=1)
+    d = d / t[:, None]
+    az = np.deg2rad(np.arange(0.0, 180.0, SLEW_PLANE_STEP_DEG))
+    n = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)     # horizontal normals
+    dn = d @ n.T                                                           # (points, azimuths)
+    num = (c - o) @ n.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = num[None, :] / dn
+        hit = o[None, None, :] + s[:, :, None] * d[:, None, :]
+        ok = ((np.abs(dn) > math.sin(math.radians(SLEW_PLANE_MIN_INCIDENCE_DEG))) & (s > 0)
+              & (np.linalg.norm(hit - c, axis=2) <= float(radius_m)))
+        r = np.where(ok, np.minimum(np.abs(np.log(s / t[:, None])), SLEW_PLANE_LOSS_CAP), SLEW_PLANE_LOSS_CAP)
+    best = int(np.argmin(r.sum(axis=0)))
+    move = ok[:, best]
+    p[sel[move]] = o + d[move] * s[move, best][:, None]
+    return p, int(move.sum()), float(np.rad2deg(az[best]))
+
+
 RIGID_EXTENT_FACTOR = 1.5
 """A rigid object of known height H (a class with a height prior: car, person) reaches at most
 this many H in depth either side of its fused depth: a car is about three times as long as it is

@@ -23,7 +23,7 @@ from .frame import Frame
 from .events import Level
 from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSigma, ClassPrior, Cue,
                    DistanceSensitivity, GcdrResult, bound_rigid_depth, bound_to_reach, gate_far_tail, ground_contacts,
-                   refine, rescale_points)
+                   refine, rescale_points, snap_to_slewing_plane, SLEW_PLANE_ABOVE_PIVOT_M)
 from .hazard import HazardMeasurement, MeasureRequest, measure, measure_many
 from .lifting import farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
@@ -238,6 +238,7 @@ class PerceptionSettings:
     motion_threshold_deg: float = 0.3
     min_anchor_inliers: float = 0.6
     wire_watch: bool = True    # foreign objects on the conductors from the wires' own pixels (wire_watch.py)
+    slewing_plane: bool = False   # working parts onto one vertical plane (gcdr.snap_to_slewing_plane)
 
 
 class StageTimer:
@@ -654,6 +655,10 @@ class Perception:
             if pivots is not None:      # the middle pivot stands at the fused depth
                 points, n = bound_to_reach(points, self.camera.pose.centre, pivots[1], _reach_behind(prior))
                 res.n_gated += n
+                if self.settings.slewing_plane:
+                    points, n, _ = snap_to_slewing_plane(points, self.camera.pose.centre, pivots[1],
+                                                         SLEW_PLANE_ABOVE_PIVOT_M, _reach_behind(prior))
+                    res.n_gated += n
         else:
             points = self._box_plane(det.box, g.z)
         if self.ppcdo is not None and len(points) >= self.ppcdo.points:

@@ -51,6 +51,7 @@ class ModelsSection:
     max_objects: int = 16     # per-frame bound on detections (best score first): DETECTIONS_CAPPED
     overlap: bool = True      # two-stage loop (firmware_host/unit/pipelined.py); false: one frame at a time
     wire_watch: bool = True   # foreign objects on the conductors from the wires' own pixels (pipeline/wire_watch.py)
+    slewing_plane: bool = False   # an articulated machine's working parts snapped onto one vertical plane (gcdr)
 
 
 @dataclass(frozen=True)
@@ -318,6 +319,7 @@ def _models(node: Node | None) -> ModelsSection:
         "max_objects": lambda n: n.integer("max_objects", d.max_objects, min=1, max=256),
         "overlap": lambda n: n.boolean("overlap", d.overlap),
         "wire_watch": lambda n: n.boolean("wire_watch", d.wire_watch),
+        "slewing_plane": lambda n: n.boolean("slewing_plane", d.slewing_plane),
     })
 
 

@@ -423,6 +423,46 @@ def test_reach_bound_moves_points_along_their_rays_onto_the_envelope():
     assert none == 0
 
 
+def test_slewing_plane_snaps_a_smeared_boom_onto_its_vertical_plane():
+    """A boom in the vertical plane through its pivot at azimuth 30°: 70 % of its points read
+    within 2 % of their depth, 30 % smeared 30 % too deep (a thin part against the sky). The fit
+    finds the plane and moves every boom point onto it along its ray; the chassis below the
+    cut stays as it was."""
+    from pipeline.gcdr import snap_to_slewing_plane
+    rng = np.random.default_rng(11)
+    o = np.asarray(CAM.pose.centre, float)
+    axis = CAM.pose.R_cw[:, 2]
+    pivot = o + 80.0 * axis
+    pivot[2] = o[2] - 2.0
+    az = math.radians(30.0)
+    along = np.array([math.cos(az), math.sin(az), 0.0])
+    s_ = rng.uniform(2.0, 25.0, 60)
+    boom = pivot + s_[:, None] * (along * math.cos(0.8))[None, :] + s_[:, None] * np.array([0, 0, math.sin(0.8)])
+    chassis = pivot + rng.uniform(-3, 3, (30, 3)) * np.array([1.0, 1.0, 0.0]) - np.array([0, 0, 1.0])
+    truth = np.vstack([boom, chassis])
+    f = np.ones(len(truth))
+    f[:60] = rng.uniform(0.98, 1.02, 60)
+    f[:18] = 1.3
+    pts = o + (truth - o) * f[:, None]
+    out, moved, got_az = snap_to_slewing_plane(pts, o, pivot, 1.5, 40.0)
+    assert abs(((got_az - 30.0 + 90.0) % 180.0) - 90.0) <= 2.0
+    normal = np.array([-math.sin(math.radians(got_az)), math.cos(math.radians(got_az)), 0.0])
+    high = pts[:, 2] > pivot[2] + 1.5
+    on_plane = np.abs((out[high] - pivot) @ normal) < 1e-6
+    assert moved == int(on_plane.sum()) >= 0.9 * high.sum()
+    np.testing.assert_allclose(out[~high], pts[~high])                       # the chassis stays
+    ray_in = (pts - o) / np.linalg.norm(pts - o, axis=1)[:, None]
+    ray_out = (out - o) / np.linalg.norm(out - o, axis=1)[:, None]
+    np.testing.assert_allclose(ray_out, ray_in, atol=1e-9)                   # same pixels
+    err_before = np.abs(np.linalg.norm(pts[:18] - truth[:18], axis=1))
+    err_after = np.abs(np.linalg.norm(out[:18] - truth[:18], axis=1))
+    assert np.median(err_after) < 0.2 * np.median(err_before)               # the smear comes back
+    few, none, nan_az = snap_to_slewing_plane(pts[:5], o, pivot, 1.5, 40.0)
+    assert none == 0 and math.isnan(nan_az) and np.array_equal(few, pts[:5])
+    same, none, _ = snap_to_slewing_plane(pts, o, np.array([np.nan, 0.0, 0.0]), 1.5, 40.0)
+    assert none == 0 and np.array_equal(same, pts)
+
+
 def test_rescale_and_far_tail_gate_agree_with_their_array_forms():
     """The compiled rescale and far-tail gate (issue 14) against the numpy they replaced, on
     clouds with non-finite rows and points behind the camera."""

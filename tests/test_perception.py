@@ -230,6 +230,15 @@ def test_an_articulated_machines_cloud_stays_within_its_reach_of_its_pivot():
     uv, _ = cam.project(crane.points)
     assert np.all((uv[:, 0] > 299.0) & (uv[:, 0] < 341.0) & (uv[:, 1] > 149.0) & (uv[:, 1] < 231.0))
     assert crane.n_gated > tower.n_gated
+    # models.slewing_plane (off by default): the same crane's working parts on one vertical plane
+    from pipeline.perception import PerceptionSettings
+    planar = Perception(site, (640, 360), CLASSES, settings=PerceptionSettings(slewing_plane=True))
+    snapped = planar._objects([DetectionInput(box, "mobile_crane", "machine")], metric, 0.02, False)[0]
+    high = snapped.points[snapped.points[:, 2] > pivot[2] + 1.5]
+    horizontal = high[:, :2] - pivot[:2]
+    _, sv, _ = np.linalg.svd(horizontal - horizontal.mean(axis=0), full_matrices=False)
+    assert len(high) >= 8 and sv[1] / sv[0] < 1e-6            # one vertical plane through the pivot
+    assert snapped.n_gated > crane.n_gated
 
 
 def test_the_first_hazard_compiles_nothing():

@@ -111,7 +111,8 @@ class _Processors:
     def make(self) -> UnitProcessor:
         return UnitProcessor(self.site, self.rec.size, self.store.config.alarm, self.models,
                              oracle_boxes=self.oracle, oracle_depth=self.oracle_depth,
-                             wire_watch=self.store.config.models.wire_watch)
+                             wire_watch=self.store.config.models.wire_watch,
+                             slewing_plane=self.store.config.models.slewing_plane)
 
     @property
     def inputs(self) -> str:

@@ -58,7 +58,8 @@ def build_processor(args: argparse.Namespace, rec: Recording) -> UnitProcessor:
     if args.oracle_depth and args.depth is None:
         models.depth = None
     return UnitProcessor(site, rec.size, store.config.alarm, models, oracle_boxes=args.oracle_boxes,
-                         oracle_depth=args.oracle_depth, wire_watch=store.config.models.wire_watch)
+                         oracle_depth=args.oracle_depth, wire_watch=store.config.models.wire_watch,
+                         slewing_plane=store.config.models.slewing_plane)
 
 
 def run(args: argparse.Namespace) -> int:

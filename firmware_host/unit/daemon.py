@@ -82,7 +82,8 @@ class Daemon:
         self.sequence = EventSequence(start, reserve=self._reserve_seq)
         self.processor = UnitProcessor(self.site, (src_cfg.width, src_cfg.height), cfg.alarm, self.models,
                                        sequence=self.sequence, oracle_boxes=oracle_boxes,
-                                       oracle_depth=oracle_depth, wire_watch=cfg.models.wire_watch)
+                                       oracle_depth=oracle_depth, wire_watch=cfg.models.wire_watch,
+                                       slewing_plane=cfg.models.slewing_plane)
         self.source = make_source(src_cfg, dai_factory=dai_factory,
                                   **({"with_depth": True} if oracle_depth and src_cfg.kind == "replay" else {}))
         self.links = self._make_links(cfg)

@@ -48,14 +48,16 @@ class UnitProcessor(UnitStep):
 
     def __init__(self, site: Site, frame_size: tuple[int, int], alarm: AlarmSection, models: Models, *,
                  sequence: EventSequence | None = None, table: ClearanceTable | None = None,
-                 oracle_boxes: bool = False, oracle_depth: bool = False, wire_watch: bool = True):
+                 oracle_boxes: bool = False, oracle_depth: bool = False, wire_watch: bool = True,
+                 slewing_plane: bool = False):
         self.site = site
         self.models = models
         self.table = table or load_clearance_file()
         classes = load_hazard_classes(detector=models.detector)
         perception = Perception(site, frame_size, classes, detector=models.detector,
                                 depth_model=models.depth, ppcdo=models.ppcdo, edge=models.edge,
-                                settings=PerceptionSettings(k_sigma=alarm.k_sigma, wire_watch=wire_watch))
+                                settings=PerceptionSettings(k_sigma=alarm.k_sigma, wire_watch=wire_watch,
+                                                            slewing_plane=slewing_plane))
         policy = AlarmPolicy(lambda a, c: thresholds_for(a, self.table, site.voltage_kv, c), alarm,
                              sequence or EventSequence(1), site.site_id, site.unit_id)
         super().__init__(perception, policy, classes, oracle_boxes=oracle_boxes, oracle_depth=oracle_depth)
