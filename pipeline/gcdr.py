@@ -680,7 +680,7 @@ def bound_to_reach(points, origin, pivot, radius_m: float) -> tuple[np.ndarray, 
     p = np.array(points, dtype=float).reshape(-1, 3)
     r = float(radius_m)
     c = np.asarray(pivot, dtype=float).reshape(3)
-    if len(p) == 0 or not (math.isfinite(r) and r > 0 and np.all(np.isfinite(c))):
+    if len(p) == 0 or not (math.isfinite(r) and r > 0 and math.isfinite(c[0] + c[1] + c[2])):
         return p, 0
     moved = _into_sphere(p, np.asarray(origin, dtype=float).reshape(3), c, r)
     return p, moved
@@ -691,8 +691,12 @@ def _into_sphere(p, o, c, r):
     """``bound_to_reach``'s move, in place on ``p``. Returns how many moved."""
     moved = 0
     oc0, oc1, oc2 = o[0] - c[0], o[1] - c[1], o[2] - c[2]
-    k = oc0 * oc0 + oc1 * oc1 + oc2 * oc2 - r * r
+    r2 = r * r
+    k = oc0 * oc0 + oc1 * oc1 + oc2 * oc2 - r2
     for i in range(p.shape[0]):
+        e0, e1, e2 = p[i, 0] - c[0], p[i, 1] - c[1], p[i, 2] - c[2]
+        if e0 * e0 + e1 * e1 + e2 * e2 <= r2:       # inside already: most points
+            continue
         d0, d1, d2 = p[i, 0] - o[0], p[i, 1] - o[1], p[i, 2] - o[2]
         t = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if not (np.isfinite(t) and t > 0):
