@@ -646,18 +646,18 @@ class Perception:
             return res, None, None
         pivots = self._reach_pivots(det, g)
         if lifted is not None and lifted.ok:
+            reach = _reach_behind(prior)
+            centre = self.camera.pose.centre
             points, _ = rescale_points(lifted.points, g.z, self.camera)
-            points, res.n_gated = gate_far_tail(points, g.z, det.box, self.camera,
-                                                max_behind_m=_reach_behind(prior))
+            points, res.n_gated = gate_far_tail(points, g.z, det.box, self.camera, max_behind_m=reach)
             if rigid:
                 points, n = bound_rigid_depth(points, g.z, RIGID_EXTENT_FACTOR * prior.height_m, self.camera)
                 res.n_gated += n
             if pivots is not None:      # the middle pivot stands at the fused depth
-                points, n = bound_to_reach(points, self.camera.pose.centre, pivots[1], _reach_behind(prior))
+                points, n = bound_to_reach(points, centre, pivots[1], reach)
                 res.n_gated += n
                 if self.settings.slewing_plane:
-                    points, n, _ = snap_to_slewing_plane(points, self.camera.pose.centre, pivots[1],
-                                                         SLEW_PLANE_ABOVE_PIVOT_M, _reach_behind(prior))
+                    points, n, _ = snap_to_slewing_plane(points, centre, pivots[1], SLEW_PLANE_ABOVE_PIVOT_M, reach)
                     res.n_gated += n
         else:
             points = self._box_plane(det.box, g.z)
