@@ -561,9 +561,11 @@ class Perception:
         if o.ranged:
             near = o.clearance.nearest
             pos = o.box3d.center if o.box3d is not None else np.median(o.points, axis=0)
+            k = self.camera.intrinsics
+            extent = max((d.box[2] - d.box[0]) / k.fx, (d.box[3] - d.box[1]) / k.fy) * float(o.gcdr.z)
             return TrackInput(d.box, tuple(float(v) for v in pos), float(o.gcdr.sigma), d.class_name, d.score,
                               float(near.distance_m), float(near.sigma_m), near.element_id, alarmable=alarmable,
-                              floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
+                              floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m, extent_m=extent)
         if not o.unmeasured:
             return None
         return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,

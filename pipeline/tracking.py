@@ -73,7 +73,10 @@ class TrackInput:
     ``position`` None (or non-finite, or a non-finite σ) is a detection that could not be ranged;
     ``unmeasured`` may say why. ``alarmable``: the class is a hazard that raises alarms.
     ``floor`` / ``causes`` / ``reach_d_low_m`` pass through to the alarm policy (keep-out rule
-    level, flags such as ``truncated``, the reach envelope's d_low; see TrackMeasurement)."""
+    level, flags such as ``truncated``, the reach envelope's d_low; see TrackMeasurement).
+    ``extent_m``: the object's size across the view (m). Its position is the centre of the parts
+    it shows, which moves when a jib slews or a boom luffs while the machine stands still; the
+    association gate allows for that (``TrackerParams.shape_gate_frac``)."""
 
     box2d: Box
     position: tuple[float, float, float] | None
@@ -88,6 +91,7 @@ class TrackInput:
     floor: Level = Level.NONE
     causes: tuple[str, ...] = ()
     reach_d_low_m: float | None = None
+    extent_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -110,6 +114,7 @@ class TrackerParams:
     stationary_exit_factor: float = 1.5
     stationary_s: float = 5.0
     min_approach_mps: float = 0.05
+    shape_gate_frac: float = 0.1      # σ per axis the gate adds, as a share of the object's extent
 
 
 @dataclass(frozen=True)
@@ -264,7 +269,8 @@ class Tracker:
         # each detection's box and 3D position once, not once per track; the gate's arithmetic
         # in Python floats, in numpy's order (three terms summed left to right)
         placed = {di: (d, np.asarray(d.box2d, dtype=float).tolist(), _placement(d)) for di, d in dets}
-        plain = {di: (pos[0].tolist(), pos[1].tolist()) for di, (_, _, pos) in placed.items() if pos is not None}
+        plain = {di: (pos[0].tolist(), _gate_variance(pos[1], d.extent_m, p.shape_gate_frac))
+                 for di, (d, _, pos) in placed.items() if pos is not None}
         pairs = []
         for ti, tr in enumerate(self._tracks):
             box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
@@ -467,6 +473,14 @@ def _placement(d: TrackInput) -> tuple[np.ndarray, np.ndarray] | None:
 def _norm(v: np.ndarray) -> float:
     """``np.linalg.norm`` of a vector (its own formula, √(v·v)), without its dispatch."""
     return math.sqrt(float(v.dot(v)))
+
+
+def _gate_variance(var: np.ndarray, extent_m: float, frac: float) -> list[float]:
+    """A detection's position variance per axis for the association gate: its own, plus the
+    share ``frac`` of its extent as a σ (the centre of what is visible moves with the parts in
+    view). Only the gate widens; the position filter is updated with the detection's own σ."""
+    s = frac * float(extent_m) if math.isfinite(extent_m) and extent_m > 0 else 0.0
+    return (np.asarray(var, dtype=float) + s * s).tolist()
 
 
 def _gate_sum(z: list[float], var: list[float], x: list[float], p: list[float]) -> float:

@@ -16,15 +16,17 @@ F_PX, CX, CY = 1000.0, 640.0, 360.0
 
 
 def detect(centre, size_m, sigma, rng, cls="mobile_crane", distance=None, distance_sigma=None,
-           jitter_px=2.0) -> TrackInput:
-    """A detection of an object of ``size_m`` at site ``centre``: its image box and noisy position."""
+           jitter_px=2.0, extent=True) -> TrackInput:
+    """A detection of an object of ``size_m`` at site ``centre``: its image box and noisy position
+    (and its extent, as perception reports it, unless ``extent`` is false)."""
     x, y, z = centre
     u, v = CX + F_PX * x / y, CY - F_PX * z / y
     half = F_PX * size_m / 2 / y
     box = tuple(float(b) for b in np.array([u - half, v - half, u + half, v + half])
                 + rng.normal(0, jitter_px, 4))
     pos = tuple(float(c) for c in np.asarray(centre) + rng.normal(0, sigma, 3))
-    return TrackInput(box, pos, sigma, cls, 0.9, distance, distance_sigma, "phase-A")
+    return TrackInput(box, pos, sigma, cls, 0.9, distance, distance_sigma, "phase-A",
+                      extent_m=size_m if extent else 0.0)
 
 
 def by_id(states):
@@ -54,6 +56,29 @@ def test_two_crossing_objects_keep_their_ids() -> None:
         overlap.append(min(a[2], b[2]) - max(a[0], b[0]) > 0.9 * (a[2] - a[0]))
     assert sum(overlap) > 4 * FPS                               # the boxes really did coincide
     assert sorted(owner.values(), key=sorted) == [{"A"}, {"B"}]
+
+
+@pytest.mark.parametrize("extent", [True, False])
+def test_a_slewing_tower_crane_keeps_one_track(extent) -> None:
+    # A tower crane's mast stands still while its jib slews: the centre of what the camera sees
+    # swings 12 m about the mast, 1.2 m a frame, with a depth σ of 0.2 m (good depth makes it
+    # tight). The boxes overlap throughout. With the crane's 50 m extent in the gate it stays one
+    # track; a gate of the depth σ alone breaks it again and again (each break a new track, and
+    # the old one's level held for the policy's lost timeout).
+    rng = np.random.default_rng(21)
+    tracker = Tracker()
+    ids = set()
+    mast = np.array([-40.0, 120.0, 20.0])
+    for k in range(12 * FPS):
+        t = k * DT
+        a = 1.5 * t
+        centre = mast + 12.0 * np.array([math.cos(a), math.sin(a), 0.0])
+        d = detect(tuple(centre), 50.0, 0.2, rng, cls="tower_crane", extent=extent)
+        ids |= {s.track_id for s in tracker.update(T0 + t, [d]) if s.measured}
+    if extent:
+        assert len(ids) == 1
+    else:
+        assert len(ids) > 5
 
 
 @pytest.mark.parametrize("seed", range(8))
