@@ -19,6 +19,9 @@ Rules, per track, on ``d_low = d − k·σ`` against the thresholds of its hazar
   safe error is a level held a little too long after a hazard really left, never an early clear;
   the lost timeout is never shorter than clear_s, so losing sight never clears faster than seeing
   the hazard leave;
+* a track the tracker found to be another track's object (``TrackMeasurement.absorbed``) ends with
+  a "merged" event and hands its level to that track, whose clearing starts again: a hand-over
+  never lowers a level, and the survivor clears only on clear_s of its own evidence;
 * time is counted on the frames analysed: a step between frames counts at most ``max_gap_s``
   (a camera outage or a clock step neither raises, clears nor loses anything by itself), and a
   longer step restarts every clearing run. Call ``update`` only for frames actually analysed.
@@ -194,6 +197,7 @@ class AlarmPolicy:
             elif th is not tr.thresholds:
                 tr.restart_clearing()
             tr.hazard_class, tr.thresholds, tr.last_seen = m.hazard_class, th, now
+            events += self._absorb(t, tr, m.absorbed)
             ranged, floor, causes = _evidence(m, th)
             if ranged:
                 tr.distance_m, tr.sigma_m = float(m.distance_m), float(m.sigma_m)
@@ -223,6 +227,28 @@ class AlarmPolicy:
 
         self._step_conditions(now, active)
         events.extend(self._unit_events(t, lowered_by_loss))
+        return events
+
+    def _absorb(self, t: float, tr: _Track, absorbed: Iterable[int]) -> list[AlarmEvent]:
+        """Tracks the tracker found to be ``tr``'s object under another id hand their level over:
+        ``tr`` takes the highest, and its clearing starts again (it must see the hazard leave for
+        clear_s), so no level falls by the hand-over. Each absorbed track ends with a "merged"
+        event; ``tr`` gets one if its level rose."""
+        events: list[AlarmEvent] = []
+        for tid in absorbed:
+            old = self._tracks.get(tid)
+            if old is None or old is tr:
+                continue
+            del self._tracks[tid]
+            if old.level > tr.level:
+                previous, tr.level = tr.level, old.level
+                tr.restart_clearing()
+                events.append(self._track_event(t, tr, previous, _reason(previous, tr.level)))
+            elif old.level == tr.level and old.level != Level.NONE:
+                tr.restart_clearing()
+            if old.level != Level.NONE:
+                previous, old.level = old.level, Level.NONE
+                events.append(self._track_event(t, old, previous, "merged"))
         return events
 
     def _step_conditions(self, now: float, active: set[str]) -> None:

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 EVENT_SCHEMA = "towerwatch.alarm/1"
 SCOPES = ("track", "unit")
-REASONS = ("raise", "escalate", "lower", "clear", "lost")
+REASONS = ("raise", "escalate", "lower", "clear", "lost", "merged")
 
 
 class Level(IntEnum):

@@ -565,11 +565,13 @@ class Perception:
             extent = max((d.box[2] - d.box[0]) / k.fx, (d.box[3] - d.box[1]) / k.fy) * float(o.gcdr.z)
             return TrackInput(d.box, tuple(float(v) for v in pos), float(o.gcdr.sigma), d.class_name, d.score,
                               float(near.distance_m), float(near.sigma_m), near.element_id, alarmable=alarmable,
-                              floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m, extent_m=extent)
+                              floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m, extent_m=extent,
+                              kind=d.hazard)
         if not o.unmeasured:
             return None
         return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,
-                          unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m)
+                          unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m,
+                          kind=d.hazard)
 
     def _objects(self, boxes: list[DetectionInput], metric: MetricDepth | None, residual: float,
                  oracle_depth: bool, on_wires: list[WireObject] = ()) -> list[ObjectResult]:

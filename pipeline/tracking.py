@@ -22,6 +22,12 @@ or distance σ) is still a hazard in view: it joins or starts a track on 2D over
 track reports it as unmeasured (``unmeasured`` says why), which the alarm policy turns into at
 least WARNING (HAZARD_UNMEASURED). Nothing a detector sees is dropped for want of a range.
 
+Duplicates: a coasting confirmed track whose box lies inside a measured confirmed track's (or
+around it), of the same hazard kind and within the 3D gate, is that object under a second id (a
+machine boxed twice for a while, a relabel that started a new track). It is absorbed, and the
+survivor names it once in ``absorbed``, so the alarm policy hands its level over instead of
+holding it for the lost timeout beside a track that measures the same object.
+
 Class: the track's class is its score-weighted vote, but a change from a class that alarms to one
 that does not (a crane whose votes drift to ``bird``) needs the new class to lead for
 ``class_switch_s``; and a track once confirmed as an alarmable hazard, or with k-of-n alarmable
@@ -52,7 +58,9 @@ class TrackMeasurement:
     ``distance_m`` None (or non-finite), or a non-finite / negative ``sigma_m``: the hazard is in
     view but not ranged (at least WARNING, cause ``hazard_unmeasured``). ``floor``: the least
     level this frame's evidence supports; ``causes``: why (flags passed on to the events);
-    ``reach_d_low_m``: the reach envelope's nearest possible approach (m), if the class has one."""
+    ``reach_d_low_m``: the reach envelope's nearest possible approach (m), if the class has one.
+    ``absorbed``: ids of tracks found this frame to be this same object (Tracker, duplicates);
+    the policy hands their levels to this track."""
 
     track_id: int
     hazard_class: str
@@ -63,6 +71,7 @@ class TrackMeasurement:
     floor: Level = Level.NONE
     causes: tuple[str, ...] = ()
     reach_d_low_m: float | None = None
+    absorbed: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -76,7 +85,8 @@ class TrackInput:
     level, flags such as ``truncated``, the reach envelope's d_low; see TrackMeasurement).
     ``extent_m``: the object's size across the view (m). Its position is the centre of the parts
     it shows, which moves when a jib slews or a boom luffs while the machine stands still; the
-    association gate allows for that (``TrackerParams.shape_gate_frac``)."""
+    association gate allows for that (``TrackerParams.shape_gate_frac``). ``kind``: the hazard kind
+    (machine, vehicle, person, ...); only tracks of one kind are ever taken for one object."""
 
     box2d: Box
     position: tuple[float, float, float] | None
@@ -92,6 +102,7 @@ class TrackInput:
     causes: tuple[str, ...] = ()
     reach_d_low_m: float | None = None
     extent_m: float = 0.0
+    kind: str = ""
 
 
 @dataclass(frozen=True)
@@ -115,6 +126,8 @@ class TrackerParams:
     stationary_s: float = 5.0
     min_approach_mps: float = 0.05
     shape_gate_frac: float = 0.1      # σ per axis the gate adds, as a share of the object's extent
+    merge_overlap: float = 0.7        # a coasting track's box this much inside a measured one's (or
+                                      # the other way round), same kind, same place: a duplicate
 
 
 @dataclass(frozen=True)
@@ -154,6 +167,7 @@ class TrackState:
     floor: Level = Level.NONE
     causes: tuple[str, ...] = ()
     reach_d_low_m: float | None = None
+    absorbed: tuple[int, ...] = ()
 
     def to_measurement(self) -> TrackMeasurement | None:
         """This frame's input to the alarm policy: confirmed alarmable tracks a detection joined
@@ -166,10 +180,11 @@ class TrackState:
             return TrackMeasurement(self.track_id, cls, None, None, self.element, self.stationary,
                                     floor=max(self.floor, Level.WARNING),
                                     causes=_add(self.causes, "hazard_unmeasured"),
-                                    reach_d_low_m=self.reach_d_low_m)
+                                    reach_d_low_m=self.reach_d_low_m, absorbed=self.absorbed)
         return TrackMeasurement(self.track_id, cls, self.measured_distance_m,
                                 self.measured_distance_sigma_m, self.element, self.stationary,
-                                floor=self.floor, causes=self.causes, reach_d_low_m=self.reach_d_low_m)
+                                floor=self.floor, causes=self.causes, reach_d_low_m=self.reach_d_low_m,
+                                absorbed=self.absorbed)
 
 
 class _ConstantVelocity:
@@ -225,6 +240,7 @@ class _Track:
     alarm_class: str = ""
     unmeasured: str = ""
     extra: TrackInput | None = None
+    absorbed: tuple[int, ...] = ()
 
     def vote(self, cls: str, score: float, alarmable: bool, t: float, switch_s: float) -> None:
         """Score-weighted class vote. A change away from an alarmable class to one that does not
@@ -265,6 +281,7 @@ class Tracker:
                 tr.rng.predict(t - tr.t)
             tr.t = max(tr.t, t)
             tr.detection = None
+            tr.absorbed = ()
 
         # each detection's box and 3D position once, not once per track; the gate's arithmetic
         # in Python floats, in numpy's order (three terms summed left to right)
@@ -317,8 +334,46 @@ class Tracker:
                 timeout = p.confirm_window_s  # while a hit is left in the window it may confirm
             if missed <= timeout:
                 kept.append(tr)
-        self._tracks = kept
+        self._tracks = self._merge_duplicates(kept, t)
         return [self._state(tr, t) for tr in self._tracks]
+
+    def _merge_duplicates(self, tracks: list[_Track], t: float) -> list[_Track]:
+        """A confirmed track that got no detection this frame, whose predicted box and a measured
+        confirmed track's box lie one inside the other (``merge_overlap`` of the smaller), with
+        detections of the same kind (machine, person, ...) at a 3D position within the gate, is
+        that object again under a second id (two boxes on one machine for a while, then one; a
+        relabel that started a new track): it is absorbed. The survivor keeps its alarmability
+        and reports the id once (``TrackState.absorbed``), so the alarm policy hands the old
+        track's level over to it, to be cleared on evidence, instead of holding it for the lost
+        timeout beside a track that reads the same object safe."""
+        p = self.params
+        live = [tr for tr in tracks if tr.detection is not None and tr.confirmed and tr.pos is not None]
+        if not live:
+            return tracks
+        gone: set[int] = set()
+        for tr in tracks:
+            if tr.detection is not None or not tr.confirmed or tr.pos is None:
+                continue
+            box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
+            best = None
+            for s in live:
+                if tr.alarmable and not s.alarmable or id(s) in gone or _kind(tr) != _kind(s):
+                    continue
+                iou = _overlap(box, s.box.tolist())
+                if iou < p.merge_overlap:
+                    continue
+                extent = s.extra.extent_m if s.extra is not None else 0.0
+                var = _gate_variance(s.pos.P[:, 0, 0], extent, p.shape_gate_frac)
+                m = math.sqrt(_gate_sum(tr.pos.x[:, 0].tolist(), tr.pos.P[:, 0, 0].tolist(), s.pos.x[:, 0].tolist(), var))
+                if m <= p.gate_sigma and (best is None or iou > best[0]):
+                    best = (iou, s)
+            if best is not None:
+                s = best[1]
+                s.absorbed = (*s.absorbed, tr.track_id, *tr.absorbed)
+                if tr.alarmable and not s.alarm_class:
+                    s.alarm_class = tr.alarm_class
+                gone.add(id(tr))
+        return [tr for tr in tracks if id(tr) not in gone]
 
     # -- internals ------------------------------------------------------------------------------
     def _start(self, di: int, d: TrackInput, t: float, position) -> _Track:
@@ -439,7 +494,7 @@ class Tracker:
             element=tr.element, alarmable=tr.alarmable, alarm_class=tr.alarm_class,
             unmeasured=tr.unmeasured if measured else "",
             floor=x.floor if x is not None else Level.NONE, causes=tuple(x.causes) if x is not None else (),
-            reach_d_low_m=x.reach_d_low_m if x is not None else None)
+            reach_d_low_m=x.reach_d_low_m if x is not None else None, absorbed=tr.absorbed)
 
 
 def _position(d: TrackInput) -> tuple[np.ndarray, np.ndarray]:
@@ -495,6 +550,20 @@ def _gate_sum(z: list[float], var: list[float], x: list[float], p: list[float]) 
 
 def _add(causes: tuple[str, ...], cause: str) -> tuple[str, ...]:
     return tuple(causes) if cause in causes else (*causes, cause)
+
+
+def _kind(tr: _Track) -> str:
+    return tr.extra.kind if tr.extra is not None else ""
+
+
+def _overlap(a, b) -> float:
+    """Intersection over the smaller box: 1 when one box lies inside the other."""
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return float(w * h / small) if small > 0 else 0.0
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -511,3 +511,36 @@ def test_a_blind_unit_with_no_hazard_goes_to_warning_and_an_unknown_condition_is
     assert [(e.level, e.causes) for e in unit_events(ev)] == [(Level.WARNING, ("model_failed",))]
     with pytest.raises(ValueError, match="unknown unit condition"):
         p.update(t, [], ["camera_tilted"])
+
+
+def test_an_absorbed_track_hands_its_alarm_over_and_it_clears_on_evidence() -> None:
+    # Track 1 (the crane) is in ALARM; the tracker then finds track 2, which reads the same
+    # crane 12 m away, to be that object. The unit stays in ALARM through the hand-over and
+    # leaves it after clear_s of track 2's evidence, not after the 10 s lost hold.
+    def run(hand_over: bool) -> tuple[list[AlarmEvent], float]:
+        p = make_policy()
+        events, t = [], T0
+        for _ in range(15):
+            events += p.update(t, [TrackMeasurement(1, "mobile_crane", 3.0, 0.1, "phase-A")])
+            t += DT
+        absorbed = (1,) if hand_over else ()
+        cleared = None
+        for k in range(15 * 12):
+            m = TrackMeasurement(2, "excavator", 12.0, 0.1, "phase-A", absorbed=absorbed if k == 0 else ())
+            out = p.update(t, [m])
+            events += out
+            if cleared is None and p.unit_level < Level.ALARM:
+                cleared = t
+            t += DT
+        return events, cleared - T0 - 1.0
+
+    events, cleared = run(True)
+    merged = [e for e in events if e.reason == "merged"]
+    assert [(e.track_id, e.previous_level, e.level) for e in merged] == [(1, Level.ALARM, Level.NONE)]
+    handed = [e for e in events if e.scope == "track" and e.track_id == 2]
+    assert handed[0].level == Level.ALARM                       # the level came with the object
+    units = [(e.previous_level, e.level) for e in unit_events(events)]
+    assert units == [(Level.NONE, Level.ALARM), (Level.ALARM, Level.NONE)]   # nothing at the hand-over
+    assert 3.0 - 1e-3 <= cleared < 3.5                          # clear_s of evidence
+    _, held = run(False)
+    assert held >= 10.0 - 1e-3                                  # without it: the lost hold

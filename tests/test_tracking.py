@@ -13,6 +13,7 @@ FPS = 15
 DT = 1 / FPS
 T0 = 1_750_000_000.0
 F_PX, CX, CY = 1000.0, 640.0, 360.0
+KIND = {"car": "vehicle", "person": "person", "bird": "animal", "kite": "foreign_object"}
 
 
 def detect(centre, size_m, sigma, rng, cls="mobile_crane", distance=None, distance_sigma=None,
@@ -26,7 +27,7 @@ def detect(centre, size_m, sigma, rng, cls="mobile_crane", distance=None, distan
                 + rng.normal(0, jitter_px, 4))
     pos = tuple(float(c) for c in np.asarray(centre) + rng.normal(0, sigma, 3))
     return TrackInput(box, pos, sigma, cls, 0.9, distance, distance_sigma, "phase-A",
-                      extent_m=size_m if extent else 0.0)
+                      extent_m=size_m if extent else 0.0, kind=KIND.get(cls, "machine"))
 
 
 def by_id(states):
@@ -308,3 +309,40 @@ def test_an_unranged_detection_continues_its_track_as_unmeasured() -> None:
     blind = TrackInput(d.box2d, None, math.nan, "mobile_crane", 0.9, unmeasured="no depth cue")
     (s,) = tracker.update(T0 + 11 * DT, [blind])
     assert s.track_id == tid and s.unmeasured == "no depth cue"
+
+
+def test_a_duplicate_track_is_absorbed_by_the_one_that_goes_on_measuring() -> None:
+    # One crane at 60 m, boxed twice for 2 s (the whole crane, and its chassis called an
+    # excavator): two confirmed tracks. Then only the chassis box comes. The crane's track,
+    # coasting under the chassis track's box at the same place, is absorbed into it once.
+    rng = np.random.default_rng(5)
+    tracker = Tracker()
+    absorbed, alive = [], set()
+    for k in range(5 * FPS):
+        t = k * DT
+        chassis = detect((0.0, 60.0, 2.0), 10.0, 0.5, rng, cls="excavator")
+        dets = [chassis] + ([detect((0.0, 60.0, 4.0), 14.0, 0.5, rng)] if t < 2.0 else [])
+        states = tracker.update(T0 + t, dets)
+        absorbed += [(s.track_id, s.absorbed) for s in states if s.absorbed]
+        alive = {s.track_id for s in states}
+    crane = 2                                              # the crane's box came second
+    assert len(absorbed) == 1
+    survivor, ids = absorbed[0]
+    assert ids == (crane,) and survivor != crane and alive == {survivor}
+
+
+def test_a_missed_object_in_front_of_another_is_not_absorbed_by_it() -> None:
+    # An excavator at 30 m works in front of a crane at 60 m whose box covers it; the excavator
+    # is missed for half a second. Their boxes overlap, their places do not: its track coasts on.
+    rng = np.random.default_rng(6)
+    tracker = Tracker()
+    ids_seen = set()
+    for k in range(6 * FPS):
+        t = k * DT
+        dets = [detect((0.0, 60.0, 8.0), 30.0, 1.0, rng)]
+        if not 3.0 <= t < 3.5:
+            dets.append(detect((0.0, 30.0, 1.0), 4.0, 0.5, rng, cls="excavator"))
+        states = tracker.update(T0 + t, dets)
+        assert not any(s.absorbed for s in states)
+        ids_seen |= {s.track_id for s in states if s.confirmed}
+    assert len(ids_seen) == 2
