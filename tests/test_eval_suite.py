@@ -109,3 +109,41 @@ def test_the_heldout_suite_runs_on_the_product_path(tmp_path, capsys):
                      "--work", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert len(out) == 14
+
+
+def test_a_recording_being_read_is_not_rewritten_until_the_reader_is_done(tmp_path):
+    # A product run reads a shared recording while an oracle run wants to re-render it with
+    # depth: the renderer's exclusive lock waits for the reader's shared one, and two readers
+    # never wait for each other.
+    import threading
+
+    from firmware_host.commands.eval import recording_lock
+
+    rec = tmp_path / "rec" / "crane_breach-s1-640x360"
+    order: list[str] = []
+    reading, release = threading.Event(), threading.Event()
+
+    def reader() -> None:
+        with recording_lock(rec, exclusive=False):
+            order.append("read start")
+            reading.set()
+            release.wait(10)
+            order.append("read end")
+
+    def writer() -> None:
+        with recording_lock(rec, exclusive=True):
+            order.append("render")
+
+    r = threading.Thread(target=reader)
+    r.start()
+    assert reading.wait(10)
+    with recording_lock(rec, exclusive=False):      # a second reader is not held up
+        order.append("second read")
+    w = threading.Thread(target=writer)
+    w.start()
+    w.join(0.3)
+    assert w.is_alive()                              # the renderer is waiting for the reader
+    release.set()
+    r.join(10)
+    w.join(10)
+    assert order == ["read start", "second read", "read end", "render"]

@@ -13,14 +13,16 @@ it ran on. docs/evaluation.md says what each figure means and which seeds are he
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import math
 import sys
 import time
 import tomllib
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from comms.config_store import ConfigStore, load_clearance_file
 from firmware_host.unit.models_loader import load_hazard_classes
@@ -183,20 +185,35 @@ def load_suite(path: str | Path) -> tuple[str, list[SuiteRun]]:
     return name or path.stem, runs
 
 
+@contextmanager
+def recording_lock(rec: Path, exclusive: bool) -> Iterator[None]:
+    """The recording folder's lock (a file beside it): exclusive while it is rendered, shared while
+    a run reads it. Two suites sharing a work folder (a product run and an oracle run that needs
+    depth) then never read a recording the other is rewriting; one waits for the other."""
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    with open(rec.parent / f".{rec.name}.lock", "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def render(run: SuiteRun, work: Path, with_depth: bool) -> Path:
     """The run's recording, rendered once and reused while its source matches."""
     from sim.scenario import load
     from sim.twin import Twin
     rec = work / "rec" / run.tag
     meta = rec / "meta.json"
-    if meta.exists():
-        try:
-            m = json.loads(meta.read_text())
-            if m.get("source", {}).get("seed") == run.seed and (m.get("has_depth") or not with_depth):
-                return rec
-        except (OSError, json.JSONDecodeError):
-            pass
-    Twin(load(run.scenario), seed=run.seed, size=run.size).write(rec, frames=run.frames, with_depth=with_depth)
+    with recording_lock(rec, exclusive=True):
+        if meta.exists():
+            try:
+                m = json.loads(meta.read_text())
+                if m.get("source", {}).get("seed") == run.seed and (m.get("has_depth") or not with_depth):
+                    return rec
+            except (OSError, json.JSONDecodeError):
+                pass
+        Twin(load(run.scenario), seed=run.seed, size=run.size).write(rec, frames=run.frames, with_depth=with_depth)
     return rec
 
 
@@ -264,9 +281,10 @@ def run_suite(args: argparse.Namespace) -> int:
         try:
             rec = render(r, work, with_depth=args.oracle_depth)
             out = work / "results" / tag / r.tag
-            replay_run(rec, out, args, progress=lambda i, n, k=k, r=r: bar.show(k, f"{r.scenario} seed {r.seed}: replay", i, n))
-            bar.show(k, f"{r.scenario} seed {r.seed}: scoring", force=True)
-            s = score_run(rec, out, args.config)
+            with recording_lock(rec, exclusive=False):
+                replay_run(rec, out, args, progress=lambda i, n, k=k, r=r: bar.show(k, f"{r.scenario} seed {r.seed}: replay", i, n))
+                bar.show(k, f"{r.scenario} seed {r.seed}: scoring", force=True)
+                s = score_run(rec, out, args.config)
         except (RecordingError, ConfigError, OSError, ValueError) as exc:
             bar.end()
             print(f"eval: {r.tag}: {exc}", file=sys.stderr)
