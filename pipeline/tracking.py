@@ -242,6 +242,10 @@ class _Track:
     extra: TrackInput | None = None
     absorbed: tuple[int, ...] = ()
 
+    def box_at(self, t: float) -> list[float]:
+        """The image box moved on by its velocity to time t."""
+        return (self.box + self.box_velocity * max(t - self.last_seen, 0.0)).tolist()
+
     def vote(self, cls: str, score: float, alarmable: bool, t: float, switch_s: float) -> None:
         """Score-weighted class vote. A change away from an alarmable class to one that does not
         alarm waits until the new leader has led for ``switch_s``; any other change is at once."""
@@ -290,7 +294,7 @@ class Tracker:
                  for di, (d, _, pos) in placed.items() if pos is not None}
         pairs = []
         for ti, tr in enumerate(self._tracks):
-            box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
+            box = tr.box_at(t)
             if tr.pos is not None:
                 tr_x, tr_p = tr.pos.x[:, 0].tolist(), tr.pos.P[:, 0, 0].tolist()
             for di, (d, dbox, position) in placed.items():
@@ -354,19 +358,19 @@ class Tracker:
         for tr in tracks:
             if tr.detection is not None or not tr.confirmed or tr.pos is None:
                 continue
-            box = (tr.box + tr.box_velocity * max(t - tr.last_seen, 0.0)).tolist()
+            box = tr.box_at(t)
             best = None
             for s in live:
                 if tr.alarmable and not s.alarmable or id(s) in gone or _kind(tr) != _kind(s):
                     continue
-                iou = _overlap(box, s.box.tolist())
-                if iou < p.merge_overlap:
+                overlap = _overlap(box, s.box.tolist())
+                if overlap < p.merge_overlap:
                     continue
                 extent = s.extra.extent_m if s.extra is not None else 0.0
                 var = _gate_variance(s.pos.P[:, 0, 0], extent, p.shape_gate_frac)
                 m = math.sqrt(_gate_sum(tr.pos.x[:, 0].tolist(), tr.pos.P[:, 0, 0].tolist(), s.pos.x[:, 0].tolist(), var))
-                if m <= p.gate_sigma and (best is None or iou > best[0]):
-                    best = (iou, s)
+                if m <= p.gate_sigma and (best is None or overlap > best[0]):
+                    best = (overlap, s)
             if best is not None:
                 s = best[1]
                 s.absorbed = (*s.absorbed, tr.track_id, *tr.absorbed)
@@ -556,21 +560,24 @@ def _kind(tr: _Track) -> str:
     return tr.extra.kind if tr.extra is not None else ""
 
 
-def _overlap(a, b) -> float:
-    """Intersection over the smaller box: 1 when one box lies inside the other."""
+def _intersection(a, b) -> float:
     w = min(a[2], b[2]) - max(a[0], b[0])
     h = min(a[3], b[3]) - max(a[1], b[1])
-    if w <= 0 or h <= 0:
+    return w * h if w > 0 and h > 0 else 0.0
+
+
+def _overlap(a, b) -> float:
+    """Intersection over the smaller box: 1 when one box lies inside the other."""
+    inter = _intersection(a, b)
+    if inter == 0.0:
         return 0.0
     small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
-    return float(w * h / small) if small > 0 else 0.0
+    return float(inter / small) if small > 0 else 0.0
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    w = min(a[2], b[2]) - max(a[0], b[0])
-    h = min(a[3], b[3]) - max(a[1], b[1])
-    if w <= 0 or h <= 0:
+    inter = _intersection(a, b)
+    if inter == 0.0:
         return 0.0
-    inter = w * h
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return float(inter / union) if union > 0 else 0.0
