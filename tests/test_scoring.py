@@ -208,3 +208,44 @@ def test_a_hidden_actor_still_counts_for_the_alarm_truth():
 
 def test_true_levels_follow_the_thresholds():
     assert [TH.level(d) for d in (3.9, 4.0, 5.9, 9.9, 10.0, float("inf"))] == [3, 2, 2, 1, 0, 0]
+
+
+def test_over_alarm_seconds_are_put_down_to_what_held_the_alarm():
+    """A crane 20 m from every wire for 10 s, track 3 in ALARM throughout: 2 s of readings
+    whose d_low is under its ALARM threshold (the eyes), 1 s over it by less than the policy's
+    hysteresis, 2 s beyond that (waiting out the clearing run), 1 s detected but not ranged,
+    4 s not detected (the lost hold). Track 9, also
+    in ALARM for the last 4 s and read near then, makes those readings. With no track in ALARM
+    the unit's own event is all there is: unattributed."""
+    n = 100
+    results = {}
+    for i in range(n):
+        seq = i + 1
+        tracks, objs = [], []
+        if i < 60:
+            measured = True
+            unmeasured = "no depth cue" if 50 <= i < 60 else ""
+            tracks.append({"id": 3, "measured": measured, "unmeasured": unmeasured})
+            if not unmeasured:
+                d_low = 1.0 if i < 20 else 4.3 if i < 30 else 8.0
+                objs.append({"box2d": BOX, "track_id": 3, "nearest": {"element": "A", "d_low_m": d_low}})
+        if i >= 60:
+            tracks.append({"id": 3, "measured": False, "unmeasured": ""})
+        results[seq] = {"seq": seq, "tracks": tracks, "objects": objs}
+    events = [unit_event(1000.0, "ALARM"),
+              {"scope": "track", "track_id": 3, "time": 1000.0, "level": "ALARM", "threshold_m": 4.0, "seq": 2}]
+    causes = scoring.evaluate(frames(n), truth_rows([20.0] * n), results, events, ELEMENTS, lambda c: TH,
+                              lambda c: True, hysteresis_m=0.5)["alarms"]["over_alarm_by_cause_s"]
+    assert causes == pytest.approx({"reading": 2.0, "hysteresis": 1.0, "clearing": 2.0, "unmeasured": 1.0,
+                                    "unseen": 4.0, "unattributed": 0.0})
+    for i in range(60, n):
+        results[i + 1]["tracks"].append({"id": 9, "measured": True, "unmeasured": ""})
+        results[i + 1]["objects"].append({"box2d": BOX, "track_id": 9, "nearest": {"element": "A", "d_low_m": 2.0}})
+    events.append({"scope": "track", "track_id": 9, "time": 1000.0 + 60 * DT - 1e-3, "level": "ALARM",
+                   "threshold_m": 4.0, "seq": 3})
+    both = score([20.0] * n, events, results)["alarms"]
+    assert both["over_alarm_by_cause_s"]["reading"] == pytest.approx(6.0)
+    assert both["over_alarm_by_cause_s"]["unseen"] == pytest.approx(0.0)
+    assert sum(both["over_alarm_by_cause_s"].values()) == pytest.approx(both["over_alarm_s"])
+    alone = score([20.0] * n, [unit_event(1000.0, "ALARM")], results)["alarms"]["over_alarm_by_cause_s"]
+    assert alone["unattributed"] == pytest.approx(10.0)

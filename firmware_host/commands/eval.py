@@ -110,7 +110,7 @@ def score_run(rec_path: Path, results_dir: Path, config: str | Path) -> dict[str
     last = max(results) if results else 0
     frames = [(e.seq, e.t) for e in rec.frame_index if e.seq <= last]
     score = scoring.evaluate(frames, rec.truth_by_seq, results, events, scoring.SiteElements.of(site),
-                             thresholds, alarmable, site.camera.pose.centre)
+                             thresholds, alarmable, site.camera.pose.centre, store.config.alarm.hysteresis_m)
     meta = rec.meta.get("source") or {}
     score.update({"recording": str(rec_path), "scenario": meta.get("scenario", rec_path.name),
                   "seed": meta.get("seed"), "inputs": _inputs_of(results_dir)})
@@ -320,6 +320,8 @@ def pooled(scores: list[dict[str, Any]]) -> dict[str, Any]:
                        "missed_breach_s": round(sum(x["missed_breach_s"] for x in a), 3),
                        "over_alarm_s": round(sum(x["over_alarm_s"] for x in a), 3),
                        "over_alarm_s_no_breach_scenes": round(sum(s["alarms"]["over_alarm_s"] for s in quiet), 3),
+                       "over_alarm_by_cause_s": {c: round(sum(x.get("over_alarm_by_cause_s", {}).get(c, 0.0) for x in a), 3)
+                                                 for c in scoring.OVER_ALARM_CAUSES},
                        "false_alarm_entries": false,
                        "false_alarms_per_hour": false / (seconds / 3600.0) if seconds else None,
                        "confusion": conf},
@@ -368,6 +370,11 @@ def print_table(scores: list[dict[str, Any]], inputs: str, stream=None) -> None:
     print("  ".join(c.ljust(w) for c, w in zip(COLUMNS, widths)), file=stream)
     for r in rows:
         print("  ".join(v.ljust(w) for v, w in zip(r, widths)), file=stream)
+    total = pooled(scores)["alarms"] if len(scores) > 1 else scores[0]["alarms"] if scores else {}
+    causes = total.get("over_alarm_by_cause_s") or {}
+    if total.get("over_alarm_s"):
+        print("over s by what held the ALARM: " + ", ".join(f"{c} {causes.get(c, 0.0):.1f}"
+                                                          for c in scoring.OVER_ALARM_CAUSES), file=stream)
     print("breach = alarmed within 1 s / true breaches; missed s = truth under clearance, unit not in ALARM; "
           "over s = ALARM while every hazard > clearance + 2 m; false = ALARM entries with no hazard within "
           "clearance + 2 m; cover = hazard-visible frames ranged; err = |operator distance - truth|; "

@@ -14,6 +14,9 @@ anything cannot look good (docs/evaluation.md):
   the nominal-curve one are both scored, with σ calibration and the unsafe share (the unit read
   more than 1 m farther than the truth).
 * **keep-outs** are scored on their own and never make or excuse a breach.
+* **over-alarm by cause**: each over-alarm second is put down to what held the unit in ALARM
+  then, from the tracks in ALARM (their track-scope events) and their state in that frame
+  (OVER_ALARM_CAUSES), so that a change can be aimed at the eyes or at the holding logic.
 
 Everything here is pure: plain dicts in (truth rows, result rows, event rows), a dict out.
 """
@@ -38,6 +41,14 @@ RANGE_BANDS = ((0, 40), (40, 80), (80, 120), (120, 1e9))
 BOX_HEIGHT_BANDS = ((0, 12), (12, 20), (20, 40), (40, 1e9))
 """Truth box heights in pixels: what the detector is given to see, whatever the lens and range."""
 ALARM_ELEMENT_KINDS = ("conductor", "tower")
+OVER_ALARM_CAUSES = ("reading", "hysteresis", "clearing", "unmeasured", "unseen", "unattributed")
+"""Why an over-alarm frame was in ALARM, the first that holds for a track in ALARM then:
+``reading``: ranged this frame with d_low (its nearest element's d − kσ) under the threshold of
+its ALARM event, the eyes read it near; ``hysteresis``: over the threshold but within the
+policy's hysteresis of it, not yet evidence for clearing; ``clearing``: ranged beyond that, the
+level waiting out its clearing run (clear_s); ``unmeasured``: detected but not ranged;
+``unseen``: not detected this frame, the level held by the lost timeout; ``unattributed``: no
+track in ALARM (events without one)."""
 
 
 @dataclass(frozen=True)
@@ -175,16 +186,73 @@ def frame_durations(times: list[float]) -> list[float]:
 def unit_levels(events: list[dict], times: list[float]) -> list[int]:
     """The unit level at each frame time, from the unit-scope events (level after the last
     event at or before the frame)."""
-    unit = sorted((e for e in events if e.get("scope") == "unit" and _finite(e.get("time"))),
-                  key=lambda e: (e["time"], e.get("seq", 0)))
+    return _levels([e for e in events if e.get("scope") == "unit"], times)
+
+
+def track_levels(events: list[dict], times: list[float]) -> dict[Any, list[int]]:
+    """Each track's level at each frame time, from its track-scope events."""
+    by_track: dict[Any, list[dict]] = {}
+    for e in events:
+        if e.get("scope") == "track" and e.get("track_id") is not None:
+            by_track.setdefault(e["track_id"], []).append(e)
+    return {tid: _levels(evs, times) for tid, evs in by_track.items()}
+
+
+def _levels(events: list[dict], times: list[float]) -> list[int]:
+    """The level after the last of ``events`` at or before each of ``times``."""
+    ordered = sorted((e for e in events if _finite(e.get("time"))), key=lambda e: (e["time"], e.get("seq", 0)))
     out, k, level = [], 0, 0
     for t in times:
-        while k < len(unit) and unit[k]["time"] <= t + 1e-6:
-            name = unit[k].get("level")
+        while k < len(ordered) and ordered[k]["time"] <= t + 1e-6:
+            name = ordered[k].get("level")
             level = LEVELS.index(name) if name in LEVELS else level
             k += 1
         out.append(level)
     return out
+
+
+def over_alarm_causes(frames: list[tuple[int, float]], dts: list[float], over: list[bool],
+                      results: dict[int, dict], events: list[dict], hysteresis_m: float = 0.0) -> dict[str, float]:
+    """Over-alarm seconds by OVER_ALARM_CAUSES: for each frame flagged in ``over``, the first
+    cause that holds for a track in ALARM then (its level from its events, its state from the
+    frame's results row); ``hysteresis_m``: the alarm policy's."""
+    times = [t for _, t in frames]
+    levels = track_levels(events, times)
+    alarm_events: dict[Any, list[dict]] = {}
+    for e in events:
+        if e.get("scope") == "track" and e.get("level") == "ALARM" and _finite(e.get("time")):
+            alarm_events.setdefault(e.get("track_id"), []).append(e)
+    out = {c: 0.0 for c in OVER_ALARM_CAUSES}
+    for i, ((seq, t), dt) in enumerate(zip(frames, dts)):
+        if not over[i]:
+            continue
+        row = results.get(seq) or {}
+        states = {tr.get("id"): tr for tr in row.get("tracks", [])}
+        found = set()
+        for tid, lv in levels.items():
+            if lv[i] != 3:
+                continue
+            found.add(_track_cause(tid, t, states.get(tid), row.get("objects", []), alarm_events.get(tid, []),
+                                   hysteresis_m))
+        out[next((c for c in OVER_ALARM_CAUSES if c in found), "unattributed")] += dt
+    return {c: round(v, 3) for c, v in out.items()}
+
+
+def _track_cause(tid: Any, t: float, state: dict | None, objects: list[dict], alarms: list[dict],
+                 hysteresis_m: float) -> str:
+    if state is None or not state.get("measured"):
+        return "unseen"
+    if state.get("unmeasured"):
+        return "unmeasured"
+    entered = [e for e in alarms if e["time"] <= t + 1e-6]
+    threshold = entered[-1].get("threshold_m") if entered else None
+    d_low = [o["nearest"]["d_low_m"] for o in objects
+             if o.get("track_id") == tid and (o.get("nearest") or {}).get("d_low_m") is not None]
+    if not (_finite(threshold) and d_low):
+        return "clearing"
+    if min(d_low) < threshold:
+        return "reading"
+    return "hysteresis" if min(d_low) <= threshold + hysteresis_m else "clearing"
 
 
 def _intervals(flags: list[bool]) -> list[tuple[int, int]]:
@@ -204,10 +272,11 @@ def _intervals(flags: list[bool]) -> list[tuple[int, int]]:
 def evaluate(frames: list[tuple[int, float]], truth: dict[int, dict], results: dict[int, dict],
              events: list[dict], elements: SiteElements,
              thresholds: Callable[[str], LevelThresholds], alarmable: Callable[[str], bool],
-             camera_centre=None) -> dict[str, Any]:
+             camera_centre=None, hysteresis_m: float = 0.0) -> dict[str, Any]:
     """Score one replay. ``frames``: (seq, capture time) of the frames scored, in order;
     ``truth`` / ``results``: rows by seq; ``thresholds(class)``: the levels in force for a class;
-    ``alarmable(class)``: whether its distance can alarm (others are scored for detection only)."""
+    ``alarmable(class)``: whether its distance can alarm (others are scored for detection only);
+    ``hysteresis_m``: the alarm policy's, for the over-alarm causes."""
     times = [t for _, t in frames]
     dts = frame_durations(times)
     unit = unit_levels(events, times)
@@ -273,6 +342,8 @@ def evaluate(frames: list[tuple[int, float]], truth: dict[int, dict], results: d
                                       "unit": unit[i], "dt": dts[i]})
 
     alarms = _alarm_scores(times, dts, unit, true_level, near_margin, series, th, conf)
+    alarms["over_alarm_by_cause_s"] = over_alarm_causes(
+        frames, dts, [u == 3 and not nm for u, nm in zip(unit, near_margin)], results, events, hysteresis_m)
     return {"frames": len(frames), "seconds": float(sum(dts)), "alarms": alarms,
             "distance": distance_scores(dist_rows), "_distance_rows": dist_rows,
             "detection": {"iou": DETECTION_IOU,
