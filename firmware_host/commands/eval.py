@@ -363,14 +363,15 @@ def table_row(s: dict[str, Any]) -> list[str]:
 def print_table(scores: list[dict[str, Any]], inputs: str, stream=None) -> None:
     stream = stream or sys.stdout
     rows = [table_row(s) for s in scores]
-    if len(scores) > 1:
-        rows.append(table_row(pooled(scores)))
+    pool = pooled(scores) if len(scores) > 1 else None
+    if pool is not None:
+        rows.append(table_row(pool))
     widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(COLUMNS)]
     print(f"inputs: {inputs}", file=stream)
     print("  ".join(c.ljust(w) for c, w in zip(COLUMNS, widths)), file=stream)
     for r in rows:
         print("  ".join(v.ljust(w) for v, w in zip(r, widths)), file=stream)
-    total = pooled(scores)["alarms"] if len(scores) > 1 else scores[0]["alarms"] if scores else {}
+    total = pool["alarms"] if pool is not None else scores[0]["alarms"] if scores else {}
     causes = total.get("over_alarm_by_cause_s") or {}
     if total.get("over_alarm_s"):
         print("over s by what held the ALARM: " + ", ".join(f"{c} {causes.get(c, 0.0):.1f}"
