@@ -127,6 +127,32 @@ def test_foreground_mask_covers_the_scaled_box_and_its_margin() -> None:
     assert not M.prepare_frame(img, d)[2].any()
 
 
+def test_nearest_target_keeps_a_thin_boom_at_its_own_depth() -> None:
+    """A boom one frame pixel wide at 40 m against the sky: the area mean blends it with the sky
+    and puts it farther; the nearest target keeps 1/40 on every input pixel it touches, and an
+    unknown footprint stays unknown either way."""
+    from models.train import depth as M
+    img = np.zeros((288, 512, 3), np.uint8)
+    d = np.full((288, 512), np.inf, np.float32)
+    d[100:200, 301] = 40.0                    # a vertical boom, one pixel wide
+    d[250:288, :] = 80.0                      # ground
+    d[260, 10] = np.nan                       # one unknown pixel
+    _, area, _ = M.prepare_frame(img, d, target="area")
+    _, near, _ = M.prepare_frame(img, d, target="nearest")
+    rows = slice(int(np.ceil(100 * M.INPUT_H / 288)), int(200 * M.INPUT_H / 288))
+    boom_area = np.nanmax(area[rows].astype(np.float32), axis=1)
+    boom_near = np.nanmax(near[rows].astype(np.float32), axis=1)
+    assert np.all(boom_area < 0.9 / 40.0)     # the blend reads the boom over 11 % far
+    assert np.allclose(boom_near, 1 / 40.0, rtol=1e-3)
+    cols = np.flatnonzero(np.isclose(near[rows][0].astype(np.float32), 1 / 40.0, rtol=1e-3))
+    assert 1 <= len(cols) <= 2 and abs(cols.mean() - 301 * M.INPUT_W / 512) <= 1.0
+    r_unknown, c_unknown = int(260 * M.INPUT_H / 288), int(10 * M.INPUT_W / 512)
+    assert np.isnan(area[r_unknown, c_unknown]) and np.isnan(near[r_unknown, c_unknown])
+    assert np.allclose(near[-5:].astype(np.float32), 1 / 80.0, rtol=1e-3)   # flat ground unchanged
+    with pytest.raises(ValueError, match="target"):
+        M.prepare_frame(img, d, target="median")
+
+
 def test_map_of_perfect_and_empty_detections() -> None:
     from models.train.detector import evaluate_detections
     t = [{"box": np.array([[10, 10, 50, 40]], np.float32), "cls": np.array([0]),

@@ -15,7 +15,9 @@ run, checkpoints/depth.pt), depth_fg (its fine-tune with the foreground-weighted
 checkpoints/depth_fg.pt, what ships), depth_fg2 (an experiment, not in the default run: the same
 recipe again from depth_fg.pt on train scenes 1600-3199, checkpoints/depth_fg2.pt; nearer the truth
 near the wire, rejected on the tuning seeds' unsafe share and over-alarm), depth_span (an
-experiment: the same recipe on the span scenes, DEPTH_SPAN, rejected the same way), ppcdo_pairs, ppcdo,
+experiment: the same recipe on the span scenes, DEPTH_SPAN, rejected the same way), depth_near (an
+experiment: v0.3.0 fine-tuned on the nearest-surface target, DEPTH_NEAR, checkpoints/depth_near.pt),
+ppcdo_pairs, ppcdo,
 edge (the box-edge model, models/train/edge.py: its own 640x360 scenes, EDGE; bundled, not on in
 the default config), bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
 with the bundled config's models, scored frame by frame). Training stages resume from
@@ -39,7 +41,7 @@ DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "edge", "bundle", "e2e")
 # not in the default run: fine-tunes measured and rejected on the tuning seeds (docs/models.md)
-EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span")
+EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span", "depth_near")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
@@ -57,6 +59,11 @@ DEPTH_FG = {"steps": 3000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400}
 # the same recipe once more from v0.3.0's weights on train scenes 1600-3199 (fresh to the v0.3
 # fine-tune; 2500-3199 fresh to every run), 2000 steps, --max-minutes 58: it stopped at step 1896
 DEPTH_FG2 = {"steps": 2000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400, "scenes": "1:1600-3200"}
+# v0.3.0's weights fine-tuned on the nearest surface in each input pixel's footprint instead of
+# the area mean, which blends a thin boom with the sky (models/train/depth.py TARGETS): the same
+# foreground weight, on the first 800 train scenes (a part of v0.3.0's own data, so that the
+# target is the one change); 2 threads
+DEPTH_NEAR = {"steps": 1500, "fg_weight": 5.0, "lr": 1e-3, "scenes": "1:0-800", "target": "nearest"}
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
 # the box-edge model (models/train/edge.py): its own scenes at the unit's 640x360, the train
 # seed's random scenes and the span mix (actors 10-450 m along the span), 4 frames each
@@ -247,6 +254,13 @@ def main(argv=None) -> int:
         depth.main(["--checkpoint", str(CKPT_DIR / "depth_span.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
                     "--fg-weight", str(DEPTH_SPAN["fg_weight"]), "--lr", str(DEPTH_SPAN["lr"]),
                     "--steps", str(DEPTH_SPAN["steps"]), "--scenes", DEPTH_SPAN["scenes"]] + common)
+    if "depth_near" in stages:
+        from . import depth
+        build_scenes(DEPTH_NEAR["scenes"])
+        depth.main(["--checkpoint", str(CKPT_DIR / "depth_near.pt"), "--init-from", str(CKPT_DIR / DEPTH_CKPT),
+                    "--fg-weight", str(DEPTH_NEAR["fg_weight"]), "--lr", str(DEPTH_NEAR["lr"]),
+                    "--steps", str(DEPTH_NEAR["steps"]), "--scenes", DEPTH_NEAR["scenes"],
+                    "--target", DEPTH_NEAR["target"]] + common)
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"

@@ -47,6 +47,12 @@ AUGMENT = "flip, gain, per-channel tint, noise"
 EVAL_MIN_M, EVAL_MAX_M = 1.0, 400.0
 FG_MARGIN_PX = 2        # the foreground mask's margin around a box at the input size: the edge
                         # where a thin boom's depth bleeds into the sky behind it
+# How a frame's disparity becomes the target at the input size. "area": the mean over each input
+# pixel's footprint (v0-v0.3.0), which blends a boom one frame pixel wide with the sky behind it,
+# so that the target itself reads thin parts far (p90 of object pixels +10 to +29 % on tuning
+# scenes, docs/models.md). "nearest": the largest disparity in the footprint, the nearest
+# surface, so a thin part keeps its own depth and the object grows by under one input pixel.
+TARGETS = ("area", "nearest")
 
 
 class TwDepth(nn.Module):
@@ -77,17 +83,40 @@ class TwDepth(nn.Module):
 
 
 # ----------------------------------------------------------------------------------- data
-def prepare_frame(img, d, boxes=()):
+def _footprints(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, k) indices of the input pixels each output pixel's footprint touches (the last
+    repeated where a footprint is shorter), for a resize from n_in to n_out pixels."""
+    s = n_in / n_out
+    lo = np.floor(np.arange(n_out) * s).astype(int)
+    hi = np.minimum(np.ceil((np.arange(n_out) + 1) * s).astype(int), n_in) - 1
+    k = int((hi - lo).max()) + 1
+    return np.minimum(lo[:, None] + np.arange(k)[None, :], hi[:, None])
+
+
+def max_resize(a: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Each output pixel the largest value in its footprint on ``a`` (a separable max, exact for
+    the rectangular footprints of a downscale)."""
+    rows = _footprints(a.shape[0], height)
+    cols = _footprints(a.shape[1], width)
+    return a[rows].max(axis=1)[:, cols].max(axis=2)
+
+
+def prepare_frame(img, d, boxes=(), target: str = "area"):
     """One frame resized to the network input (uint8 BGR), its target disparity 1/z (float16:
-    sky 0, unknown NaN) and its foreground mask (bool: inside an object's box grown by
-    FG_MARGIN_PX), all at the network's input size. ``boxes`` are x1, y1, x2, y2 in the
-    frame's pixels."""
+    sky 0, unknown NaN; ``target`` in TARGETS says how a footprint becomes one value) and its
+    foreground mask (bool: inside an object's box grown by FG_MARGIN_PX), all at the network's
+    input size. ``boxes`` are x1, y1, x2, y2 in the frame's pixels."""
+    if target not in TARGETS:
+        raise ValueError(f"depth target {target!r}: expected one of {TARGETS}")
     z = d.astype(np.float32)
     inv = np.where(np.isposinf(z), 0.0, np.where(np.isfinite(z) & (z > 0), 1.0 / np.maximum(z, 1e-3), np.nan))
     known = np.isfinite(inv).astype(np.float32)
     inv0 = np.nan_to_num(inv, nan=0.0).astype(np.float32)
-    num = cv2.resize(inv0, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
     den = cv2.resize(known, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA)
+    if target == "nearest":
+        value = max_resize(inv0, INPUT_W, INPUT_H)
+    else:
+        value = cv2.resize(inv0, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA) / np.maximum(den, 1e-6)
     fg = np.zeros((INPUT_H, INPUT_W), bool)
     sx, sy = INPUT_W / img.shape[1], INPUT_H / img.shape[0]
     for x1, y1, x2, y2 in np.asarray(boxes, np.float64).reshape(-1, 4):
@@ -95,16 +124,16 @@ def prepare_frame(img, d, boxes=()):
         c1, r1 = int(math.ceil(x2 * sx)) + FG_MARGIN_PX, int(math.ceil(y2 * sy)) + FG_MARGIN_PX
         fg[r0:r1, c0:c1] = True
     return (cv2.resize(img, (INPUT_W, INPUT_H), interpolation=cv2.INTER_AREA),
-            np.where(den > 0.99, num / np.maximum(den, 1e-6), np.nan).astype(np.float16), fg)
+            np.where(den > 0.99, value, np.nan).astype(np.float16), fg)
 
 
-def prepare(frames):
+def prepare(frames, target: str = "area"):
     """Stacked network inputs, target disparities and foreground masks of a FrameSet or of
     ``data.iter_frames``'s tuples (which stream, so the full-size frames are never all in
     memory)."""
     triples = zip(frames.images, frames.depth, (t["box"] for t in frames.targets)) \
         if hasattr(frames, "images") else ((f[0], f[1], f[2]["box"]) for f in frames)
-    imgs, disp, fg = zip(*(prepare_frame(img, d, b) for img, d, b in triples))
+    imgs, disp, fg = zip(*(prepare_frame(img, d, b, target) for img, d, b in triples))
     return np.stack(imgs), np.stack(disp), np.stack(fg)
 
 
@@ -221,7 +250,7 @@ def train(a) -> dict:
     cfg = {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H], "data": str(a.data),
            "train_split": "train", "batch": a.batch, "lr": a.lr, "seed": a.seed,
            "threads": a.threads, "total_steps": a.steps, "warmup": 30, "augment": AUGMENT,
-           "fg_weight": a.fg_weight}
+           "fg_weight": a.fg_weight, "target": a.target}
     if a.init_from:
         st0 = load_checkpoint(a.init_from)
         net.load_state_dict(st0["model"])
@@ -237,7 +266,8 @@ def train(a) -> dict:
         cfg["scenes"] = a.scenes
     per_seed = parse_per_seed(cfg["scenes"]) if cfg.get("scenes") else None
     folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every, per_seed)
-    imgs, disp, fg = prepare(iter_frames(scene_files(folder.folder, per_seed), limit=a.limit))
+    target = cfg.get("target", "area")        # runs saved before the choice used the area mean
+    imgs, disp, fg = prepare(iter_frames(scene_files(folder.folder, per_seed), limit=a.limit), target)
     cfg["train_frames"] = len(imgs)
     rng = np.random.default_rng([cfg["seed"], step, 7])
     print(f"{NAME}: {count_params(net)} params, {len(imgs)} train frames, steps {step}->"
@@ -249,7 +279,8 @@ def train(a) -> dict:
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg)
         if folder.changed(step):
-            imgs, disp, fg = prepare(iter_frames(scene_files(folder.folder, per_seed), limit=a.limit))
+            imgs, disp, fg = prepare(iter_frames(scene_files(folder.folder, per_seed), limit=a.limit),
+                                     target)
             cfg["train_frames"] = len(imgs)
             print(f"reloaded: {len(imgs)} train frames", flush=True)
         idx = rng.integers(0, len(imgs), cfg["batch"])
@@ -288,6 +319,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fg-weight", type=float, default=0.0,
                     help="extra loss weight of the pixels in and around object boxes (a new run's "
                          "choice; a resumed run keeps its own)")
+    ap.add_argument("--target", choices=TARGETS, default="area",
+                    help="how a frame's disparity becomes the target at the input size (a new "
+                         "run's choice; a resumed run keeps its own)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--limit", type=int, default=None)
