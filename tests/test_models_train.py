@@ -285,3 +285,40 @@ def test_laplace_sigma_scale_from_matched_errors() -> None:
     assert h["coverage_1sigma"] < 0.6                       # over-confident as given
     assert h["sigma_scale_for_laplace"] == pytest.approx(2.0, rel=0.15)
     assert 0.75 < LAPLACE_1SIGMA < 0.76
+
+
+def test_device_job_renders_then_trains_and_leaves_a_checkpoint_that_resumes(tmp_path: Path) -> None:
+    """The prepared GPU job, run here on the CPU at toy size: it renders the held-out split and the
+    recipe's scenes, fine-tunes from the shipped checkpoint and writes what came of it."""
+    from models.train import device_job
+    from models.train.common import load_checkpoint
+    out, data = tmp_path / "out", tmp_path / "data"
+    assert device_job.main(["--recipe", "depth_gpu", "--out", str(out), "--data", str(data),
+                            "--minutes", "3", "--workers", "2", "--device", "cpu", "--threads", "1",
+                            "--steps", "2", "--batch", "2", "--scenes", "1:0-2",
+                            "--heldout-scenes", "1"]) == 0
+    summary = json.loads((out / "device_job.json").read_text())
+    assert summary["scenes_made"] == 3 and summary["chunks_skipped"] == 0
+    assert summary["steps_reached"] == 2 and summary["train_frames"] == 8
+    st = load_checkpoint(out / "depth_gpu.pt")
+    assert st["config"]["init_from"]["checkpoint"].endswith("depth_fg.pt")
+    assert st["config"]["fg_weight"] == 5.0 and st["config"]["target"] == "area"
+    assert sorted(p.name for p in (data / "train").glob("*.npz")) == ["scene_s1_00000.npz",
+                                                                     "scene_s1_00001.npz"]
+
+
+def test_device_job_skips_what_the_render_deadline_leaves_and_names_a_missing_gpu(tmp_path: Path) -> None:
+    import time
+
+    from models.train import device_job
+    from models.train.common import train_device
+    res = device_job.render(tmp_path, "1:0-16", workers=1, deadline=time.monotonic(),
+                            heldout_scenes=2, log=lambda *_: None)
+    assert res == {"scenes_made": 0, "chunks_skipped": 3}    # one held-out chunk, two train chunks
+    assert not list(tmp_path.rglob("*.npz"))
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    with pytest.raises(SystemExit, match="--device cuda"):
+        train_device("cuda")
+    with pytest.raises(SystemExit, match="--device 'gpu'"):
+        train_device("gpu")

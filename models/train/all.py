@@ -17,7 +17,8 @@ recipe again from depth_fg.pt on train scenes 1600-3199, checkpoints/depth_fg2.p
 near the wire, rejected on the tuning seeds' unsafe share and over-alarm), depth_span (an
 experiment: the same recipe on the span scenes, DEPTH_SPAN, rejected the same way), depth_near (an
 experiment: v0.3.0 fine-tuned on the nearest-surface target, DEPTH_NEAR, checkpoints/depth_near.pt),
-ppcdo_pairs, ppcdo,
+detector_gpu and depth_gpu (GPU_RECIPES: fine-tunes sized for a GPU machine, where
+models/train/device_job.py runs them; here on the CPU with --device cpu, slowly), ppcdo_pairs, ppcdo,
 edge (the box-edge model, models/train/edge.py: its own 640x360 scenes, EDGE; bundled, not on in
 the default config), bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
 with the bundled config's models, scored frame by frame). Training stages resume from
@@ -41,7 +42,8 @@ DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "edge", "bundle", "e2e")
 # not in the default run: fine-tunes measured and rejected on the tuning seeds (docs/models.md)
-EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span", "depth_near")
+EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span", "depth_near",
+               "detector_gpu", "depth_gpu")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
@@ -65,6 +67,31 @@ DEPTH_FG2 = {"steps": 2000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400, "scene
 # target is the one change); 2 threads
 DEPTH_NEAR = {"steps": 1500, "fg_weight": 5.0, "lr": 1e-3, "scenes": "1:0-800", "target": "nearest"}
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
+# Fine-tunes sized for a machine with a GPU: models/train/device_job.py renders their scenes on
+# every core there and trains them on the GPU within a time limit; `--stages NAME` runs the same
+# recipe here on the CPU, many times slower. Set before any of them has run; a run's scores
+# decide nothing until it is measured on the tuning seeds (docs/evaluation.md).
+GPU_RECIPES = {
+    # the shipped detector on ten times the steps and samples of its CPU run: the train seed's
+    # scenes (actors 10-120 m) and the span mix (actors along the whole span), 2 : 1
+    "detector_gpu": {"model": "detector", "init": "detector.pt", "steps": 12000, "batch": 32,
+                     "lr": 1e-3, "scenes": "1:0-2400,4:0-1200"},
+    # the shipped depth network's recipe (box pixels weighted 1 + 5) on the same scale
+    "depth_gpu": {"model": "depth", "init": DEPTH_CKPT, "steps": 12000, "batch": 32, "lr": 1e-3,
+                  "scenes": "1:0-2400,4:0-1200", "fg_weight": 5.0, "target": "area"},
+}
+
+
+def recipe_argv(name: str, checkpoint: Path | None = None) -> tuple[str, list[str]]:
+    """The trainer module and its arguments for a GPU recipe (the checkpoint defaults to
+    checkpoints/NAME.pt)."""
+    r = GPU_RECIPES[name]
+    argv = ["--checkpoint", str(checkpoint or CKPT_DIR / f"{name}.pt"),
+            "--init-from", str(CKPT_DIR / r["init"]), "--steps", str(r["steps"]),
+            "--batch", str(r["batch"]), "--lr", str(r["lr"]), "--scenes", r["scenes"]]
+    if r["model"] == "depth":
+        argv += ["--fg-weight", str(r["fg_weight"]), "--target", r["target"]]
+    return r["model"], argv
 # the box-edge model (models/train/edge.py): its own scenes at the unit's 640x360, the train
 # seed's random scenes and the span mix (actors 10-450 m along the span), 4 frames each
 EDGE = {"scenes": "1:674,4:661", "heldout_scenes": 40, "steps": 3300, "batch": 128, "size": (640, 360)}
@@ -200,6 +227,7 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, default=240.0, help="training time per model")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="the GPU recipes' device: cpu, cuda or auto")
     ap.add_argument("--train-scenes", type=int, default=2500)
     ap.add_argument("--focus-scenes", type=int, default=579, help="train scenes of the focus mix (seed 3)")
     ap.add_argument("--bundle", default="detector,depth,ppcdo",
@@ -261,6 +289,12 @@ def main(argv=None) -> int:
                     "--fg-weight", str(DEPTH_NEAR["fg_weight"]), "--lr", str(DEPTH_NEAR["lr"]),
                     "--steps", str(DEPTH_NEAR["steps"]), "--scenes", DEPTH_NEAR["scenes"],
                     "--target", DEPTH_NEAR["target"]] + common)
+    for name in GPU_RECIPES:
+        if name in stages:
+            import importlib
+            build_scenes(GPU_RECIPES[name]["scenes"])
+            module, argv = recipe_argv(name)
+            importlib.import_module(f".{module}", __package__).main(argv + common + ["--device", a.device])
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"

@@ -26,6 +26,19 @@ def torch_or_exit():
     return torch
 
 
+def train_device(name: str = "auto"):
+    """The torch device a run trains on: ``cpu``, ``cuda``, or ``auto`` (CUDA where there is a GPU,
+    else the CPU). Checkpoints are saved so that either device resumes them."""
+    torch = torch_or_exit()
+    if name not in ("auto", "cpu", "cuda"):
+        raise SystemExit(f"--device {name!r}: expected auto, cpu or cuda")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: torch sees no CUDA device on this machine")
+    return torch.device(name)
+
+
 def setup(threads: int, seed: int) -> None:
     torch = torch_or_exit()
     torch.set_num_threads(max(1, int(threads)))

@@ -31,7 +31,7 @@ import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
                      load_checkpoint, load_weights, photometric, resume, setup, torch_or_exit,
-                     warmup_cosine_lr)
+                     train_device, warmup_cosine_lr)
 from .data import DATA_DIR, iter_frames, load_frames, parse_per_seed, scene_files
 
 torch = torch_or_exit()
@@ -243,8 +243,9 @@ class TorchRunner:
 # ----------------------------------------------------------------------------------- train
 def train(a) -> dict:
     setup(a.threads, a.seed)
+    dev = train_device(a.device)
     ckpt = Path(a.checkpoint)
-    net = TwDepth()
+    net = TwDepth().to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=0.01)
     step, history = 0, []
     cfg = {"model": NAME, "version": VERSION, "input": [INPUT_W, INPUT_H], "data": str(a.data),
@@ -289,10 +290,11 @@ def train(a) -> dict:
         xb[flip] = xb[flip, :, ::-1]
         tb[flip] = tb[flip, :, ::-1]
         fb[flip] = fb[flip, :, ::-1]
-        x = photometric(to_tensor(xb), rng)
+        x = photometric(to_tensor(xb), rng).to(dev)
         weight = None if not cfg["fg_weight"] else \
-            torch.from_numpy(1.0 + cfg["fg_weight"] * fb.astype(np.float32))[:, None]
-        loss, parts = ssi_loss(net(x), torch.from_numpy(tb.astype(np.float32))[:, None], weight=weight)
+            torch.from_numpy(1.0 + cfg["fg_weight"] * fb.astype(np.float32))[:, None].to(dev)
+        target = torch.from_numpy(tb.astype(np.float32))[:, None].to(dev)
+        loss, parts = ssi_loss(net(x), target, weight=weight)
         if not run.update(loss, parts, clip=5.0):
             break
     run.save()
@@ -324,6 +326,7 @@ def main(argv=None) -> int:
                          "run's choice; a resumed run keeps its own)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or auto (the same recipe either way)")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--scenes", default=None,
                     help="train only on these random scenes: seed:count or seed:start-stop[,...] (e.g. 1:1600-3200)")

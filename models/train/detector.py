@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
-                     load_weights, photometric, resume, setup, torch_or_exit, warmup_cosine_lr)
+                     load_weights, photometric, resume, setup, torch_or_exit, train_device,
+                     warmup_cosine_lr)
 from .data import CLASSES, DATA_DIR, load_frames, parse_per_seed
 
 torch = torch_or_exit()
@@ -192,7 +193,7 @@ def assign(anchors, strides, gt_boxes):
     """Per anchor the index of its GT (-1 = background) for one image. gt_boxes (G, 4)."""
     A = len(anchors)
     if len(gt_boxes) == 0:
-        return torch.full((A,), -1, dtype=torch.long)
+        return torch.full((A,), -1, dtype=torch.long, device=anchors.device)
     g = gt_boxes
     cx, cy = (g[:, 0] + g[:, 2]) / 2, (g[:, 1] + g[:, 3]) / 2
     size = torch.maximum(g[:, 2] - g[:, 0], g[:, 3] - g[:, 1])
@@ -200,8 +201,8 @@ def assign(anchors, strides, gt_boxes):
     inside = (ax > g[:, 0]) & (ax < g[:, 2]) & (ay > g[:, 1]) & (ay < g[:, 3])   # (A, G)
     r = CENTRE_RADIUS * strides[:, None]
     near = ((ax - cx).abs() < r) & ((ay - cy).abs() < r)
-    lo = torch.tensor([a for a, _ in SIZE_RANGES])
-    hi = torch.tensor([b for _, b in SIZE_RANGES])
+    lo = torch.tensor([a for a, _ in SIZE_RANGES], device=anchors.device)
+    hi = torch.tensor([b for _, b in SIZE_RANGES], device=anchors.device)
     lvl = torch.log2(strides / STRIDES[0]).round().long()
     in_range = (size[None] >= lo[lvl][:, None]) & (size[None] <= hi[lvl][:, None])
     ok = inside & near & in_range
@@ -228,9 +229,9 @@ def detection_loss(net_out, anchors, strides, targets, w_box=2.0, w_l1=0.5, w_hg
     l_box = l_l1 = l_h = cls.new_zeros(())
     n_pos = 0
     for b in range(B):
-        gt = torch.as_tensor(targets[b]["box"], dtype=torch.float32)
-        gc = torch.as_tensor(targets[b]["cls"], dtype=torch.long)
-        gh = torch.as_tensor(targets[b]["height"], dtype=torch.float32)
+        gt = torch.as_tensor(targets[b]["box"], dtype=torch.float32, device=anchors.device)
+        gc = torch.as_tensor(targets[b]["cls"], dtype=torch.long, device=anchors.device)
+        gh = torch.as_tensor(targets[b]["height"], dtype=torch.float32, device=anchors.device)
         a = assign(anchors, strides, gt)
         pos = a >= 0
         if not pos.any():
@@ -518,8 +519,9 @@ def default_config(a) -> dict:
 
 def train(a) -> dict:
     setup(a.threads, a.seed)
+    dev = train_device(a.device)
     ckpt = Path(a.checkpoint)
-    net = TwDet()
+    net = TwDet().to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=0.05)
     step, history = 0, []
     cfg = default_config(a)
@@ -537,7 +539,7 @@ def train(a) -> dict:
     folder = GrowingFolder(Path(cfg["data"]) / "train", a.reload_every, per_seed)
     fs = load_frames(folder.folder, limit=a.limit, with_depth=False, per_seed=per_seed)
     cfg["train_frames"] = len(fs)
-    anchors, strides = anchor_points(INPUT_H, INPUT_W)
+    anchors, strides = anchor_points(INPUT_H, INPUT_W, device=dev)
     rng = np.random.default_rng([cfg["seed"], step])
     print(f"{NAME}: {count_params(net)} params, {len(fs)} train frames, steps {step}->"
           f"{cfg['total_steps']}")
@@ -553,7 +555,7 @@ def train(a) -> dict:
             print(f"reloaded: {len(fs)} train frames", flush=True)
         idx = rng.integers(0, len(fs), cfg["batch"])
         x, tg = batch(fs, idx, rng, randomise_appearance=cfg["augment"] == AUGMENT_APPEARANCE)
-        loss, parts = detection_loss(net.forward_raw(x), anchors, strides, tg)
+        loss, parts = detection_loss(net.forward_raw(x.to(dev)), anchors, strides, tg)
         if not run.update(loss, parts, clip=10.0):
             break
     run.save()
@@ -581,6 +583,7 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or auto (the same recipe either way)")
     ap.add_argument("--limit", type=int, default=None, help="use at most this many train frames")
     ap.add_argument("--scenes", default=None,
                     help="train only on these random scenes: seed:count[,seed:count] (e.g. 1:500,3:579)")
