@@ -322,3 +322,19 @@ def test_device_job_skips_what_the_render_deadline_leaves_and_names_a_missing_gp
         train_device("cuda")
     with pytest.raises(SystemExit, match="--device 'gpu'"):
         train_device("gpu")
+
+
+def test_frames_read_on_threads_come_in_order_with_a_bounded_read_ahead() -> None:
+    taken = []
+
+    def items():
+        for i in range(100):
+            taken.append(i)
+            yield i
+
+    out = []
+    for y in D.ordered_map(lambda x: x * 3, items(), workers=4, window=8):
+        assert len(taken) - len(out) <= 9          # the window plus the one refilled
+        out.append(y)
+    assert out == [3 * i for i in range(100)]
+    assert list(D.ordered_map(lambda x: x, iter(()), workers=4)) == []

@@ -26,10 +26,12 @@ skipped, and files are written atomically (tmp + rename), so a killed build just
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -232,20 +234,42 @@ def parse_per_seed(text: str) -> dict[int, tuple[int, int]]:
     return out
 
 
+def ordered_map(fn, items, workers: int | None = None, window: int = 64):
+    """``fn`` over ``items`` on a pool of threads, in order, with at most ``window`` results
+    waiting: for the decompression and resizing of training frames, which release the GIL, so
+    that loading many frames uses every core without holding all of them at once."""
+    workers = workers or min(8, os.cpu_count() or 1)
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    it = iter(items)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        pending = [pool.submit(fn, x) for x in itertools.islice(it, window)]
+        while pending:
+            head = pending.pop(0)
+            for x in itertools.islice(it, 1):
+                pending.append(pool.submit(fn, x))
+            yield head.result()
+
+
+def _read_scene(f: Path, with_depth: bool) -> tuple:
+    with np.load(f) as z:
+        return (json.loads(str(z["meta"])), z["images"], z["depth"] if with_depth else None,
+                z["obj_frame"], z["obj_cls"], z["obj_box"], z["obj_height"], z["obj_range"],
+                z["obj_trunc"])
+
+
 def iter_frames(folder: str | Path | list[Path], limit: int | None = None,
                 with_depth: bool = True):
     """(image, depth or None, targets, meta) per frame of the scene files under ``folder``.
-    Each array is decompressed once per file and frames are copied out of it, so no frame keeps
-    its whole scene's array alive (indexing ``z["images"][k]`` would decompress the file again
-    and hold all its frames per frame kept). ``folder`` may be a list of scene files."""
+    Each array is decompressed once per file (files read ahead on a few threads) and frames are
+    copied out of it, so no frame keeps its whole scene's array alive (indexing
+    ``z["images"][k]`` would decompress the file again and hold all its frames per frame kept).
+    ``folder`` may be a list of scene files."""
     n = 0
-    for f in (folder if isinstance(folder, list) else scene_files(folder)):
-        with np.load(f) as z:
-            meta = json.loads(str(z["meta"]))
-            images = z["images"]
-            depth = z["depth"] if with_depth else None
-            fr, cls, box = z["obj_frame"], z["obj_cls"], z["obj_box"]
-            hgt, rng, trunc = z["obj_height"], z["obj_range"], z["obj_trunc"]
+    files = folder if isinstance(folder, list) else scene_files(folder)
+    for meta, images, depth, fr, cls, box, hgt, rng, trunc in ordered_map(
+            lambda f: _read_scene(f, with_depth), files, window=16):
         for k in range(len(images)):
             sel = fr == k
             yield (images[k].copy(), None if depth is None else depth[k].copy(),

@@ -32,7 +32,7 @@ import numpy as np
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
                      load_checkpoint, load_weights, photometric, resume, setup, torch_or_exit,
                      train_device, warmup_cosine_lr)
-from .data import DATA_DIR, iter_frames, load_frames, parse_per_seed, scene_files
+from .data import DATA_DIR, iter_frames, load_frames, ordered_map, parse_per_seed, scene_files
 
 torch = torch_or_exit()
 import torch.nn as nn                     # noqa: E402
@@ -133,7 +133,7 @@ def prepare(frames, target: str = "area"):
     memory)."""
     triples = zip(frames.images, frames.depth, (t["box"] for t in frames.targets)) \
         if hasattr(frames, "images") else ((f[0], f[1], f[2]["box"]) for f in frames)
-    imgs, disp, fg = zip(*(prepare_frame(img, d, b, target) for img, d, b in triples))
+    imgs, disp, fg = zip(*ordered_map(lambda f: prepare_frame(*f, target), triples))
     return np.stack(imgs), np.stack(disp), np.stack(fg)
 
 
