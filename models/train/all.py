@@ -82,10 +82,10 @@ GPU_RECIPES = {
 }
 
 
-def recipe_argv(name: str, checkpoint: Path | None = None) -> tuple[str, list[str]]:
+def recipe_argv(name: str, checkpoint: Path | None = None, **overrides) -> tuple[str, list[str]]:
     """The trainer module and its arguments for a GPU recipe (the checkpoint defaults to
-    checkpoints/NAME.pt)."""
-    r = GPU_RECIPES[name]
+    checkpoints/NAME.pt; ``overrides`` replace the recipe's own values, for a test)."""
+    r = {**GPU_RECIPES[name], **overrides}
     argv = ["--checkpoint", str(checkpoint or CKPT_DIR / f"{name}.pt"),
             "--init-from", str(CKPT_DIR / r["init"]), "--steps", str(r["steps"]),
             "--batch", str(r["batch"]), "--lr", str(r["lr"]), "--scenes", r["scenes"]]

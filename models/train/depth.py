@@ -293,8 +293,8 @@ def train(a) -> dict:
         x = photometric(to_tensor(xb), rng).to(dev)
         weight = None if not cfg["fg_weight"] else \
             torch.from_numpy(1.0 + cfg["fg_weight"] * fb.astype(np.float32))[:, None].to(dev)
-        target = torch.from_numpy(tb.astype(np.float32))[:, None].to(dev)
-        loss, parts = ssi_loss(net(x), target, weight=weight)
+        disparity = torch.from_numpy(tb.astype(np.float32))[:, None].to(dev)
+        loss, parts = ssi_loss(net(x), disparity, weight=weight)
         if not run.update(loss, parts, clip=5.0):
             break
     run.save()

@@ -48,13 +48,13 @@ def render(data: Path, scenes: str, workers: int, deadline: float,
     deadline keeps their proportions. Chunks not started by the deadline are skipped."""
     tasks = [("heldout", s, min(CHUNK_SCENES, heldout_scenes - s), HELDOUT_SEED)
              for s in range(0, heldout_scenes, CHUNK_SCENES)]
-    per_seed = {seed: list(range(a, b, CHUNK_SCENES)) for seed, (a, b) in parse_per_seed(scenes).items()}
-    stops = dict(parse_per_seed(scenes))
+    spans = parse_per_seed(scenes)
+    per_seed = {seed: list(range(a, b, CHUNK_SCENES)) for seed, (a, b) in spans.items()}
     while any(per_seed.values()):
         for seed, starts in per_seed.items():
             if starts:
                 s = starts.pop(0)
-                tasks.append(("train", s, min(CHUNK_SCENES, stops[seed][1] - s), seed))
+                tasks.append(("train", s, min(CHUNK_SCENES, spans[seed][1] - s), seed))
     made, skipped = 0, 0
     # spawned, not forked: a fork of a process whose torch or OpenCV threads have run can deadlock
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -95,10 +95,8 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    recipe = dict(GPU_RECIPES[a.recipe])
-    for key in ("steps", "batch", "scenes"):
-        if getattr(a, key) is not None:
-            recipe[key] = getattr(a, key)
+    overrides = {k: getattr(a, k) for k in ("steps", "batch", "scenes") if getattr(a, k) is not None}
+    recipe = {**GPU_RECIPES[a.recipe], **overrides}
     summary = {"recipe": a.recipe, "settings": recipe, "minutes": a.minutes, "workers": a.workers}
     summary.update(render(Path(a.data), recipe["scenes"], a.workers,
                           t0 + 60 * a.minutes * a.render_share, a.heldout_scenes))
@@ -106,10 +104,7 @@ def main(argv=None) -> int:
     left = a.minutes - (time.monotonic() - t0) / 60 - 0.7      # the trainer's own eval and save
     if left <= 0.1:
         raise SystemExit(f"device_job: no time left to train after the render ({summary})")
-    module, targv = recipe_argv(a.recipe, out / f"{a.recipe}.pt")
-    for key in ("steps", "batch", "scenes"):
-        flag = f"--{key}"
-        targv[targv.index(flag) + 1] = str(recipe[key])
+    module, targv = recipe_argv(a.recipe, out / f"{a.recipe}.pt", **overrides)
     targv += ["--data", a.data, "--device", a.device, "--threads", str(a.threads),
               "--max-minutes", f"{left:.2f}", "--save-every", "200"]
     import importlib
