@@ -666,7 +666,7 @@ class Perception:
         else:
             points = self._box_plane(det.box, g.z)
         if self.ppcdo is not None and len(points) >= self.ppcdo.points:
-            points = self.ppcdo.refine(points[farthest_point_sampling(points, self.ppcdo.points)])
+            points = self._refine_points(points[farthest_point_sampling(points, self.ppcdo.points)])
         res.points = points
         res.n_points = len(points)
         res.box3d, res.top = fit_on_ground(points, self.site.ground)
@@ -675,6 +675,12 @@ class Perception:
         request = MeasureRequest(query, self.camera.pose.centre, g.z, g.sigma, self.settings.k_sigma,
                                  footprint_m=footprint, back_extent_m=self._back_extent(det))
         return res, request, pivots
+
+    def _refine_points(self, points: np.ndarray) -> np.ndarray:
+        """PPCDO on site-frame points: the refiner works in the camera frame it was trained in
+        (the depth network's smear runs along the camera's z), so the points go there and back."""
+        cam = self.camera
+        return cam.camera_to_world(self.ppcdo.refine(cam.world_to_camera(points)))
 
     def _prepare_on_wire(self, w: WireObject) -> tuple[ObjectResult, MeasureRequest, None]:
         """An object the wire watch found on a conductor, ranged where its pixels' rays meet the

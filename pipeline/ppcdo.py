@@ -1,7 +1,9 @@
 """PPCDO runner: a point-cloud network that predicts per-point offsets refining an
-object's pseudo points. Contract: input ``[1, N, 3]`` float32 points normalised to the object frame
-(centred on their centroid, divided by their RMS radius), output ``[1, N, 3]`` offsets in the
-same normalised units. The runner normalises, runs and maps the offsets back to metres."""
+object's pseudo points. Contract: input ``[1, N, 3]`` float32 points in the camera frame (OpenCV:
+x right, y down, z forward, the frame the pairs of models/train/ppcdo.py are lifted in), normalised
+to the object (centred on their centroid, divided by their RMS radius), output ``[1, N, 3]`` offsets
+in the same normalised units. The runner normalises, runs and maps the offsets back to metres; the
+caller brings site-frame points to the camera frame and back (Perception._refine_points)."""
 from __future__ import annotations
 
 from dataclasses import dataclass

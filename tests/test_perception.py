@@ -263,3 +263,30 @@ def test_the_first_hazard_compiles_nothing():
     out = perception._objects(boxes, metric, 0.02, False)
     assert all(o.ranged for o in out), [o.skipped or o.unmeasured for o in out]
     assert {f.__name__: len(f.signatures) for f in loops} == {f.__name__: n for f, n in before.items()}
+
+
+class _FlattenAlongCameraZ:
+    """A stand-in PPCDO that moves every point to the cloud's median camera-frame depth (x, y
+    kept): what a refiner removing a depth network's smear along the rays would do."""
+
+    points = 32
+
+    def refine(self, points: np.ndarray) -> np.ndarray:
+        p = np.array(points, dtype=float)
+        p[:, 2] = np.median(p[:, 2])
+        return p
+
+
+def test_ppcdo_refines_in_the_camera_frame_it_was_trained_in(one_frame):
+    """The refiner's pairs are lifted in the camera frame; the pipeline's clouds are in the site
+    frame. Fed site-frame points, a refiner that flattens the smear along the rays would flatten
+    the object's height instead."""
+    perception, frame = one_frame
+    boxes = truth_detections(frame.truth, CLASSES)
+    assert boxes
+    perception.ppcdo = _FlattenAlongCameraZ()
+    obj = perception.process(frame, boxes=boxes[:1], depth=frame.depth).objects[0]
+    assert obj.ok and obj.n_points == _FlattenAlongCameraZ.points
+    cam_z = perception.camera.world_to_camera(obj.points)[:, 2]
+    assert np.ptp(cam_z) < 1e-6 * np.median(cam_z)
+    assert np.ptp(obj.points[:, 2]) > 0.5, "the object keeps its height in the site frame"
