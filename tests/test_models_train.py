@@ -216,6 +216,37 @@ def test_ppcdo_loss_falls_and_export_loads(tmp_path: Path) -> None:
     assert out.shape == pseudo[0].shape and np.isfinite(out).all()
 
 
+def test_ppcdo_pairs_are_lifted_as_the_unit_lifts() -> None:
+    """The pseudo cloud keeps the mask pixels the unit's lifting would keep (the dominant depth
+    mode: a far smear of a few pixels is dropped) and lies in the camera frame."""
+    from types import SimpleNamespace
+    from models.train import ppcdo as M
+    from pipeline.camera import Intrinsics
+    h, w = 120, 200
+    rows = np.arange(h, dtype=float)[:, None] * np.ones((1, w))
+    z = 200.0 + rows                                  # background 200-320 m, rising to the top
+    ids = np.zeros((h, w), np.int32)
+    ids[40:80, 60:140] = 7
+    z[ids == 7] = 100.0
+    rel = 1.0 / z
+    smear = np.zeros_like(ids, bool)
+    smear[40:44, 60:140] = True                       # the network reads the top rows far
+    rel[smear] = 1.0 / 900.0
+    model = SimpleNamespace(predict=lambda image: SimpleNamespace(values=rel.astype(np.float32)))
+    intr = Intrinsics(w, h, 150.0, 150.0, w / 2, h / 2)
+    placed = [SimpleNamespace(cls="excavator", ident=7)]
+    pairs = M.frame_pairs(None, z.astype(np.float32), ids, placed, intr, model, np.random.default_rng(0))
+    assert len(pairs) == 1
+    pseudo, exact, cls, rng = pairs[0]
+    assert cls == M.CLASSES.index("excavator") and rng == pytest.approx(100.0)
+    assert np.allclose(pseudo[:, 2], 100.0, rtol=1e-3), "the far smear is not in the pseudo cloud"
+    assert np.allclose(exact[:, 2], 100.0)
+    u = pseudo[:, 0] * intr.fx / pseudo[:, 2] + intr.cx - 0.5
+    v = pseudo[:, 1] * intr.fy / pseudo[:, 2] + intr.cy - 0.5
+    assert u.min() >= 60 - 1e-6 and u.max() <= 139 + 1e-6
+    assert v.min() >= 44 - 1e-6 and v.max() <= 79 + 1e-6, "camera frame: y grows down the image"
+
+
 def test_zoom_crop_boxes_follow_the_pixels() -> None:
     from models.train.detector import zoom_crop
     img = np.zeros((288, 512, 3), np.uint8)

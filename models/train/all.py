@@ -67,6 +67,10 @@ DEPTH_FG2 = {"steps": 2000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400, "scene
 # target is the one change); 2 threads
 DEPTH_NEAR = {"steps": 1500, "fg_weight": 5.0, "lr": 1e-3, "scenes": "1:0-800", "target": "nearest"}
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
+# PPCDO v0.3: pairs at the unit's frame size from the shipped depth network, lifted as the unit
+# lifts (camera frame, the dominant-mode filter); fine-tuned from v0.2.0 (checkpoints/ppcdo.pt).
+PPCDO = {"init": "ppcdo.pt", "checkpoint": "ppcdo3.pt", "steps": 1500, "batch": 16, "lr": 1e-3,
+         "train_frames": 1200, "heldout_frames": 200}
 # Fine-tunes sized for a machine with a GPU: models/train/device_job.py renders their scenes on
 # every core there and trains them on the GPU within a time limit; `--stages NAME` runs the same
 # recipe here on the CPU, many times slower. Set before any of them has run; a run's scores
@@ -298,13 +302,14 @@ def main(argv=None) -> int:
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"
-        ppcdo.main(["--build-pairs", "--split", "train", "--frames", "600",
-                    "--depth-manifest", str(dm)])
-        ppcdo.main(["--build-pairs", "--split", "heldout", "--frames", "120",
-                    "--depth-manifest", str(dm)])
+        for split in ("train", "heldout"):
+            ppcdo.main(["--build-pairs", "--split", split, "--frames", str(PPCDO[f"{split}_frames"]),
+                        "--depth-manifest", str(dm)])
     if "ppcdo" in stages:
         from . import ppcdo
-        ppcdo.main(["--steps", "5000"] + common)
+        ppcdo.main(["--init-from", str(CKPT_DIR / PPCDO["init"]),
+                    "--checkpoint", str(CKPT_DIR / PPCDO["checkpoint"]), "--steps", str(PPCDO["steps"]),
+                    "--batch", str(PPCDO["batch"]), "--lr", str(PPCDO["lr"])] + common)
     if "edge" in stages:
         from . import edge
         for seed, (start, stop) in parse_per_seed(EDGE["scenes"]).items():

@@ -1,11 +1,13 @@
 """PPCDO: a Transformer refiner of an object's pseudo points.
 
-Pairs come from the twin: for each visible object in a rendered frame, the *pseudo* cloud lifts
-the object's mask pixels with the depth our bundled depth model predicts (relative inverse
-depth brought to metres by a least-squares scale/shift fit of 1/z on the frame's background
-pixels against the true depth -- a stand-in for the unit's scene anchoring), and the *exact*
-cloud lifts an independent sample of the same mask's pixels with the renderer's depth.
-Both are normalised by the pseudo cloud's centroid and RMS radius (the runner's contract,
+Pairs come from the twin at the unit's frame size: for each visible object in a rendered frame,
+the *pseudo* cloud lifts the object's mask pixels with the depth our bundled depth model predicts
+(relative inverse depth brought to metres by a least-squares scale/shift fit of 1/z on the
+frame's background pixels against the true depth -- a stand-in for the unit's scene anchoring),
+kept by the lifting's dominant-mode filter as the unit keeps them (pipeline/lifting.py), and the
+*exact* cloud lifts an independent sample of the same mask's pixels with the renderer's depth.
+Both are in the camera frame (x right, y down, z forward: the frame the unit refines in) and
+normalised by the pseudo cloud's centroid and RMS radius (the runner's contract,
 pipeline/ppcdo.py), N = 512 points each.
 
 Network ("twppcdo-s"): per-point embedding, two set-abstraction layers (kNN grouping, k = 16,
@@ -19,7 +21,7 @@ exact side detached).
 
     python -m models.train.ppcdo --build-pairs --split train --frames 300
     python -m models.train.ppcdo --build-pairs --split heldout --frames 80
-    python -m models.train.ppcdo --steps 500 [--resume]
+    python -m models.train.ppcdo --steps 500 [--resume | --init-from CKPT]
     python -m models.train.ppcdo --eval-only --export
 """
 from __future__ import annotations
@@ -33,8 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.lifting import dominant_mode
+
 from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, add_run_arguments, count_params, export_onnx,
-                     load_weights, resume, setup, torch_or_exit)
+                     load_checkpoint, load_weights, resume, setup, torch_or_exit)
 from .data import CLASSES, DATA_DIR, HELDOUT_SEED, TRAIN_SEED, generator_version
 
 torch = torch_or_exit()
@@ -45,7 +49,7 @@ N_POINTS = 512
 K_NEIGHBOURS = 16
 MIN_PIXELS = 40
 NAME = "twppcdo-s"
-VERSION = "0.2.0"
+VERSION = "0.3.0"
 RANGE_BANDS = ((0, 40), (40, 80), (80, 1e9))
 
 
@@ -71,9 +75,14 @@ def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS):
         vs, us = np.nonzero((ids == p.ident) & np.isfinite(z))
         if len(us) < MIN_PIXELS:
             continue
-        i = rng.choice(len(us), n, replace=len(us) < n)
+        zp = z_pseudo[vs, us]
+        keep = dominant_mode(zp)
+        if keep.sum() < MIN_PIXELS:
+            continue
+        pu, pv = us[keep], vs[keep]
+        i = rng.choice(len(pu), n, replace=len(pu) < n)
         j = rng.choice(len(us), n, replace=len(us) < n)
-        pseudo = _lift(us[i], vs[i], z_pseudo[vs[i], us[i]], intr)
+        pseudo = _lift(pu[i], pv[i], z_pseudo[pv[i], pu[i]], intr)
         exact = _lift(us[j], vs[j], z[vs[j], us[j]], intr)
         if not (np.isfinite(pseudo).all() and np.isfinite(exact).all()):
             continue
@@ -82,7 +91,12 @@ def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS):
     return out
 
 
-def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=(512, 288),
+UNIT_SIZE = (640, 360)
+"""The frame size the unit runs at (config/default.toml): a boom's width in pixels, and so the
+depth network's smear of it, depend on it."""
+
+
+def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=UNIT_SIZE,
                 per_scene: int = 2, stride: int = 15, log=print) -> dict:
     """Render twin frames of ``split`` (train: seed TRAIN_SEED, scenes from 5000 up so they are
     not the detector/depth training scenes; heldout: HELDOUT_SEED) and save the pairs."""
@@ -312,6 +326,11 @@ def train(a):
     cfg = {"model": NAME, "version": VERSION, "points": N_POINTS, "data": str(a.data),
            "batch": a.batch, "lr": a.lr, "seed": a.seed, "threads": a.threads,
            "total_steps": a.steps}
+    if a.init_from:
+        st0 = load_checkpoint(a.init_from)
+        net.load_state_dict(st0["model"])
+        cfg["init_from"] = {"checkpoint": str(a.init_from), "step": st0["step"],
+                            "version": st0["config"].get("version")}
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
     pairs, meta = load_pairs(Path(cfg["data"]) / "ppcdo_pairs_train.npz")
@@ -357,6 +376,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init-from", help="start a new run from this checkpoint's weights")
     add_run_arguments(ap, log_every=10, save_every=50)
     ap.add_argument("--export", action="store_true", help="write models/ppcdo.onnx")
     a = ap.parse_args(argv)
