@@ -69,7 +69,7 @@ DEPTH_NEAR = {"steps": 1500, "fg_weight": 5.0, "lr": 1e-3, "scenes": "1:0-800", 
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
 # PPCDO v0.3: pairs at the unit's frame size from the shipped depth network, lifted as the unit
 # lifts (camera frame, the dominant-mode filter); fine-tuned from v0.2.0 (checkpoints/ppcdo.pt).
-PPCDO = {"init": "ppcdo.pt", "checkpoint": "ppcdo3.pt", "steps": 1500, "batch": 16, "lr": 1e-3,
+PPCDO = {"init": "ppcdo.pt", "checkpoint": "ppcdo3.pt", "steps": 600, "batch": 8, "lr": 1e-3,
          "train_frames": 1200, "heldout_frames": 200}
 # Fine-tunes sized for a machine with a GPU: models/train/device_job.py renders their scenes on
 # every core there and trains them on the GPU within a time limit; `--stages NAME` runs the same
