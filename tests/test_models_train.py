@@ -245,6 +245,9 @@ def test_ppcdo_pairs_are_lifted_as_the_unit_lifts() -> None:
     v = pseudo[:, 1] * intr.fy / pseudo[:, 2] + intr.cy - 0.5
     assert u.min() >= 60 - 1e-6 and u.max() <= 139 + 1e-6
     assert v.min() >= 44 - 1e-6 and v.max() <= 79 + 1e-6, "camera frame: y grows down the image"
+    every = M.frame_pairs(None, z.astype(np.float32), ids, placed, intr, model, np.random.default_rng(0),
+                          mode_filter=False)[0][0]
+    assert every[:, 2].max() > 800, "the v0.2 pairs (no mode filter) keep the smear"
 
 
 def test_zoom_crop_boxes_follow_the_pixels() -> None:

@@ -19,6 +19,8 @@ experiment: the same recipe on the span scenes, DEPTH_SPAN, rejected the same wa
 experiment: v0.3.0 fine-tuned on the nearest-surface target, DEPTH_NEAR, checkpoints/depth_near.pt),
 detector_gpu and depth_gpu (GPU_RECIPES: fine-tunes sized for a GPU machine, where
 models/train/device_job.py runs them; here on the CPU with --device cpu, slowly), ppcdo_pairs, ppcdo,
+ppcdo3 (an experiment: PPCDO fine-tuned from checkpoints/ppcdo.pt on pairs lifted as the unit lifts,
+PPCDO3, checkpoints/ppcdo3.pt; measured on the tuning seeds and not shipped, docs/models.md),
 edge (the box-edge model, models/train/edge.py: its own 640x360 scenes, EDGE; bundled, not on in
 the default config), bundle, e2e (models/train/end_to_end.py: the unit over the held-out suite config/eval/heldout.toml
 with the bundled config's models, scored frame by frame). Training stages resume from
@@ -42,7 +44,7 @@ DET_STEM, DEPTH_STEM, PPCDO_STEM = "twdet-s", "twdepth-s", "twppcdo-s"
 CALIB_DIR = REPO / "out" / "models_calib"       # randomised recordings of the TRAIN seed
 STAGES = ("data", "detector", "depth", "depth_fg", "ppcdo_pairs", "ppcdo", "edge", "bundle", "e2e")
 # not in the default run: fine-tunes measured and rejected on the tuning seeds (docs/models.md)
-EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span", "depth_near",
+EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span", "depth_near", "ppcdo3",
                "detector_gpu", "depth_gpu")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
@@ -67,10 +69,12 @@ DEPTH_FG2 = {"steps": 2000, "fg_weight": 5.0, "lr": 1e-3, "frames": 6400, "scene
 # target is the one change); 2 threads
 DEPTH_NEAR = {"steps": 1500, "fg_weight": 5.0, "lr": 1e-3, "scenes": "1:0-800", "target": "nearest"}
 DEPTH_CKPT = "depth_fg.pt"      # the depth checkpoint that ships
-# PPCDO v0.3: pairs at the unit's frame size from the shipped depth network, lifted as the unit
-# lifts (camera frame, the dominant-mode filter); fine-tuned from v0.2.0 (checkpoints/ppcdo.pt).
-PPCDO = {"init": "ppcdo.pt", "checkpoint": "ppcdo3.pt", "steps": 600, "batch": 8, "lr": 1e-3,
-         "train_frames": 1200, "heldout_frames": 200}
+# the shipped PPCDO's pairs (v0.2: every mask pixel, 512x288) and the ppcdo3 experiment's: at the
+# unit's frame size from the shipped depth network, lifted as the unit lifts (the dominant-mode
+# filter), fine-tuned from the shipped checkpoints/ppcdo.pt
+PPCDO_PAIRS = ["--size", "512x288", "--no-mode-filter"]
+PPCDO3 = {"init": "ppcdo.pt", "checkpoint": "ppcdo3.pt", "steps": 600, "batch": 8, "lr": 1e-3,
+          "train_frames": 1200, "heldout_frames": 200, "data": REPO / "out" / "ppcdo3"}
 # Fine-tunes sized for a machine with a GPU: models/train/device_job.py renders their scenes on
 # every core there and trains them on the GPU within a time limit; `--stages NAME` runs the same
 # recipe here on the CPU, many times slower. Set before any of them has run; a run's scores
@@ -302,14 +306,23 @@ def main(argv=None) -> int:
     if "ppcdo_pairs" in stages:
         from . import ppcdo
         dm = MODELS_DIR / f"{DEPTH_STEM}.fp32.json"
-        for split in ("train", "heldout"):
-            ppcdo.main(["--build-pairs", "--split", split, "--frames", str(PPCDO[f"{split}_frames"]),
-                        "--depth-manifest", str(dm)])
+        ppcdo.main(["--build-pairs", "--split", "train", "--frames", "600",
+                    "--depth-manifest", str(dm)] + PPCDO_PAIRS)
+        ppcdo.main(["--build-pairs", "--split", "heldout", "--frames", "120",
+                    "--depth-manifest", str(dm)] + PPCDO_PAIRS)
     if "ppcdo" in stages:
         from . import ppcdo
-        ppcdo.main(["--init-from", str(CKPT_DIR / PPCDO["init"]),
-                    "--checkpoint", str(CKPT_DIR / PPCDO["checkpoint"]), "--steps", str(PPCDO["steps"]),
-                    "--batch", str(PPCDO["batch"]), "--lr", str(PPCDO["lr"])] + common)
+        ppcdo.main(["--steps", "5000"] + common)
+    if "ppcdo3" in stages:
+        from . import ppcdo
+        r, dm = PPCDO3, MODELS_DIR / f"{DEPTH_STEM}.fp32.json"
+        for split in ("train", "heldout"):
+            if not (r["data"] / f"ppcdo_pairs_{split}.npz").exists():
+                ppcdo.main(["--build-pairs", "--split", split, "--frames", str(r[f"{split}_frames"]),
+                            "--data", str(r["data"]), "--depth-manifest", str(dm)])
+        ppcdo.main(["--data", str(r["data"]), "--init-from", str(CKPT_DIR / r["init"]),
+                    "--checkpoint", str(CKPT_DIR / r["checkpoint"]), "--steps", str(r["steps"]),
+                    "--batch", str(r["batch"]), "--lr", str(r["lr"])] + common)
     if "edge" in stages:
         from . import edge
         for seed, (start, stop) in parse_per_seed(EDGE["scenes"]).items():

@@ -1,6 +1,7 @@
 """PPCDO: a Transformer refiner of an object's pseudo points.
 
-Pairs come from the twin at the unit's frame size: for each visible object in a rendered frame,
+Pairs come from the twin, by default at the unit's frame size (the shipped v0.2's were
+`--size 512x288 --no-mode-filter`): for each visible object in a rendered frame,
 the *pseudo* cloud lifts the object's mask pixels with the depth our bundled depth model predicts
 (relative inverse depth brought to metres by a least-squares scale/shift fit of 1/z on the
 frame's background pixels against the true depth -- a stand-in for the unit's scene anchoring),
@@ -49,7 +50,7 @@ N_POINTS = 512
 K_NEIGHBOURS = 16
 MIN_PIXELS = 40
 NAME = "twppcdo-s"
-VERSION = "0.3.0"
+VERSION = "0.2.0"      # the shipped one; the ppcdo3 experiment says what it started from
 RANGE_BANDS = ((0, 40), (40, 80), (80, 1e9))
 
 
@@ -58,8 +59,9 @@ def _lift(us, vs, z, k):
     return np.column_stack([(us + 0.5 - k.cx) * z / k.fx, (vs + 0.5 - k.cy) * z / k.fy, z])
 
 
-def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS):
-    """(pseudo, exact, class, range) per object with enough mask pixels in one frame."""
+def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS, mode_filter=True):
+    """(pseudo, exact, class, range) per object with enough mask pixels in one frame;
+    ``mode_filter``: the pseudo cloud keeps only the pixels the unit's lifting would keep."""
     rel = depth_model.predict(image).values.astype(np.float64)
     z = depth.astype(np.float64)
     bg = (ids == 0) & np.isfinite(z) & (z > 0) & (z < 2000) & np.isfinite(rel)
@@ -76,7 +78,7 @@ def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS):
         if len(us) < MIN_PIXELS:
             continue
         zp = z_pseudo[vs, us]
-        keep = dominant_mode(zp)
+        keep = dominant_mode(zp) if mode_filter else np.isfinite(zp)
         if keep.sum() < MIN_PIXELS:
             continue
         pu, pv = us[keep], vs[keep]
@@ -97,7 +99,7 @@ depth network's smear of it, depend on it."""
 
 
 def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=UNIT_SIZE,
-                per_scene: int = 2, stride: int = 15, log=print) -> dict:
+                per_scene: int = 2, stride: int = 15, log=print, mode_filter: bool = True) -> dict:
     """Render twin frames of ``split`` (train: seed TRAIN_SEED, scenes from 5000 up so they are
     not the detector/depth training scenes; heldout: HELDOUT_SEED) and save the pairs."""
     from models.verify import load_runner
@@ -124,14 +126,14 @@ def build_pairs(out: Path, split: str, frames: int, depth_manifest: Path, size=U
         for k in range(per_scene):
             f = tw.render(k * stride, with_truth=False)
             pairs += frame_pairs(f.image, f.depth, f.ids, tw.actors_at(f.t), tw.intrinsics, dm,
-                                 rng)
+                                 rng, mode_filter=mode_filter)
             done += 1
         scene += 1
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"ppcdo_pairs_{split}.npz"
     tmp = path.with_name(path.name + ".tmp.npz")
     meta = {"split": split, "seed": seed, "scenes": [first, scene], "frames": done,
-            "size": list(size), "depth_model": str(depth_manifest), "generator":
+            "size": list(size), "mode_filter": mode_filter, "depth_model": str(depth_manifest), "generator":
             generator_version(), "points": N_POINTS, "failed_scenes": failed}
     np.savez_compressed(tmp, pseudo=np.stack([p[0] for p in pairs]),
                         exact=np.stack([p[1] for p in pairs]),
@@ -371,6 +373,9 @@ def main(argv=None) -> int:
     ap.add_argument("--build-pairs", action="store_true")
     ap.add_argument("--split", choices=("train", "heldout"), default="train")
     ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--size", default=f"{UNIT_SIZE[0]}x{UNIT_SIZE[1]}", help="pairs: frame size WxH")
+    ap.add_argument("--no-mode-filter", action="store_true",
+                    help="pairs: lift every mask pixel (the v0.2 pairs), not the lifting's depth mode")
     ap.add_argument("--depth-manifest", default=str(MODELS_DIR / "depth.json"))
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--batch", type=int, default=16)
@@ -381,7 +386,12 @@ def main(argv=None) -> int:
     ap.add_argument("--export", action="store_true", help="write models/ppcdo.onnx")
     a = ap.parse_args(argv)
     if a.build_pairs:
-        build_pairs(Path(a.data), a.split, a.frames, Path(a.depth_manifest))
+        parts = a.size.lower().split("x")
+        if len(parts) != 2 or not all(v.isdigit() and int(v) > 0 for v in parts):
+            ap.error(f"--size: expected WxH such as 640x360, got {a.size!r}")
+        size = (int(parts[0]), int(parts[1]))
+        build_pairs(Path(a.data), a.split, a.frames, Path(a.depth_manifest), size=size,
+                    mode_filter=not a.no_mode_filter)
         return 0
     if not a.eval_only:
         train(a)
