@@ -16,7 +16,7 @@ from pathlib import Path
 
 
 
-def _size(text: str) -> tuple[int, int]:
+def frame_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (scenery, styles, noise); default 0")
     p.add_argument("--frames", type=int, default=None,
                    help="render only the first N frames (with --dataset: frames per scene, default 1)")
-    p.add_argument("--size", type=_size, default=None, help="image size WxH (default: the scenario's)")
+    p.add_argument("--size", type=frame_size, default=None, help="image size WxH (default: the scenario's)")
     p.add_argument("--with-depth", action="store_true", help="also write metric depth PNGs")
     p.add_argument("--with-masks", action="store_true", help="also write instance-id mask PNGs")
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG of the scenario")

@@ -248,6 +248,9 @@ def test_ppcdo_pairs_are_lifted_as_the_unit_lifts() -> None:
     every = M.frame_pairs(None, z.astype(np.float32), ids, placed, intr, model, np.random.default_rng(0),
                           mode_filter=False)[0][0]
     assert every[:, 2].max() > 800, "the v0.2 pairs (no mode filter) keep the smear"
+    rel[60, 60:100] = np.nan                          # pixels the network gave no value
+    holed = M.frame_pairs(None, z.astype(np.float32), ids, placed, intr, model, np.random.default_rng(0))
+    assert len(holed) == 1 and np.allclose(holed[0][0][:, 2], 100.0, rtol=1e-3)
 
 
 def test_zoom_crop_boxes_follow_the_pixels() -> None:

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.lifting import dominant_mode
+from sim.cli import frame_size
 
 from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, add_run_arguments, count_params, export_onnx,
                      load_checkpoint, load_weights, resume, setup, torch_or_exit)
@@ -78,7 +79,9 @@ def frame_pairs(image, depth, ids, placed, intr, depth_model, rng, n=N_POINTS, m
         if len(us) < MIN_PIXELS:
             continue
         zp = z_pseudo[vs, us]
-        keep = dominant_mode(zp) if mode_filter else np.isfinite(zp)
+        keep = np.isfinite(zp)
+        if mode_filter and keep.any():      # the mode of the finite depths, as the lifting takes it
+            keep[keep] = dominant_mode(zp[keep])
         if keep.sum() < MIN_PIXELS:
             continue
         pu, pv = us[keep], vs[keep]
@@ -373,7 +376,7 @@ def main(argv=None) -> int:
     ap.add_argument("--build-pairs", action="store_true")
     ap.add_argument("--split", choices=("train", "heldout"), default="train")
     ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--size", default=f"{UNIT_SIZE[0]}x{UNIT_SIZE[1]}", help="pairs: frame size WxH")
+    ap.add_argument("--size", type=frame_size, default=UNIT_SIZE, help="pairs: frame size WxH")
     ap.add_argument("--no-mode-filter", action="store_true",
                     help="pairs: lift every mask pixel (the v0.2 pairs), not the lifting's depth mode")
     ap.add_argument("--depth-manifest", default=str(MODELS_DIR / "depth.json"))
@@ -386,11 +389,7 @@ def main(argv=None) -> int:
     ap.add_argument("--export", action="store_true", help="write models/ppcdo.onnx")
     a = ap.parse_args(argv)
     if a.build_pairs:
-        parts = a.size.lower().split("x")
-        if len(parts) != 2 or not all(v.isdigit() and int(v) > 0 for v in parts):
-            ap.error(f"--size: expected WxH such as 640x360, got {a.size!r}")
-        size = (int(parts[0]), int(parts[1]))
-        build_pairs(Path(a.data), a.split, a.frames, Path(a.depth_manifest), size=size,
+        build_pairs(Path(a.data), a.split, a.frames, Path(a.depth_manifest), size=a.size,
                     mode_filter=not a.no_mode_filter)
         return 0
     if not a.eval_only:
