@@ -166,6 +166,25 @@ def _dominant_mode(d, width, keep_frac, gap_bins):
     return (k >= ends[0]) & (k <= ends[1])
 
 
+BASE_BAND_FRAC = 0.25
+"""The bottom quarter of a box's rows (at least two) is where a machine's chassis is: its
+foreground pixels there say which columns it stands in."""
+
+
+def base_column(lifted: LiftResult, band_frac: float = BASE_BAND_FRAC) -> float:
+    """The median image column of ``lifted``'s foreground pixels in the bottom band of its box:
+    where a machine stands, which the box's centre is not when a boom or an arm reaches out to
+    one side of it. NaN when fewer than three pixels lie there."""
+    m = lifted.mask
+    if m.ndim != 2 or m.shape[0] == 0:
+        return math.nan
+    band = max(2, int(round(band_frac * m.shape[0])))
+    cols = np.nonzero(m[-band:])[1]
+    if cols.size < 3:
+        return math.nan
+    return float(np.median(cols)) + lifted.origin[0]
+
+
 def lift(box, metric_depth, camera: Camera, background=None, *, n_points: int = 512,
          margin_rel: float = 0.05, margin_abs: float = 0.3, bin_rel: float = 0.02,
          keep_frac: float = 0.05, split_background: bool = False) -> LiftResult:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.camera import Camera, Intrinsics, Pose
-from pipeline.lifting import dominant_mode, farthest_point_sampling, lift
+from pipeline.lifting import base_column, dominant_mode, farthest_point_sampling, lift
 
 CAM = Camera(Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5), Pose((5.0, -20.0, 8.0), 10.0, -6.0, 0.5))
 BOX = (100.0, 60.0, 220.0, 200.0)
@@ -50,6 +50,31 @@ def test_keeps_the_object_and_rejects_background_and_smear():
     np.testing.assert_allclose(uv, res.uv, atol=1e-6)
     np.testing.assert_allclose(z, res.depth, rtol=1e-9)
     assert np.all(depth[res.uv[:, 1].astype(int), res.uv[:, 0].astype(int)] == res.depth)
+
+
+def test_base_column_is_where_the_chassis_stands_not_the_box_centre():
+    """A machine whose boom reaches up and out to the right: its box's centre lies over the boom,
+    its chassis (the bottom rows) at the left."""
+    bg = np.full((240, 320), 60.0)
+    depth = bg.copy()
+    depth[170:201, 100:141] = 20.0                     # chassis: columns 100-140, rows 170-200
+    for k in range(120):                               # a boom rising to the box's top right
+        r, c = 170 - k, 120 + k // 1
+        depth[r - 1:r + 1, c:c + 2] = 20.0
+    box = (100.0, 50.0, 241.0, 200.0)
+    res = lift(box, depth, CAM, bg, n_points=64)
+    assert res.ok
+    assert base_column(res) == pytest.approx(120.0, abs=1.0)
+    assert abs(0.5 * (box[0] + box[2]) - 120.0) > 40
+
+
+def test_base_column_needs_pixels_in_the_bottom_band():
+    bg = np.full((240, 320), 60.0)
+    depth = bg.copy()
+    depth[60:70, 150:160] = 20.0                       # only at the box's top
+    res = lift((100.0, 60.0, 220.0, 200.0), depth, CAM, bg, n_points=64)
+    assert res.ok and math.isnan(base_column(res))
+    assert math.isnan(base_column(lift((0.0, 0.0, -1.0, -1.0), depth, CAM, bg)))
 
 
 def test_depth_mode_alone_separates_object_without_a_site_model():

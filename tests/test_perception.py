@@ -241,6 +241,34 @@ def test_an_articulated_machines_cloud_stays_within_its_reach_of_its_pivot():
     assert snapped.n_gated > crane.n_gated
 
 
+def test_an_articulated_machines_pivot_stands_over_its_chassis_not_its_box_centre():
+    """A crane whose boom reaches up and out to the right of its chassis: the box's centre lies
+    under the boom, 20 px (metres at this range) from the slewing centre. The pivot of its reach
+    envelope and cloud bound stands in the column of the chassis the box's bottom rows show."""
+    from pipeline.site import load_site_text
+    from conftest import SITES_DIR
+
+    site = load_site_text((SITES_DIR / "span_220kv.toml").read_text())
+    perception = Perception(site, (640, 360), CLASSES)
+    box = (300.0, 150.0, 360.0, 230.0)
+    far = np.where(np.isfinite(perception.background_solid), perception.background_solid, 400.0)
+    z = [o.gcdr.z for o in perception._objects([DetectionInput(box, "mobile_crane", "machine")],
+                                               0.9 * far, 0.02, False)][0]
+    metric = far.copy()
+    metric[211:231, 300:321] = z                       # chassis: columns 300-320
+    for k in range(61):                                # boom: from the chassis to the top right
+        metric[210 - k, 310 + int(0.8 * k):312 + int(0.8 * k)] = z
+    seen = []
+    pivots = perception._reach_pivots
+    perception._reach_pivots = lambda det, g, column=math.nan: seen.append(pivots(det, g, column)) or seen[-1]
+    crane = perception._objects([DetectionInput(box, "mobile_crane", "machine")], metric, 0.02, False)[0]
+    assert crane.ranged and len(seen) == 1
+    uv, _ = perception.camera.project(seen[0][1:2])
+    assert uv[0, 0] == pytest.approx(310.0, abs=2.0)
+    uv, _ = perception.camera.project(pivots(crane.detection, crane.gcdr)[1:2])    # the box's centre
+    assert uv[0, 0] == pytest.approx(330.0, abs=2.0)
+
+
 def test_the_first_hazard_compiles_nothing():
     """Start-up warms every compiled loop of the per-object path for the camera's arrays, so the
     first frame with a hazard does not stall the loop (and the watchdog) while numba compiles."""
