@@ -130,6 +130,9 @@ def test_distance_errors_sigma_coverage_and_unsafe_share():
     assert near["abs_error_m"]["median"] == pytest.approx(1.5)
     assert d["unsafe_share"] == pytest.approx(18 / 180)
     assert d["sigma2_coverage"] == pytest.approx(162 / 180)      # |1.5| > 2 x 0.5 on 18 frames
+    # d_low = d − 2σ lies 0.5 m over the truth on those 18 frames: the alarm's own bound read far
+    assert d["under_d_low_share"] == pytest.approx(18 / 180)
+    assert near["under_d_low_share"] == pytest.approx(1.0)
     assert d["nominal_abs_error_m"]["median"] == pytest.approx(0.2)
     assert d["rel_error_5m_plus"]["n"] == 162 and d["rel_error_5m_plus"]["median"] == pytest.approx(0.0)
 

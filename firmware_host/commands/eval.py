@@ -341,7 +341,7 @@ def _f(v: Any, fmt: str = ".2f") -> str:
 
 
 COLUMNS = ("scenario", "seed", "breach", "missed s", "over s", "false", "cover", "err med/p90 m",
-           "near med/p90 m (n)", "unsafe", "rel>=5m", "2σ cov", "det R/P")
+           "near med/p90 m (n)", "unsafe", "under d_low", "rel>=5m", "2σ cov", "det R/P")
 
 
 def table_row(s: dict[str, Any]) -> list[str]:
@@ -356,7 +356,7 @@ def table_row(s: dict[str, Any]) -> list[str]:
             f"{_f(d.get('coverage'), '.0%')} of {d.get('n', 0)}",
             f"{_f(abs_e.get('median'))}/{_f(abs_e.get('p90'))}",
             f"{_f(ne.get('median'))}/{_f(ne.get('p90'))} ({near.get('n', 0)})",
-            _f(d.get("unsafe_share"), ".0%"), _f(rel.get("median"), ".1%"), _f(d.get("sigma2_coverage"), ".0%"),
+            _f(d.get("unsafe_share"), ".0%"), _f(d.get("under_d_low_share"), ".1%"), _f(rel.get("median"), ".1%"), _f(d.get("sigma2_coverage"), ".0%"),
             f"{_f(det.get('recall'))}/{_f(det.get('precision'))}"]
 
 
@@ -379,5 +379,6 @@ def print_table(scores: list[dict[str, Any]], inputs: str, stream=None) -> None:
     print("breach = alarmed within 1 s / true breaches; missed s = truth under clearance, unit not in ALARM; "
           "over s = ALARM while every hazard > clearance + 2 m; false = ALARM entries with no hazard within "
           "clearance + 2 m; cover = hazard-visible frames ranged; err = |operator distance - truth|; "
-          "near = true d < 2 x clearance; unsafe = read > 1 m farther than truth (docs/evaluation.md)",
+          "near = true d < 2 x clearance; unsafe = read > 1 m farther than truth; under d_low = truth "
+          "under the unit's d - k sigma (docs/evaluation.md)",
           file=stream)

@@ -404,7 +404,9 @@ def _distance_block(rows: list[dict]) -> dict[str, Any]:
             "abs_error_m": stats(abs(e) for e in err),
             "nominal_abs_error_m": stats(nominal),
             "signed_error_m": stats(err),
-            "unsafe_share": (float(np.mean([e > UNSAFE_M for e in err])) if err else None)}
+            "unsafe_share": (float(np.mean([e > UNSAFE_M for e in err])) if err else None),
+            "under_d_low_share": (float(np.mean([r["d_true"] < r["rep"]["d_low"] for r in ranged]))
+                                  if ranged else None)}
 
 
 def distance_scores(rows: list[dict]) -> dict[str, Any]:
