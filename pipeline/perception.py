@@ -25,7 +25,7 @@ from .gcdr import (DEFAULT_DSF, LABEL_EDGE_SIGMA, RIGID_EXTENT_FACTOR, BoxEdgeSi
                    DistanceSensitivity, GcdrResult, bound_rigid_depth, bound_to_reach, gate_far_tail, ground_contacts,
                    refine, rescale_points, snap_to_slewing_plane, SLEW_PLANE_ABOVE_PIVOT_M)
 from .hazard import HazardMeasurement, MeasureRequest, measure, measure_many
-from .lifting import base_column, farthest_point_sampling, lift
+from .lifting import LiftResult, base_column, farthest_point_sampling, lift
 from .schema import REQUIRED, Node, Problems
 from .site import Site
 from .site_silhouettes import SiteStructureFilter
@@ -648,8 +648,7 @@ class Perception:
         if not g.ok:
             res.skipped = g.reason or "no depth cue"
             return res, None, None
-        column = base_column(lifted) if lifted is not None and lifted.ok else math.nan
-        pivots = self._reach_pivots(det, g, column)
+        pivots = self._reach_pivots(det, g, lifted)
         if lifted is not None and lifted.ok:
             reach = _reach_behind(prior)
             centre = self.camera.pose.centre
@@ -698,10 +697,11 @@ class Perception:
                                  footprint_m=w.depth_m / self.camera.intrinsics.fx, back_extent_m=0.0)
         return res, request, None
 
-    def _reach_pivots(self, det: DetectionInput, g: GcdrResult, column: float = math.nan) -> np.ndarray | None:
+    def _reach_pivots(self, det: DetectionInput, g: GcdrResult, lifted: LiftResult | None = None
+                      ) -> np.ndarray | None:
         """Reach envelope of an articulated class: the pivot above the measured ground contact
-        (the ray through the box's bottom edge in ``column``, where the chassis stands —
-        ``lifting.base_column`` —, else the box's centre, dropped to the ground) anywhere in its
+        (the ray through the box's bottom edge in the column where ``lifted`` shows the chassis
+        standing — ``lifting.base_column`` —, else the box's centre, dropped to the ground) anywhere in its
         depth interval z ± k·σ; its least distance to a conductor there, less the class's reach, is the
         object's ``reach_d_low_m`` (``_objects``). None without a reach figure or a usable depth."""
         prior = self._prior(det)
@@ -710,7 +710,8 @@ class Perception:
         x1, _, x2, y2 = det.box
         k = self.settings.k_sigma
         zs = np.array([max(g.z - k * g.sigma, 0.1 * g.z), g.z, g.z + k * g.sigma])
-        u = min(max(column, x1), x2) if math.isfinite(column) else 0.5 * (x1 + x2)
+        column = base_column(lifted) if lifted is not None and lifted.ok else math.nan
+        u = column if math.isfinite(column) else 0.5 * (x1 + x2)
         base = self.camera.unproject_ray(u, y2, zs)
         gz = self.site.ground.height(base[:, 0], base[:, 1])
         base[:, 2] = np.where(np.isfinite(gz), gz, base[:, 2]) + prior.pivot_height_m

@@ -260,7 +260,7 @@ def test_an_articulated_machines_pivot_stands_over_its_chassis_not_its_box_centr
         metric[210 - k, 310 + int(0.8 * k):312 + int(0.8 * k)] = z
     seen = []
     pivots = perception._reach_pivots
-    perception._reach_pivots = lambda det, g, column=math.nan: seen.append(pivots(det, g, column)) or seen[-1]
+    perception._reach_pivots = lambda det, g, lifted=None: seen.append(pivots(det, g, lifted)) or seen[-1]
     crane = perception._objects([DetectionInput(box, "mobile_crane", "machine")], metric, 0.02, False)[0]
     assert crane.ranged and len(seen) == 1
     uv, _ = perception.camera.project(seen[0][1:2])

@@ -75,6 +75,14 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return torch.load(path, map_location="cpu", weights_only=False)
 
 
+def init_weights(path: str | Path, net) -> dict[str, Any]:
+    """A fine-tune's start: ``net`` takes the checkpoint's weights (a fresh optimiser and schedule
+    follow); returns the run's record of where it started."""
+    st = load_checkpoint(path)
+    net.load_state_dict(st["model"])
+    return {"checkpoint": str(path), "step": st["step"], "version": st["config"].get("version")}
+
+
 def restore_rng(state: dict) -> None:
     torch = torch_or_exit()
     rng = state.get("rng") or {}

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
-                     load_checkpoint, load_weights, photometric, resume, setup, torch_or_exit,
+                     init_weights, load_weights, photometric, resume, setup, torch_or_exit,
                      train_device, warmup_cosine_lr)
 from .data import DATA_DIR, iter_frames, load_frames, ordered_map, parse_per_seed, scene_files
 
@@ -253,10 +253,7 @@ def train(a) -> dict:
            "threads": a.threads, "total_steps": a.steps, "warmup": 30, "augment": AUGMENT,
            "fg_weight": a.fg_weight, "target": a.target}
     if a.init_from:
-        st0 = load_checkpoint(a.init_from)
-        net.load_state_dict(st0["model"])
-        cfg["init_from"] = {"checkpoint": str(a.init_from), "step": st0["step"],
-                            "negate_head": bool(a.negate_head)}
+        cfg["init_from"] = {**init_weights(a.init_from, net), "negate_head": bool(a.negate_head)}
         if a.negate_head:        # an inverted model: flip the head so the output rises with 1/z
             with torch.no_grad():
                 net.head.weight.neg_()

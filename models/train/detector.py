@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from .common import (CKPT_DIR, MODELS_DIR, GrowingFolder, TrainingRun, count_params, export_onnx,
-                     load_weights, photometric, resume, setup, torch_or_exit, train_device,
+                     init_weights, load_weights, photometric, resume, setup, torch_or_exit, train_device,
                      warmup_cosine_lr)
 from .data import CLASSES, DATA_DIR, load_frames, parse_per_seed
 
@@ -529,10 +529,7 @@ def train(a) -> dict:
         step, history = resume(ckpt, net, opt, cfg, a.steps)
     elif a.init_from:
         # a fine-tune: the earlier run's weights, a fresh optimiser and schedule
-        _, st0 = load_weights(a.init_from, net)
-        net.train()
-        cfg["init_from"] = {"checkpoint": Path(a.init_from).name, "step": st0["step"],
-                            "version": st0["config"].get("version")}
+        cfg["init_from"] = {**init_weights(a.init_from, net), "checkpoint": Path(a.init_from).name}
     if a.scenes:
         cfg["scenes"] = a.scenes
     per_seed = parse_per_seed(cfg["scenes"]) if cfg.get("scenes") else None

@@ -40,7 +40,7 @@ from pipeline.lifting import dominant_mode
 from sim.cli import frame_size
 
 from .common import (CKPT_DIR, MODELS_DIR, TrainingRun, add_run_arguments, count_params, export_onnx,
-                     load_checkpoint, load_weights, resume, setup, torch_or_exit)
+                     init_weights, load_weights, resume, setup, torch_or_exit)
 from .data import CLASSES, DATA_DIR, HELDOUT_SEED, TRAIN_SEED, generator_version
 
 torch = torch_or_exit()
@@ -332,10 +332,7 @@ def train(a):
            "batch": a.batch, "lr": a.lr, "seed": a.seed, "threads": a.threads,
            "total_steps": a.steps}
     if a.init_from:
-        st0 = load_checkpoint(a.init_from)
-        net.load_state_dict(st0["model"])
-        cfg["init_from"] = {"checkpoint": str(a.init_from), "step": st0["step"],
-                            "version": st0["config"].get("version")}
+        cfg["init_from"] = init_weights(a.init_from, net)
     if a.resume and ckpt.exists():
         step, history = resume(ckpt, net, opt, cfg, a.steps)
     pairs, meta = load_pairs(Path(cfg["data"]) / "ppcdo_pairs_train.npz")
