@@ -749,21 +749,48 @@ def snap_to_slewing_plane(points, origin, pivot, above_m: float, radius_m: float
         return p, 0, math.nan
     d = p[sel] - o
     t = np.linalg.norm(d, axis=1)
-    d = d / t[:, None]
+    d = np.ascontiguousarray(d / t[:, None])
     az = np.deg2rad(np.arange(0.0, 180.0, SLEW_PLANE_STEP_DEG))
-    n = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)     # horizontal normals
-    dn = d @ n.T                                                           # (points, azimuths)
-    num = (c - o) @ n.T
+    loss = _slew_plane_losses(d, t, o, c, az, float(radius_m),
+                              math.sin(math.radians(SLEW_PLANE_MIN_INCIDENCE_DEG)), SLEW_PLANE_LOSS_CAP)
+    best = int(np.argmin(loss))
+    n = np.array([-math.sin(az[best]), math.cos(az[best]), 0.0])
+    dn = d @ n
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = num[None, :] / dn
-        hit = o[None, None, :] + s[:, :, None] * d[:, None, :]
-        ok = ((np.abs(dn) > math.sin(math.radians(SLEW_PLANE_MIN_INCIDENCE_DEG))) & (s > 0)
-              & (np.linalg.norm(hit - c, axis=2) <= float(radius_m)))
-        r = np.where(ok, np.minimum(np.abs(np.log(s / t[:, None])), SLEW_PLANE_LOSS_CAP), SLEW_PLANE_LOSS_CAP)
-    best = int(np.argmin(r.sum(axis=0)))
-    move = ok[:, best]
-    p[sel[move]] = o + d[move] * s[move, best][:, None]
+        s = float((c - o) @ n) / dn
+        oc = o - c
+        hit2 = float(oc @ oc) + 2.0 * s * (d @ oc) + s * s
+        move = ((np.abs(dn) > math.sin(math.radians(SLEW_PLANE_MIN_INCIDENCE_DEG))) & (s > 0)
+                & (hit2 <= float(radius_m) ** 2))
+    p[sel[move]] = o + d[move] * s[move][:, None]
     return p, int(move.sum()), float(np.rad2deg(az[best]))
+
+
+@njit(cache=True, nogil=True)
+def _slew_plane_losses(d, t, o, c, az, radius, min_sin, cap):
+    """Each azimuth's summed capped log-depth loss of ``snap_to_slewing_plane`` (unit rays ``d``,
+    depths ``t`` along them from ``o``; the plane through ``c``): one compiled pass instead of a
+    (points x azimuths x 3) array, which cost 6-23 ms an object in numpy (issue 14)."""
+    oc0, oc1, oc2 = o[0] - c[0], o[1] - c[1], o[2] - c[2]
+    oc2sum = oc0 * oc0 + oc1 * oc1 + oc2 * oc2
+    r2 = radius * radius
+    out = np.empty(az.shape[0])
+    for a in range(az.shape[0]):
+        nx, ny = -math.sin(az[a]), math.cos(az[a])
+        num = -(oc0 * nx + oc1 * ny)
+        total = 0.0
+        for i in range(d.shape[0]):
+            dn = d[i, 0] * nx + d[i, 1] * ny
+            r = cap
+            if abs(dn) > min_sin:
+                s = num / dn
+                if s > 0:
+                    b = d[i, 0] * oc0 + d[i, 1] * oc1 + d[i, 2] * oc2
+                    if oc2sum + 2.0 * s * b + s * s <= r2:
+                        r = min(abs(math.log(s / t[i])), cap)
+            total += r
+        out[a] = total
+    return out
 
 
 RIGID_EXTENT_FACTOR = 1.5

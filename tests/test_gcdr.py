@@ -463,6 +463,55 @@ def test_slewing_plane_snaps_a_smeared_boom_onto_its_vertical_plane():
     assert none == 0 and np.array_equal(same, pts)
 
 
+def _slewing_plane_in_numpy(points, origin, pivot, above_m, radius_m):
+    """The slewing-plane fit as it was written in numpy before it was compiled (issue 14)."""
+    from pipeline.gcdr import SLEW_PLANE_LOSS_CAP, SLEW_PLANE_MIN_INCIDENCE_DEG, SLEW_PLANE_STEP_DEG
+    p = np.array(points, dtype=float).reshape(-1, 3)
+    o, c = np.asarray(origin, float), np.asarray(pivot, float)
+    sel = np.flatnonzero(np.all(np.isfinite(p), axis=1) & (p[:, 2] > c[2] + above_m))
+    d = p[sel] - o
+    t = np.linalg.norm(d, axis=1)
+    d = d / t[:, None]
+    az = np.deg2rad(np.arange(0.0, 180.0, SLEW_PLANE_STEP_DEG))
+    n = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
+    dn = d @ n.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = ((c - o) @ n.T)[None, :] / dn
+        hit = o[None, None, :] + s[:, :, None] * d[:, None, :]
+        ok = ((np.abs(dn) > math.sin(math.radians(SLEW_PLANE_MIN_INCIDENCE_DEG))) & (s > 0)
+              & (np.linalg.norm(hit - c, axis=2) <= radius_m))
+        r = np.where(ok, np.minimum(np.abs(np.log(s / t[:, None])), SLEW_PLANE_LOSS_CAP), SLEW_PLANE_LOSS_CAP)
+    best = int(np.argmin(r.sum(axis=0)))
+    move = ok[:, best]
+    p[sel[move]] = o + d[move] * s[move, best][:, None]
+    return p, int(move.sum()), float(np.rad2deg(az[best]))
+
+
+def test_the_compiled_slewing_plane_fit_agrees_with_the_numpy_it_replaced():
+    """Booms at random azimuths, depths and smears, with non-finite rows and points below the
+    cut: the compiled loss loop picks the same plane and moves the same points as the numpy."""
+    from pipeline.gcdr import snap_to_slewing_plane
+    rng = np.random.default_rng(23)
+    o = np.asarray(CAM.pose.centre, float)
+    axis = CAM.pose.R_cw[:, 2]
+    for trial in range(40):
+        pivot = o + rng.uniform(30.0, 200.0) * axis + rng.normal(0.0, 5.0, 3)
+        pivot[2] = o[2] - rng.uniform(1.0, 30.0)
+        az = rng.uniform(0.0, 2.0 * math.pi)
+        n = int(rng.integers(10, 1500))
+        s_ = rng.uniform(0.0, 35.0, n)
+        lift = rng.uniform(0.2, 1.3)
+        truth = pivot + s_[:, None] * np.array([math.cos(az) * math.cos(lift), math.sin(az) * math.cos(lift),
+                                                math.sin(lift)])[None, :] + rng.normal(0.0, 0.5, (n, 3))
+        pts = o + (truth - o) * rng.uniform(0.8, 1.4, n)[:, None]
+        pts[rng.random(n) < 0.02] = np.nan
+        got, moved, got_az = snap_to_slewing_plane(pts, o, pivot, 1.5, 40.0)
+        want, want_moved, want_az = _slewing_plane_in_numpy(pts, o, pivot, 1.5, 40.0)
+        assert got_az == want_az and moved == want_moved, trial
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, equal_nan=True)
+    assert moved > 0
+
+
 def test_rescale_and_far_tail_gate_agree_with_their_array_forms():
     """The compiled rescale and far-tail gate (issue 14) against the numpy they replaced, on
     clouds with non-finite rows and points behind the camera."""
