@@ -2,7 +2,12 @@
 
 The object's range is the least certain part of a monocular measurement, so σ of each distance
 comes from moving the whole object along its viewing rays by ±σ_z (its fused depth σ) and seeing
-how much the distance changes; alarms use d_low = d − k·σ, which errs toward safety.
+how much the distance changes. Alarms use d_low, the least distance the object could have
+anywhere in its depth interval z ± k·σ_z (sampled every ``INTERVAL_STEP_SIGMA``·σ_z). Until
+2026-12-24 it was d − k·σ, a straight line through the larger of the two ±σ_z changes: right where
+the distance changes linearly with depth, too low where it does not (a distance that stops falling
+beyond σ_z, or falls on one side only; a far object with a σ_z of tens of metres read d_low 0
+wherever it stood), and too high where it falls faster beyond σ_z.
 """
 from __future__ import annotations
 
@@ -19,6 +24,11 @@ from .selection import select
 
 ALARM_KINDS = ("conductor", "tower")
 
+INTERVAL_STEP_SIGMA = 0.5
+"""The depth interval z ± k·σ_z of d_low is sampled at this step (in σ_z), and at ±1 σ_z for the
+reported σ. Not fitted: between two samples the object moves by about half its depth σ, so a
+minimum between them is missed by at most a quarter of σ_z."""
+
 
 @dataclass(frozen=True)
 class ElementClearance:
@@ -32,11 +42,19 @@ class ElementClearance:
     horizontal_m: float
     vertical_m: float
     nominal_m: float = float("nan")
+    sigma_low_m: float = float("nan")
+    """The σ that d_low stands k of below d (``(d − d_low) / k`` before the floor at 0): what the
+    tracker filters and the alarm policy acts on. NaN: the same as ``sigma_m``."""
+
+    @property
+    def alarm_sigma_m(self) -> float:
+        return self.sigma_low_m if math.isfinite(self.sigma_low_m) else self.sigma_m
 
     def as_dict(self) -> dict:
         return {"element": self.element_id, "kind": self.kind, "distance_m": finite_or_none(self.distance_m),
                 "nominal_m": finite_or_none(self.nominal_m),
-                "sigma_m": finite_or_none(self.sigma_m), "d_low_m": finite_or_none(self.d_low_m),
+                "sigma_m": finite_or_none(self.sigma_m), "sigma_low_m": finite_or_none(self.sigma_low_m),
+                "d_low_m": finite_or_none(self.d_low_m),
                 "point_object": [finite_or_none(v) for v in self.point_object],
                 "point_element": [finite_or_none(v) for v in self.point_element],
                 "horizontal_m": finite_or_none(self.horizontal_m), "vertical_m": finite_or_none(self.vertical_m)}
@@ -181,21 +199,53 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         if np.isinf(sig):
             out[i] = HazardMeasurement(tuple(_clearance(e, np.inf, r.k_sigma) for e in base[i].elements))
             continue
-        cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 + 2.0, nearest_first=True)
-        cands[i], sigmas[i] = cand, sig
-        shifted.append(scale_along_rays(cand, centres[i], max(depth_m - sig, 0.1 * depth_m) / depth_m))
-        shifted.append(scale_along_rays(cand, centres[i], (depth_m + sig) / depth_m))
+        steps = interval_steps(r.k_sigma)
+        cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 * max(1.0, abs(steps[-1])) + 2.0, nearest_first=True)
+        cands[i], sigmas[i] = cand, (sig, steps)
+        shifted += [scale_along_rays(cand, centres[i], max(depth_m + m * sig, 0.1 * depth_m) / depth_m)
+                    for m in steps]
     order = list(cands)
     moved, nominal_d = _distances(distances, shifted, arrays), _distances(nominal, [cands[i] for i in order], arrays)
+    first = 0
     for j, i in enumerate(order):
-        r = requests[i]
-        near, far = moved[2 * j], moved[2 * j + 1]
+        r, steps = requests[i], sigmas[i][1]
+        at = {m: moved[first + n] for n, m in enumerate(steps)}
+        first += len(steps)
         at_nominal = dict(zip(nominal.element_ids, nominal_d[j])) if nominal is not None else {}
         elements = base[i].elements
+        d = [e.distance for e in elements]
+        lows = _interval_sigmas(d, [at[m] for m in steps], r)
         out[i] = HazardMeasurement(tuple(
-            _clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan")))
-            for e, s in zip(elements, _shift_sigmas([e.distance for e in elements], near, far, r))))
+            _clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan")), low)
+            for e, s, low in zip(elements, _shift_sigmas(d, at[-1.0], at[1.0], r), lows)))
     return out, extra_d
+
+
+def interval_steps(k_sigma: float) -> tuple[float, ...]:
+    """The depth shifts (in σ_z) an object's cloud is measured at: ±1 for σ, and every
+    ``INTERVAL_STEP_SIGMA`` out to ±k for d_low, ending at ±k exactly."""
+    k = float(k_sigma) if math.isfinite(k_sigma) and k_sigma > 0 else 0.0
+    n = int(math.floor(k / INTERVAL_STEP_SIGMA + 1e-9))
+    ms = {1.0, k} | {j * INTERVAL_STEP_SIGMA for j in range(1, n + 1)}
+    ms.discard(0.0)
+    return tuple(sorted({-m for m in ms} | ms))
+
+
+def _interval_sigmas(d: list[float], at: list[list[float]], r: MeasureRequest) -> list[float]:
+    """Per element, the σ that puts d − k·σ at the least distance over the sampled depth
+    interval (d itself included), floored at ``r.min_sigma_m`` and combined with the pixel
+    footprint like ``_shift_sigmas``. NaN where the distance or k is not finite."""
+    k = float(r.k_sigma)
+    out = []
+    for n, e in enumerate(d):
+        vals = [row[n] for row in at if not math.isnan(row[n])]
+        if not (math.isfinite(e) and math.isfinite(k) and k > 0):
+            out.append(float("nan"))
+            continue
+        low = min([e, *vals])
+        dev = (e - low) / k if math.isfinite(low) else math.inf
+        out.append(float(np.hypot(max(dev, r.min_sigma_m), r.footprint_m)))
+    return out
 
 
 def _shift_sigmas(d: list[float], near: list[float], far: list[float], r: MeasureRequest) -> list[float]:
@@ -353,7 +403,11 @@ def _near_mask(pts, at, reach2, limit):
     return keep
 
 
-def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan")) -> ElementClearance:
-    d_low = max(e.distance - k_sigma * sigma, 0.0) if math.isfinite(sigma) else (0.0 if math.isfinite(e.distance) else math.inf)
+def _clearance(e, sigma: float, k_sigma: float, nominal_m: float = float("nan"),
+               sigma_low: float = float("nan")) -> ElementClearance:
+    """One element's clearance: d_low is k of ``sigma_low`` (the depth interval's) below the
+    distance where that is known, else k of ``sigma``."""
+    s = sigma_low if math.isfinite(sigma_low) else sigma
+    d_low = max(e.distance - k_sigma * s, 0.0) if math.isfinite(s) else (0.0 if math.isfinite(e.distance) else math.inf)
     return ElementClearance(e.element_id, e.kind, e.distance, sigma, d_low, e.point_object,
-                            e.point_element, e.horizontal, e.vertical, nominal_m)
+                            e.point_element, e.horizontal, e.vertical, nominal_m, sigma_low)

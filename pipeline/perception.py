@@ -564,7 +564,7 @@ class Perception:
             k = self.camera.intrinsics
             extent = max((d.box[2] - d.box[0]) / k.fx, (d.box[3] - d.box[1]) / k.fy) * float(o.gcdr.z)
             return TrackInput(d.box, tuple(float(v) for v in pos), float(o.gcdr.sigma), d.class_name, d.score,
-                              float(near.distance_m), float(near.sigma_m), near.element_id, alarmable=alarmable,
+                              float(near.distance_m), float(near.alarm_sigma_m), near.element_id, alarmable=alarmable,
                               floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m, extent_m=extent,
                               kind=d.hazard)
         if not o.unmeasured:

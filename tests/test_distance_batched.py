@@ -89,6 +89,7 @@ def _same_measurement(a: HazardMeasurement, b: HazardMeasurement) -> None:
     for x, y in zip(a.elements, b.elements):
         assert (x.element_id, x.kind) == (y.element_id, y.kind)
         for u, v in ((x.distance_m, y.distance_m), (x.sigma_m, y.sigma_m), (x.d_low_m, y.d_low_m),
+                     (x.sigma_low_m, y.sigma_low_m),
                      (x.nominal_m, y.nominal_m), (x.horizontal_m, y.horizontal_m), (x.vertical_m, y.vertical_m)):
             assert u == v or (np.isnan(u) and np.isnan(v)), (x.element_id, u, v)
         assert np.array_equal(x.point_object, y.point_object, equal_nan=True)
@@ -110,15 +111,20 @@ def _measure_one_query_at_a_time(distances, r: MeasureRequest, nominal) -> Hazar
     sig = float(r.depth_sigma_m) if np.isfinite(r.depth_sigma_m) and r.depth_sigma_m >= 0 else np.inf
     if len(pts) == 0 or not np.isfinite(r.depth_m) or r.depth_m <= 0 or np.isinf(sig):
         return HazardMeasurement(tuple(_clearance(e, np.inf, r.k_sigma) for e in base.elements))
-    cand = _candidates(pts, base, reach_m=sig * 1.5 + 2.0)
-    near = distances.query(scale_along_rays(cand, centre, max(r.depth_m - sig, 0.1 * r.depth_m) / r.depth_m))
-    far = distances.query(scale_along_rays(cand, centre, (r.depth_m + sig) / r.depth_m))
+    assert r.k_sigma == 2.0                     # the steps below are k = 2's
+    steps = [m for m in np.arange(-2.0, 2.01, 0.5) if m != 0.0]
+    cand = _candidates(pts, base, reach_m=sig * 1.5 * 2.0 + 2.0)
+    at = {m: distances.query(scale_along_rays(cand, centre, max(r.depth_m + m * sig, 0.1 * r.depth_m) / r.depth_m))
+          for m in steps}
     nominal_d = {e.element_id: e.distance for e in nominal.query(cand).elements} if nominal is not None else {}
     out = []
-    for e, en, ef in zip(base.elements, near.elements, far.elements):
+    for n, e in enumerate(base.elements):
+        en, ef = at[-1.0].elements[n], at[1.0].elements[n]
         s = float(np.hypot(max(abs(en.distance - e.distance), abs(ef.distance - e.distance), r.min_sigma_m),
                            r.footprint_m))
-        out.append(_clearance(e, s, r.k_sigma, nominal_d.get(e.element_id, float("nan"))))
+        low = min([e.distance] + [at[m].elements[n].distance for m in steps])
+        s_low = float(np.hypot(max((e.distance - low) / 2.0, r.min_sigma_m), r.footprint_m))
+        out.append(_clearance(e, s, r.k_sigma, nominal_d.get(e.element_id, float("nan")), s_low))
     return HazardMeasurement(tuple(out))
 
 

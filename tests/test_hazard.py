@@ -56,9 +56,56 @@ def test_sigma_grows_with_depth_sigma_and_d_low_errs_safe(site):
     loose = measure(site.distances, target[None], cam.pose.centre, depth, 0.05 * depth)
     tight = measure(site.distances, target[None], cam.pose.centre, depth, 0.01 * depth)
     assert loose.by_id("A").sigma_m > tight.by_id("A").sigma_m > 0.05
+    d = loose.by_id("A").distance_m
     assert loose.by_id("A").d_low_m == pytest.approx(
-        max(0.0, loose.by_id("A").distance_m - 2 * loose.by_id("A").sigma_m))
+        max(0.0, min(_least_over_interval(site, target, 0.05 * depth, np.arange(-2.0, 2.01, 0.5)), d - 0.1)))
     assert loose.nearest.element_id in {"A", "B", "C", "OPGW"}
+
+
+def _least_over_interval(site, target, sigma_z, steps, element="A"):
+    """The point's least distance to ``element`` over depths z + m·σ_z (m in ``steps``), each
+    measured on its own, exactly."""
+    cam = site.camera
+    depth = float(cam.world_to_camera(target[None])[0, 2])
+    return min(site.distances.query(scale_along_rays(target[None], cam.pose.centre, (depth + m * sigma_z) / depth))
+               .by_id(element).distance for m in steps)
+
+
+def test_d_low_is_the_least_distance_over_the_depth_interval_not_a_straight_line(site):
+    """A far object with a depth σ of 30 % (cues that disagree): its distance to the line falls
+    as it moves nearer the camera and stops falling beyond 1 σ, so the straight line d − 2σ
+    through the ±1 σ readings puts it at the wire; the interval puts d_low at its true least
+    distance there."""
+    cam = site.camera
+    c = np.asarray(cam.pose.centre, float)
+    far = np.array([-30.0, 360.0, 0.5])
+    z_far = float(cam.world_to_camera(far[None])[0, 2])
+    big = 0.3 * z_far
+    f = measure(site.distances, far[None], c, z_far, big)
+    n = f.nearest
+    line = max(0.0, n.distance_m - 2.0 * n.sigma_m)
+    least = _least_over_interval(site, far, big, np.linspace(-2.0, 2.0, 161), n.element_id)
+    assert least - 1e-6 <= n.d_low_m <= least + 0.25 * big * np.linalg.norm(far - c) / z_far
+    assert n.d_low_m > line + 5.0
+    assert n.alarm_sigma_m < n.sigma_m
+
+
+def test_d_low_lies_under_every_distance_in_the_depth_interval(site):
+    """Random points and depth σ: no depth in z ± 2σ (sampled finely) puts the point nearer an
+    element than d_low, less what the 0.5 σ sampling can miss (a quarter σ along the ray)."""
+    cam = site.camera
+    c = np.asarray(cam.pose.centre, float)
+    rng = np.random.default_rng(12)
+    fine = np.linspace(-2.0, 2.0, 81)
+    for _ in range(25):
+        p = np.array([rng.uniform(-20, 20), rng.uniform(10, 300), rng.uniform(0, 20)])
+        depth = float(cam.world_to_camera(p[None])[0, 2])
+        s = rng.uniform(0.01, 0.3) * depth
+        m = measure(site.distances, p[None], c, depth, s)
+        slack = 0.25 * s * np.linalg.norm(p - c) / depth + 1e-6
+        for e in m.elements:
+            if e.kind in ("conductor", "tower"):
+                assert _least_over_interval(site, p, s, fine, e.element_id) >= e.d_low_m - slack
 
 
 def test_sigma_covers_the_distance_at_the_perturbed_depth(site):
