@@ -380,5 +380,5 @@ def print_table(scores: list[dict[str, Any]], inputs: str, stream=None) -> None:
           "over s = ALARM while every hazard > clearance + 2 m; false = ALARM entries with no hazard within "
           "clearance + 2 m; cover = hazard-visible frames ranged; err = |operator distance - truth|; "
           "near = true d < 2 x clearance; unsafe = read > 1 m farther than truth; under d_low = truth "
-          "under the unit's d - k sigma (docs/evaluation.md)",
+          "under the unit's d_low, its least distance over depths z +- k sigma (docs/evaluation.md)",
           file=stream)
