@@ -318,3 +318,29 @@ def test_ppcdo_refines_in_the_camera_frame_it_was_trained_in(one_frame):
     cam_z = perception.camera.world_to_camera(obj.points)[:, 2]
     assert np.ptp(cam_z) < 1e-6 * np.median(cam_z)
     assert np.ptp(obj.points[:, 2]) > 0.5, "the object keeps its height in the site frame"
+
+
+def test_the_tracker_gets_the_sigma_that_puts_d_low_where_the_alarm_acts():
+    """The tracker and the policy act on d − k·σ with σ the depth interval's (``alarm_sigma_m``),
+    not the ±1 σ_z figure the clearance reports beside it; the two differ where the distance
+    does not change linearly over the interval (the crane's boom passing the wire)."""
+    tw = Twin(load("crane_breach"), seed=5, size=(320, 180))
+    perception = Perception(tw.site, tw.size, CLASSES)
+    captured: list = []
+    update = perception.tracker.update
+    perception.tracker.update = lambda t, inputs: (captured.append(list(inputs)), update(t, inputs))[1]
+    seen = differ = 0
+    for i in range(0, tw.n_frames, 40):
+        f = tw.render(i)
+        frame = Frame(i + 1, 1.7e9 + f.t, f.image, truth=f.truth)   # no depth: the wide σ of geometry alone
+        result = perception.process(frame, boxes=truth_detections(frame.truth, CLASSES))
+        ranged = [o for o in result.objects if o.ranged]
+        inputs = [x for x in captured[-1] if x.distance_m is not None]
+        assert len(inputs) == len(ranged)
+        for o, x in zip(ranged, inputs):
+            near = o.clearance.nearest
+            assert x.distance_sigma_m == near.alarm_sigma_m and x.element == near.element_id
+            assert near.d_low_m == pytest.approx(max(near.distance_m - 2.0 * x.distance_sigma_m, 0.0), abs=1e-9)
+            seen += 1
+            differ += abs(near.sigma_low_m - near.sigma_m) > 1e-3
+    assert seen >= 5 and differ >= 1, (seen, differ)
