@@ -6,10 +6,10 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo demo-oracle test test-slow bench models venv clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -30,7 +30,7 @@ bench: $(STAMP)
 	$(VENV)/bin/towerwatch bench
 
 models: $(STAMP)
-	$(PY) -m pip install --quiet -e '.[train]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[train]'
 	$(PY) -m models.train.all
 
 clean:
