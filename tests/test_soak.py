@@ -15,7 +15,7 @@ def test_long_replay_keeps_memory_and_fds_flat(tmp_path):
     Twin(load("excavator_pass"), seed=8, size=(320, 180)).write(rec, with_depth=True)
     result = soak(str(rec), frames=6000, config=None, sample_every=500)
     print(result)
-    assert result["frames"] == 6000
+    assert result["frames"] == 6000 and result["loop"] == "serial"
     assert result["rss_growth_mb"] < 20.0
     first, last = result["fds_first_last"]
     assert last <= first + 2
@@ -28,6 +28,7 @@ def test_long_run_on_the_bundled_models_keeps_memory_and_fds_flat(tmp_path):
     result = soak(str(rec), frames=1500, config=None, sample_every=250, models=True)
     print(result)
     assert result["inputs"] == "the config's models"
+    assert result["loop"] == "overlapped"      # the loop `towerwatch run` uses by default
     assert result["frames"] == 1500
     assert result["rss_growth_mb"] < 20.0
     first, last = result["fds_first_last"]

@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{st.get('objects', float('nan')):5.1f} ms, identical {ps['identical_to_serial']}")
     if "soak" in result:
         sk = result["soak"]
-        print(f"soak ({sk['inputs']}): {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "
+        print(f"soak ({sk['inputs']}, {sk['loop']} loop): {sk['frames']} frames; RSS growth {sk['rss_growth_mb']:+.1f} MB (second half vs first); "
               f"fds {sk['fds_first_last']}")
         for c in sk["curve"]:
             print(f"  frame {c['frame']:>7}  RSS {c['rss_mb']:7.1f} MB  fds {c['fds']}  {c['fps']:.1f} frames/s")

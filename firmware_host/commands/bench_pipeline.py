@@ -489,8 +489,10 @@ def soak(recording: str | None, frames: int, config: str | None, sample_every: i
          models: bool = False) -> dict:
     """A long run through the looped recording: RSS, open file descriptors and frames/s sampled
     as it goes, so a leak shows as a slope (memory must stay flat over a long replay). With
-    ``models`` the config's networks run on every frame (the product path, as ``run`` does);
-    without, the recording's truth boxes and depth stand in for them."""
+    ``models`` the config's networks run on every frame in the loop ``run`` uses (the two-stage
+    one where the config's ``models.overlap`` says so: its second lane and the models side by
+    side hold memory the serial loop does not); without, the recording's truth boxes and depth
+    stand in for them, serially."""
     from firmware_host.unit.health import count_fds, read_rss_bytes
     from firmware_host.unit.models_loader import Models
 
@@ -508,25 +510,30 @@ def soak(recording: str | None, frames: int, config: str | None, sample_every: i
             site = load_site_text(rec.site_text, str(rec_path / "site.toml"))
             proc = UnitProcessor(site, rec.size, store.config.alarm, Models(), oracle_boxes=True, oracle_depth=True)
             inputs, with_depth = "oracle (truth boxes and depth)", True
+        overlap = bool(models and not procs.oracle and procs.store.config.models.overlap)
         curve = []
         done, t_last, n_last = 0, time.perf_counter(), 0
         offset = 0.0
         span = (rec.frame_index[-1].t - rec.frame_index[0].t) + 1.0 / (rec.fps or 10.0)
-        while done < frames:
-            for f in rec.frames(with_depth=with_depth):
-                f.t_capture += offset
-                proc.step(f)
-                done += 1
-                if done % sample_every == 0 or done == frames:
-                    now = time.perf_counter()
-                    curve.append({"frame": done, "rss_mb": (read_rss_bytes() or 0) / 2 ** 20,
-                                  "fds": count_fds(), "fps": (done - n_last) / max(now - t_last, 1e-9)})
-                    t_last, n_last = now, done
-                if done >= frames:
-                    break
-            offset += span
+        with PipelinedStep(proc, overlap=overlap) as pipe:
+            while done < frames:
+                for f in rec.frames(with_depth=with_depth):
+                    f.t_capture += offset
+                    for out in pipe.push(f):
+                        out.value()
+                    done += 1
+                    if done % sample_every == 0 or done == frames:
+                        now = time.perf_counter()
+                        curve.append({"frame": done, "rss_mb": (read_rss_bytes() or 0) / 2 ** 20,
+                                      "fds": count_fds(), "fps": (done - n_last) / max(now - t_last, 1e-9)})
+                        t_last, n_last = now, done
+                    if done >= frames:
+                        break
+                offset += span
+            for out in pipe.drain():
+                out.value()
     rss = [c["rss_mb"] for c in curve]
     half = len(rss) // 2
-    return {"frames": done, "inputs": inputs, "curve": curve,
+    return {"frames": done, "inputs": inputs, "loop": "overlapped" if overlap else "serial", "curve": curve,
             "rss_growth_mb": (statistics.median(rss[half:]) - statistics.median(rss[:half])) if half else 0.0,
             "fds_first_last": [curve[0]["fds"], curve[-1]["fds"]] if curve else None}
