@@ -97,11 +97,13 @@ say "== code: $PREFIX/venv"
 run install -d -m 0755 "$PREFIX" "$PREFIX/docs"
 if [ -x "$PREFIX/venv/bin/python" ]; then say "venv exists"; else
     run "$PYTHON" -m venv "$PREFIX/venv"; fi
+# the library versions the release was tested and benched with (constraints.txt), on the unit too
 if [ -n "$WHEELS" ]; then
     run "$PREFIX/venv/bin/pip" install --no-input --disable-pip-version-check --upgrade \
-        --no-index --find-links "$WHEELS" towerwatch
+        --constraint "$SRC/constraints.txt" --no-index --find-links "$WHEELS" towerwatch
 else
-    run "$PREFIX/venv/bin/pip" install --no-input --disable-pip-version-check --upgrade "$SRC"
+    run "$PREFIX/venv/bin/pip" install --no-input --disable-pip-version-check --upgrade \
+        --constraint "$SRC/constraints.txt" "$SRC"
 fi
 for d in deploy.md ioboard.md; do
     [ -f "$SRC/docs/$d" ] && { put 0644 root:root "$SRC/docs/$d" "$PREFIX/docs/$d" || true; }

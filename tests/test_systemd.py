@@ -111,6 +111,7 @@ def test_install_script_parses_and_dry_runs(tmp_path):
         assert expected in out, expected
     assert ("useradd --system" in out) or ("user towerwatch exists" in out)
     assert "dialout" in out
+    assert f"--constraint {REPO / 'constraints.txt'}" in out     # the tested library versions
     again = subprocess.run(["bash", str(INSTALL), "--dry-run", "--prefix", str(tmp_path / "opt")],
                            capture_output=True, text=True, timeout=60)
     assert again.stdout == out                         # a dry run changes nothing
