@@ -52,6 +52,9 @@ class HazardClass:
     hazard: str
     prior: ClassPrior
     back_extent_m: float = 0.5
+    fixed: bool = False
+    """A class that does not drive (a tower crane): its track is held like a parked one's
+    (``lost_stationary_s``) from its first measurement, not only after it was seen still."""
 
 
 def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str, HazardClass]:
@@ -76,18 +79,19 @@ def hazard_classes_from_dict(data: dict[str, Any], source: str = "") -> dict[str
         reach = n.number("reach_m", None, min=0, exclusive_min=True, max=150, unit="m")
         pivot = n.number("pivot_height_m", 0.0, min=0, max=50, unit="m")
         contact = n.boolean("ground_contact", True)
+        fixed = n.boolean("fixed", False)
         if reach is not None:
             n.string("reach_source")  # a reach envelope must say where its figure comes from
         elif n.has("reach_source"):
             n.string("reach_source")
         n.finish()
-        if None not in (hazard, off, back, pivot, contact) and (not has_prior or None not in (h, s)):
+        if None not in (hazard, off, back, pivot, contact, fixed) and (not has_prior or None not in (h, s)):
             out[name] = HazardClass(name, hazard, ClassPrior(
                 height_m=h if has_prior else math.nan, height_sigma_m=s if has_prior else math.nan,
                 height_prior=has_prior, contact_offset_m=off,
                 contact_offset_sigma_m=off_s if off_s is not None else 0.5 * off,
                 reach_m=reach if reach is not None else math.nan, pivot_height_m=pivot,
-                ground_contact=contact), back)
+                ground_contact=contact), back, fixed)
     table.finish()
     root.finish()
     problems.raise_if_any(source)
@@ -399,6 +403,10 @@ class Perception:
         known = self.classes.get(det.class_name)
         return known.prior if known else ClassPrior(height_prior=False)
 
+    def _fixed(self, det: DetectionInput) -> bool:
+        known = self.classes.get(det.class_name)
+        return bool(known and known.fixed)
+
     def process(self, frame: Frame, *, boxes: list[DetectionInput] | None = None,
                 depth: np.ndarray | None = None) -> FrameResult:
         """Run every stage on ``frame``. ``boxes`` / ``depth`` (metric, planar, NaN unknown)
@@ -566,12 +574,12 @@ class Perception:
             return TrackInput(d.box, tuple(float(v) for v in pos), float(o.gcdr.sigma), d.class_name, d.score,
                               float(near.distance_m), float(near.alarm_sigma_m), near.element_id, alarmable=alarmable,
                               floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m, extent_m=extent,
-                              kind=d.hazard)
+                              kind=d.hazard, fixed=self._fixed(d))
         if not o.unmeasured:
             return None
         return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,
                           unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m,
-                          kind=d.hazard)
+                          kind=d.hazard, fixed=self._fixed(d))
 
     def _objects(self, boxes: list[DetectionInput], metric: MetricDepth | None, residual: float,
                  oracle_depth: bool, on_wires: list[WireObject] = ()) -> list[ObjectResult]:

@@ -86,7 +86,9 @@ class TrackInput:
     ``extent_m``: the object's size across the view (m). Its position is the centre of the parts
     it shows, which moves when a jib slews or a boom luffs while the machine stands still; the
     association gate allows for that (``TrackerParams.shape_gate_frac``). ``kind``: the hazard kind
-    (machine, vehicle, person, ...); only tracks of one kind are ever taken for one object."""
+    (machine, vehicle, person, ...); only tracks of one kind are ever taken for one object.
+    ``fixed``: a class that does not drive (config/hazard_classes.toml ``fixed``); its track reads
+    as stationary to the alarm policy from its first measurement."""
 
     box2d: Box
     position: tuple[float, float, float] | None
@@ -103,6 +105,7 @@ class TrackInput:
     reach_d_low_m: float | None = None
     extent_m: float = 0.0
     kind: str = ""
+    fixed: bool = False
 
 
 @dataclass(frozen=True)
@@ -491,7 +494,7 @@ class Tracker:
             first_seen=tr.first_seen, last_seen=tr.last_seen, hits=tr.hits,
             box2d=tuple(tr.box.tolist()), position=tuple(pos.tolist()), velocity=tuple(vel.tolist()),
             position_sigma_m=pos_sigma,
-            speed_mps=_norm(vel), stationary=tr.stationary, distance_m=distance,
+            speed_mps=_norm(vel), stationary=tr.stationary or (x is not None and x.fixed), distance_m=distance,
             distance_rate_mps=rate, approach_speed_mps=approach, time_to_breach_s=ttb,
             measured_distance_m=tr.measured_distance[0] if tr.detection is not None else None,
             measured_distance_sigma_m=tr.measured_distance[1] if tr.detection is not None else None,

@@ -210,3 +210,22 @@ def test_a_tiny_hazard_box_that_cannot_be_ranged_is_loud_not_dropped(perception_
     bird = (345.0, 146.0, 347.0, 149.0)
     policy, events, result = run(p, lambda k: [DetectionInput(bird, "bird", "animal", 0.9)])
     assert "HAZARD_UNMEASURED" not in result.faults and policy.unit_level == Level.NONE
+
+
+def test_only_the_tower_crane_is_a_class_that_does_not_drive_and_the_key_is_validated():
+    from pipeline.perception import hazard_classes_from_dict
+    from pipeline.schema import ConfigError
+
+    assert {n for n, c in CLASSES.items() if c.fixed} == {"tower_crane"}
+    from conftest import REPO
+    from models.verify import load_runner
+    bundled = load_runner(REPO / "models" / "twdet-s.int8.json", 1)[1]
+    assert load_hazard_classes(detector=bundled)["tower_crane"].fixed   # the manifest's classes keep it
+    ok = hazard_classes_from_dict({"classes": {"derrick": {"hazard": "machine", "height_prior": False,
+                                                           "fixed": True}}})
+    assert ok["derrick"].fixed
+    with pytest.raises(ConfigError) as err:
+        hazard_classes_from_dict({"classes": {"derrick": {"hazard": "machine", "height_prior": False,
+                                                          "fixed": "yes"}}}, "classes.toml")
+    assert "fixed" in str(err.value)
+

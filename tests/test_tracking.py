@@ -246,6 +246,42 @@ def test_tracker_into_policy_a_hidden_crane_keeps_the_unit_in_alarm() -> None:
     assert policy.unit_level == Level.ALARM
 
 
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_a_tower_crane_out_of_sight_keeps_its_alarm_as_a_parked_machine_does(fixed) -> None:
+    # A tower crane seen in flashes (a partial box, then nothing for 15 s) while its jib is over
+    # the line: a class that does not drive is held lost_stationary_s, not lost_s, from its
+    # first measurement; a machine that may have driven away is lost after lost_s.
+    import dataclasses
+    import tomllib
+
+    from conftest import CONFIG_DIR
+    from pipeline.alarm_policy import AlarmPolicy
+    from pipeline.clearance import load_clearance_table, thresholds_for
+    from pipeline.events import EventSequence, Level
+    from pipeline.unit_config import AlarmSection
+
+    table = load_clearance_table(tomllib.loads((CONFIG_DIR / "clearances.toml").read_text()))
+    policy = AlarmPolicy(lambda a, c: thresholds_for(a, table, 110, c), AlarmSection(),
+                         EventSequence(1), "demo-110", "cam01")
+    tracker = Tracker(breach_m=lambda c: policy.thresholds(c).alarm_m)
+    rng = np.random.default_rng(15)
+    levels = []
+    for k in range(25 * FPS):
+        t = k * DT
+        seen = t < 3.0
+        dets = [dataclasses.replace(detect((5.0, 60.0, 20.0), 30.0, 0.5, rng, cls="tower_crane", distance=1.0,
+                                           distance_sigma=0.3), fixed=fixed)] if seen else []
+        states = tracker.update(T0 + t, dets)
+        policy.update(T0 + t, [m for s in states if (m := s.to_measurement())])
+        levels.append((t, policy.unit_level))
+    alarm_until = max(t for t, lv in levels if lv == Level.ALARM)
+    if fixed:
+        assert alarm_until >= 24.9                     # held past lost_s (10 s) to the end
+    else:
+        assert 12.0 <= alarm_until < 14.0              # lost 10 s after its last measurement
+
+
 # -- issue 13 ------------------------------------------------------------------------------------
 def test_a_hazard_seen_one_frame_in_three_confirms_within_a_second() -> None:
     rng = np.random.default_rng(20)

@@ -78,8 +78,8 @@ def load_hazard_classes(path: str | Path = CLASSES_FILE, detector: Detector | No
             prior = replace(prior or ClassPrior(), height_prior=hp is not None,
                             height_m=hp.mean_m if hp else float("nan"),
                             height_sigma_m=hp.sigma_m if hp else float("nan"))
-            classes[spec.name] = HazardClass(spec.name, spec.hazard, prior,
-                                             base.back_extent_m if base else 0.5)
+            classes[spec.name] = (replace(base, hazard=spec.hazard, prior=prior) if base
+                                  else HazardClass(spec.name, spec.hazard, prior))
     return classes
 
 
