@@ -88,7 +88,8 @@ class TrackInput:
     association gate allows for that (``TrackerParams.shape_gate_frac``). ``kind``: the hazard kind
     (machine, vehicle, person, ...); only tracks of one kind are ever taken for one object.
     ``fixed``: a class that does not drive (config/hazard_classes.toml ``fixed``); its track reads
-    as stationary to the alarm policy from its first measurement."""
+    as stationary to the alarm policy from its first measurement on, whatever class later boxes of
+    it are given (a tower crane seen in parts is also called a person or an excavator)."""
 
     box2d: Box
     position: tuple[float, float, float] | None
@@ -244,6 +245,7 @@ class _Track:
     unmeasured: str = ""
     extra: TrackInput | None = None
     absorbed: tuple[int, ...] = ()
+    fixed: bool = False      # once a detection of a class that does not drive joined it (sticky)
 
     def box_at(self, t: float) -> list[float]:
         """The image box moved on by its velocity to time t."""
@@ -405,6 +407,7 @@ class Tracker:
             tr.box_velocity = 0.5 * tr.box_velocity + 0.5 * (box - tr.box) / dt
         tr.box, tr.last_seen, tr.detection = box, t, di
         tr.hits += 1
+        tr.fixed = tr.fixed or d.fixed
         tr.vote(d.hazard_class, d.score, d.alarmable, t, p.class_switch_s)
         tr.extra = d
         self._measure_distance(tr, d, position)
@@ -494,7 +497,7 @@ class Tracker:
             first_seen=tr.first_seen, last_seen=tr.last_seen, hits=tr.hits,
             box2d=tuple(tr.box.tolist()), position=tuple(pos.tolist()), velocity=tuple(vel.tolist()),
             position_sigma_m=pos_sigma,
-            speed_mps=_norm(vel), stationary=tr.stationary or (x is not None and x.fixed), distance_m=distance,
+            speed_mps=_norm(vel), stationary=tr.stationary or tr.fixed, distance_m=distance,
             distance_rate_mps=rate, approach_speed_mps=approach, time_to_breach_s=ttb,
             measured_distance_m=tr.measured_distance[0] if tr.detection is not None else None,
             measured_distance_sigma_m=tr.measured_distance[1] if tr.detection is not None else None,

@@ -270,8 +270,10 @@ def test_a_tower_crane_out_of_sight_keeps_its_alarm_as_a_parked_machine_does(fix
     for k in range(25 * FPS):
         t = k * DT
         seen = t < 3.0
-        dets = [dataclasses.replace(detect((5.0, 60.0, 20.0), 30.0, 0.5, rng, cls="tower_crane", distance=1.0,
-                                           distance_sigma=0.3), fixed=fixed)] if seen else []
+        # its last boxes, on a part of it, are called a person: the track stays a tower crane's
+        cls = "tower_crane" if t < 2.0 else "person"
+        dets = [dataclasses.replace(detect((5.0, 60.0, 20.0), 30.0, 0.5, rng, cls=cls, distance=1.0,
+                                           distance_sigma=0.3), fixed=fixed and cls == "tower_crane")] if seen else []
         states = tracker.update(T0 + t, dets)
         policy.update(T0 + t, [m for s in states if (m := s.to_measurement())])
         levels.append((t, policy.unit_level))
