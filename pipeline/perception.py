@@ -399,13 +399,14 @@ class Perception:
                                       edge_shift_px=None if e is None else e.shift_px))
         return out
 
-    def _prior(self, det: DetectionInput) -> ClassPrior:
+    def _class(self, det: DetectionInput) -> HazardClass:
+        """The detection's class entry; a class the table does not know has no height prior, the
+        default back extent and drives."""
         known = self.classes.get(det.class_name)
-        return known.prior if known else ClassPrior(height_prior=False)
+        return known or HazardClass(det.class_name, det.hazard, ClassPrior(height_prior=False))
 
-    def _fixed(self, det: DetectionInput) -> bool:
-        known = self.classes.get(det.class_name)
-        return bool(known and known.fixed)
+    def _prior(self, det: DetectionInput) -> ClassPrior:
+        return self._class(det).prior
 
     def process(self, frame: Frame, *, boxes: list[DetectionInput] | None = None,
                 depth: np.ndarray | None = None) -> FrameResult:
@@ -574,12 +575,12 @@ class Perception:
             return TrackInput(d.box, tuple(float(v) for v in pos), float(o.gcdr.sigma), d.class_name, d.score,
                               float(near.distance_m), float(near.alarm_sigma_m), near.element_id, alarmable=alarmable,
                               floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m, extent_m=extent,
-                              kind=d.hazard, fixed=self._fixed(d))
+                              kind=d.hazard, fixed=self._class(d).fixed)
         if not o.unmeasured:
             return None
         return TrackInput(d.box, None, math.nan, d.class_name, d.score, alarmable=alarmable,
                           unmeasured=o.unmeasured, floor=floor, causes=causes, reach_d_low_m=o.reach_d_low_m,
-                          kind=d.hazard, fixed=self._fixed(d))
+                          kind=d.hazard, fixed=self._class(d).fixed)
 
     def _objects(self, boxes: list[DetectionInput], metric: MetricDepth | None, residual: float,
                  oracle_depth: bool, on_wires: list[WireObject] = ()) -> list[ObjectResult]:
@@ -731,8 +732,7 @@ class Perception:
         return self._refined_edge_sigma if det.edge_shift_px is not None else None
 
     def _back_extent(self, det: DetectionInput) -> float:
-        known = self.classes.get(det.class_name)
-        return known.back_extent_m if known else 0.5
+        return self._class(det).back_extent_m
 
     def _box_plane(self, box, z: float) -> np.ndarray:
         """Points of a fronto-parallel plane over the box at planar depth z: the object's extent

@@ -97,6 +97,14 @@ def test_the_heldout_suite_has_every_scenario_and_shares_no_seed_with_tuning():
         assert f"{seed}" in doc
 
 
+
+def test_tuning_pool_is_exactly_the_five_tuning_suites_it_pools():
+    """tuning_pool.toml copies the runs of five suites; it must not drift from them."""
+    parts = ["tuning_fit", "tuning_quick", "tuning_s31", "tuning_s32", "tuning_detector"]
+    want = [r for name in parts for r in load_suite(REPO / "config" / "eval" / f"{name}.toml")[1]]
+    _, pool = load_suite(REPO / "config" / "eval" / "tuning_pool.toml")
+    assert pool == want
+
 def test_load_suite_refuses_a_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_suite(tmp_path / "nope.toml")
