@@ -21,6 +21,11 @@ from .finite import box_floats
 from .selection import abs_median_near
 
 
+BACKGROUND_CHUNK_PX = 16384
+"""Rays cast at once by ``background_depth``: whole-frame temporaries of a few arrays of (H·W, 3)
+doubled the unit's resident memory for a moment at every start (+60 MB at 640 × 360)."""
+
+
 def _planar(camera: Camera, t: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     return t * (dirs @ camera.pose.R_cw[:, 2])
 
@@ -65,7 +70,17 @@ def background_depth(site, camera: Camera | None = None, size: tuple[int, int] |
     if size is not None and tuple(size) != cam.size:
         cam = Camera(cam.intrinsics.scaled(int(size[0]), int(size[1])), cam.pose)
     w, h = cam.size
-    origin, dirs = cam.rays(cam.pixel_grid())
+    grid = cam.pixel_grid()
+    z = np.empty(len(grid))
+    step = max(1, BACKGROUND_CHUNK_PX // max(1, w)) * w
+    for i in range(0, len(grid), step):
+        z[i:i + step] = _background_rays(site, cam, grid[i:i + step], include_towers)
+    return z.reshape(h, w)
+
+
+def _background_rays(site, cam: Camera, uv: np.ndarray, include_towers: bool) -> np.ndarray:
+    """``background_depth`` of the pixels ``uv`` (N, 2): the rays of a block of image rows."""
+    origin, dirs = cam.rays(uv)
     hits = site.ground.intersect(origin, dirs)
     t = np.einsum("ij,ij->i", hits - origin, dirs)
     t = np.where(np.isfinite(t) & (t > 0), t, np.inf)
@@ -75,7 +90,7 @@ def background_depth(site, camera: Camera | None = None, size: tuple[int, int] |
                 t = np.minimum(t, _ray_prism(origin, dirs, prism))
     z = _planar(cam, t, dirs)
     z[~np.isfinite(z)] = np.nan
-    return z.reshape(h, w)
+    return z
 
 
 @dataclass(frozen=True)

@@ -57,6 +57,27 @@ def test_towers_occlude_the_ground_when_included(site, bg):
     assert np.all((with_towers <= bg) | np.isnan(bg))
 
 
+@pytest.mark.parametrize("site_file", ["span_110kv.toml", "span_220kv.toml"])
+def test_background_depth_cast_in_blocks_of_rows_is_the_whole_frame_cast_at_once(site_file, monkeypatch):
+    """The background is cast a block of image rows at a time (bounded temporaries at start-up);
+    the blocks, down to a row and a few pixels, give the map of one cast over the whole frame, on
+    the plane site and on the heightmap site (whose bisection stops at 0.5 mm along the ray)."""
+    import pipeline.anchoring as anchoring
+    from conftest import SITES_DIR
+
+    site = load_site_text((SITES_DIR / site_file).read_text())
+    size = (320, 180)
+    monkeypatch.setattr(anchoring, "BACKGROUND_CHUNK_PX", 10 ** 9)
+    whole = [background_depth(site, size=size, include_towers=t) for t in (False, True)]
+    for chunk in (1, 320, 5000):
+        monkeypatch.setattr(anchoring, "BACKGROUND_CHUNK_PX", chunk)
+        for ref, t in zip(whole, (False, True)):
+            got = background_depth(site, size=size, include_towers=t)
+            assert np.array_equal(np.isnan(got), np.isnan(ref))
+            assert np.isfinite(ref).mean() > 0.3
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-3, equal_nan=True)
+
+
 def synthetic_relative(bg, a=2.5, b=-0.004, noise=0.01, outliers=0.2, seed=0):
     """Relative inverse depth r with 1/z = a·r + b on the background, relative noise, a share
     of wild outliers, and sky (where bg is NaN) at r = 0."""
