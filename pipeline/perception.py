@@ -336,7 +336,8 @@ class Perception:
                  detector: DetectorRunner | None = None, depth_model: DepthRunner | None = None,
                  ppcdo: PointRefiner | None = None, edge: EdgeRefiner | None = None,
                  settings: PerceptionSettings = PerceptionSettings(), tracker: Tracker | None = None,
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter,
+                 cpu_clock: Callable[[], float] = time.thread_time):
         w, h = frame_size
         cam = site.camera
         if (w, h) != cam.size:
@@ -352,6 +353,7 @@ class Perception:
         self.settings = settings
         self.tracker = tracker or Tracker()
         self.clock = clock
+        self.cpu_clock = cpu_clock
         # Anchoring fits the depth network to what it sees, which through a lattice tower is
         # mostly the ground behind; segmenting a hazard from the scene must instead treat tower
         # members (and what lies behind them) as background, or a crane in front of a tower
@@ -519,10 +521,12 @@ class Perception:
         else:
             residual = math.nan
         oracle = depth is not None
+        cpu0 = self.cpu_clock()
         objects = self._objects(boxes, metric, residual, oracle, on_wires)
         if any(o.unmeasured and o.detection.hazard in ALARM_HAZARDS for o in objects):
             faults.append("HAZARD_UNMEASURED")  # seen but not ranged: never a silent "safe"
         timer.lap("objects")
+        objects_cpu_ms = (self.cpu_clock() - cpu0) * 1e3
 
         inputs, index = [], []
         for i, o in enumerate(objects):
@@ -535,7 +539,7 @@ class Perception:
                 objects[index[tr.detection]].track_id = tr.track_id
         timer.lap("track")
         finished = timer.total()
-        stage = {**inference.stage_ms, **finished}
+        stage = {**inference.stage_ms, **finished, "objects_cpu": objects_cpu_ms}
         stage["total"] = inference.stage_ms.get("inference", 0.0) + finished["total"]
         self._frames += 1
         return FrameResult(frame.seq, frame.t_capture, objects, tracks, anchor_result, motion, stage, faults,

@@ -61,6 +61,10 @@ def _check_figures(r: dict) -> None:
     overlapped = [p for p in r["passes"] if p["mode"] == "overlapped"]
     assert sum(v["frames"] for v in by_count.values()) == sum(p["frames"] for p in overlapped)
     assert all(int(k) >= 0 and v["median"] >= 0 for k, v in by_count.items())
+    cpu = r["objects_cpu_ms_by_count"]     # the same frames, by the stage's own thread CPU time
+    assert {k: v["frames"] for k, v in cpu.items()} == {k: v["frames"] for k, v in by_count.items()}
+    assert all(v["median"] >= 0 for v in cpu.values())
+    assert "objects_cpu" in r["stages_ms"] and "objects_cpu" in r["serial"]["stages_ms"]
     lat = r["latency_ms"]
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p99"] >= lat["p50"] > 0
     assert r["peak_rss_mb"] > 0

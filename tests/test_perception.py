@@ -344,3 +344,30 @@ def test_the_tracker_gets_the_sigma_that_puts_d_low_where_the_alarm_acts():
             seen += 1
             differ += abs(near.sigma_low_m - near.sigma_m) > 1e-3
     assert seen >= 5 and differ >= 1, (seen, differ)
+
+
+def test_the_objects_stage_states_its_own_cpu_time_beside_its_wall_time():
+    """On a unit whose models hold the cores, the objects stage's wall time includes the wait for
+    a core; its thread CPU time (``objects_cpu``) is the stage's own cost. Two clocks that run
+    at different rates tell them apart: the wall laps come from ``clock``, the CPU figure only
+    from ``cpu_clock``."""
+    tw = Twin(load("excavator_pass"), seed=1, size=(320, 180))
+    f = tw.render(tw.n_frames // 2)
+    frame = Frame(1, 1.7e9, f.image, depth=np.where(np.isfinite(f.depth), f.depth, np.nan).astype(np.float32),
+                  truth=f.truth)
+    ticks = {"wall": 0.0, "cpu": 0.0}
+
+    def wall():
+        ticks["wall"] += 0.010
+        return ticks["wall"]
+
+    def cpu():
+        ticks["cpu"] += 0.001
+        return ticks["cpu"]
+
+    perception = Perception(tw.site, tw.size, CLASSES, clock=wall, cpu_clock=cpu)
+    result = perception.process(frame, boxes=truth_detections(frame.truth, CLASSES))
+    assert result.objects and all(o.ok for o in result.objects)
+    assert result.stage_ms["objects_cpu"] == pytest.approx(1.0)     # one cpu tick between its two reads
+    assert result.stage_ms["objects"] == pytest.approx(10.0)        # one wall tick per lap
+    assert result.as_dict()["stage_ms"]["objects_cpu"] == pytest.approx(1.0)

@@ -123,6 +123,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"  frames/s {result['fps']:.1f} overlapped, {ser['fps']:.1f} serial; outside inference "
               f"{100 * result['outside_inference_share']:.0f} % / {100 * ser['outside_inference_share']:.0f} % "
               f"of the frame period; results identical to serial: {result['identical_to_serial']}")
+        for label, fig in (("overlapped", result), ("serial", ser)):
+            wall, cpu = fig.get("objects_ms_by_count") or {}, fig.get("objects_cpu_ms_by_count") or {}
+            if wall:
+                print(f"  objects stage by objects in view ({label}): " + ", ".join(
+                    f"{k}: {w['median']:.1f} ms" + (f" ({cpu[k]['median']:.1f} CPU)" if k in cpu else "")
+                    for k, w in wall.items()) + " (median wall, its own thread's CPU)")
         b = result["baseline"]
         if b["fps"]:
             print(f"  baseline {b['name']} ({b['depth_input']}): {b['fps']:.1f} frames/s with its depth stages, "

@@ -176,6 +176,9 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
             "definitions": {
                 "fps": "1000 / median frame period, frames back to back (fetching the frame not counted)",
                 "outside_inference_share": "1 - median model-stage wall time / median frame period",
+                "objects_ms_by_count": "the objects stage's wall time, by the frame's number of objects",
+                "objects_cpu_ms_by_count": "the same stage's own thread CPU time: its cost without the wait "
+                                           "for a core the models hold",
                 "latency_ms": f"capture -> last message handed to the links, frames released at {latency_speed:g}x "
                               "their recorded times, newest taken, older dropped",
             },
@@ -208,6 +211,7 @@ def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: 
     period: list[float] = []
     stages: dict[str, list[float]] = {}
     by_count: dict[int, list[float]] = {}      # objects stage by the frame's number of objects
+    cpu_by_count: dict[int, list[float]] = {}  # the same stage's own thread CPU time
     h = hashlib.sha256()
     n = 0
 
@@ -221,6 +225,8 @@ def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: 
                 stages.setdefault(k, []).append(v)
             if "objects" in out.result.stage_ms:
                 by_count.setdefault(len(out.result.objects), []).append(out.result.stage_ms["objects"])
+                if "objects_cpu" in out.result.stage_ms:
+                    cpu_by_count.setdefault(len(out.result.objects), []).append(out.result.stage_ms["objects_cpu"])
             if not overlap:
                 stages.setdefault("policy+glue", []).append(ms - out.result.stage_ms.get("total", 0.0))
             _digest_update(h, out)
@@ -241,7 +247,8 @@ def _timed_pass(rec: Recording, proc: UnitProcessor, wanted: set[int], overlap: 
         t0 = time.perf_counter()
         done = pipe.drain()
         take(done, (time.perf_counter() - t0) * 1e3)
-    return {"period_ms": period, "stages": stages, "objects_by_count": by_count, "frames": n,
+    return {"period_ms": period, "stages": stages, "objects_by_count": by_count,
+            "objects_cpu_by_count": cpu_by_count, "frames": n,
             "digest": h.hexdigest()}
 
 
@@ -256,11 +263,12 @@ def _mode_figures(runs: list[dict[str, Any]], base: dict[str, Any], latency: boo
     fig["frames"] = sum(r["frames"] for r in runs) // max(1, len(runs))
     fig["passes"] = len(runs)
     fig["stages_ms"] = {k: _stats(v) for k, v in stages.items()}
-    by_count: dict[int, list[float]] = {}
-    for r in runs:
-        for k, v in r.get("objects_by_count", {}).items():
-            by_count.setdefault(k, []).extend(v)
-    fig["objects_ms_by_count"] = {str(k): {**_stats(v), "frames": len(v)} for k, v in sorted(by_count.items())}
+    for key, name in (("objects_by_count", "objects_ms_by_count"), ("objects_cpu_by_count", "objects_cpu_ms_by_count")):
+        by_count: dict[int, list[float]] = {}
+        for r in runs:
+            for k, v in r.get(key, {}).items():
+                by_count.setdefault(k, []).extend(v)
+        fig[name] = {str(k): {**_stats(v), "frames": len(v)} for k, v in sorted(by_count.items())}
     if latency:
         lat = [v for r in runs for v in r["latency"]["values"]]
         alarm = [v for r in runs for v in r["latency"]["alarm_values"]]
