@@ -68,6 +68,9 @@ def _check_figures(r: dict) -> None:
     lat = r["latency_ms"]
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p99"] >= lat["p50"] > 0
     assert r["peak_rss_mb"] > 0
+    # the unit's own peak, pass by pass, inside the bench process's
+    assert 0 < r["loop_peak_rss_mb"] <= r["peak_rss_mb"] + 1e-6
+    assert r["loop_peak_rss_mb"] == pytest.approx(max(p["peak_rss_mb"] for p in r["passes"]))
     assert r["rss_end_mb"]["anon"] > 10 and r["rss_end_mb"]["file"] > 10
     assert r["rss_end_mb"]["anon"] + r["rss_end_mb"]["file"] <= r["peak_rss_mb"] + 1
     # the overlapped loop's figures on top, the serial loop's beside them, every pass with its load

@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import time
 from pathlib import Path
@@ -94,8 +93,9 @@ def run(args: argparse.Namespace) -> int:
         from .bench_pipeline import soak
 
         result["soak"] = soak(args.recording, args.soak_frames, args.config, models=args.soak_models)
-    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    from firmware_host.unit.health import read_rss_split_bytes
+    from firmware_host.unit.health import PROCESS_PEAK, read_rss_split_bytes
+
+    result["peak_rss_mb"] = PROCESS_PEAK.process_bytes() / 2 ** 20
 
     split = read_rss_split_bytes()
     result["rss_end_mb"] = {k: v / 2 ** 20 for k, v in split.items()} if split else None
@@ -153,7 +153,11 @@ def run(args: argparse.Namespace) -> int:
               f"fds {sk['fds_first_last']}")
         for c in sk["curve"]:
             print(f"  frame {c['frame']:>7}  RSS {c['rss_mb']:7.1f} MB  fds {c['fds']}  {c['fps']:.1f} frames/s")
-    print(f"  peak RSS {result['peak_rss_mb']:.0f} MB")
+    if result.get("loop_peak_rss_mb") is not None:
+        print(f"  peak RSS while the unit's loop ran {result['loop_peak_rss_mb']:.0f} MB "
+              f"(the bench's process, building units and the baseline, {result['peak_rss_mb']:.0f} MB)")
+    else:
+        print(f"  peak RSS {result['peak_rss_mb']:.0f} MB")
     if result["rss_end_mb"]:
         end = result["rss_end_mb"]
         print(f"  at the end: {end['anon']:.0f} MB the process's own, {end['file']:.0f} MB of mapped files "

@@ -37,6 +37,7 @@ from comms.config_store import ConfigStore
 from comms.link import Link
 from comms.messages import ObjectsMessage
 from comms.outbox import Outbox
+from firmware_host.unit.health import PROCESS_PEAK
 from firmware_host.unit.pipelined import PipelinedStep
 from firmware_host.unit.processing import UnitProcessor, load_models
 from pipeline.camera import Camera
@@ -146,8 +147,8 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
             for mode in MODES:
                 load_before = _loadavg()
                 proc = procs.make()
-                run = _timed_pass(rec, proc, set(picked), mode == "overlapped",
-                                  baseline if mode == "serial" and rnd == 0 else None)
+                PROCESS_PEAK.start()      # the unit's own peak: its loop, and its loop feeding the links
+                run = _timed_pass(rec, proc, set(picked), mode == "overlapped", None)
                 del proc
                 gc.collect()
                 if reference is None:
@@ -157,6 +158,11 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
                     run["latency"] = capture_to_bus_latency(rec, procs.make(), picked,
                                                             Path(tmp) / f"latency-{rnd}-{mode}",
                                                             speed=latency_speed, overlap=mode == "overlapped")
+                    gc.collect()
+                run["peak_rss"] = PROCESS_PEAK.read()
+                if mode == "serial" and rnd == 0:
+                    # the baseline lifts whole frames: its own pass, outside the unit's peak
+                    _timed_pass(rec, procs.make(), set(picked[:BASELINE_FRAMES]), False, baseline)
                     gc.collect()
                 run.update(mode=mode, round=rnd + 1, loadavg=[load_before, _loadavg()])
                 passes.append(run)
@@ -173,6 +179,8 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
             "serial": figures["serial"],
             "identical_to_serial": all(r["identical_to_serial"] for r in passes),
             "passes": [_pass_summary(r, base) for r in passes],
+            "loop_peak_rss_mb": (max(r["peak_rss"] for r in passes) / 2 ** 20
+                                 if all(r["peak_rss"] is not None for r in passes) else None),
             "definitions": {
                 "fps": "1000 / median frame period, frames back to back (fetching the frame not counted)",
                 "outside_inference_share": "1 - median model-stage wall time / median frame period",
@@ -181,6 +189,9 @@ def pipeline_figures(recording: str | None, frames: int, config: str | None, *,
                                            "for a core the models hold",
                 "latency_ms": f"capture -> last message handed to the links, frames released at {latency_speed:g}x "
                               "their recorded times, newest taken, older dropped",
+                "loop_peak_rss_mb": "the most resident memory while a pass's unit ran its loop and fed the links "
+                                    "(the kernel's high-water mark, reset before each pass); peak_rss_mb is the "
+                                    "bench's whole process, the baseline's whole-frame lifts included",
             },
         }
         return result
@@ -302,7 +313,8 @@ def _pass_summary(r: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
            "speedup_vs_baseline": fig["speedup_vs_baseline"],
            "stages_ms_median": {k: med[k] for k in ("detect", "depth", "inference", "anchor", "motion",
                                                     "objects", "track") if k in med},
-           "identical_to_serial": r["identical_to_serial"]}
+           "identical_to_serial": r["identical_to_serial"],
+           "peak_rss_mb": r["peak_rss"] / 2 ** 20 if r["peak_rss"] is not None else None}
     if "latency" in r:
         out["latency_ms"] = {k: r["latency"][k] for k in ("p50", "p99", "n", "dropped")}
     return out

@@ -45,6 +45,58 @@ def read_rss_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") ->
     return None
 
 
+def read_peak_rss_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") -> int | None:
+    """The resident set's high-water mark (VmHWM) in bytes: since the process began, or since
+    ``reset_peak_rss``."""
+    try:
+        for line in Path(status_path).read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def reset_peak_rss(clear_refs: str | os.PathLike[str] = "/proc/self/clear_refs") -> bool:
+    """Sets the high-water mark to the present RSS (Linux: "5" into clear_refs), so that a later
+    ``read_peak_rss_bytes`` is the peak of what ran in between; False where it cannot."""
+    try:
+        Path(clear_refs).write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+class PeakRss:
+    """Peaks of parts of a run, and of the whole process across them. Resetting the kernel's
+    high-water mark also resets what getrusage reports, so the process's peak is kept here:
+    ``start`` notes the peak so far, then resets it; ``read`` is the peak since ``start``."""
+
+    def __init__(self) -> None:
+        self._process = 0
+        self.resets = True
+
+    def start(self) -> None:
+        self._process = max(self._process, read_peak_rss_bytes() or 0)
+        self.resets = reset_peak_rss() and self.resets
+
+    def read(self) -> int | None:
+        """The peak since the last ``start`` (None where the mark could not be reset)."""
+        v = read_peak_rss_bytes()
+        self._process = max(self._process, v or 0)
+        return v if self.resets else None
+
+    def process_bytes(self) -> int:
+        import resource
+        return max(self._process, read_peak_rss_bytes() or 0,
+                   resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+
+
+PROCESS_PEAK = PeakRss()
+"""This process's: the bench's loop passes each take their own peak, and the bench reports the
+whole process's as well."""
+
+
 def read_rss_split_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") -> dict[str, int] | None:
     """The resident set split in bytes: ``anon`` (the process's own memory) and ``file`` (resident
     pages of mapped files: numba's LLVM, onnxruntime, OpenCV, the models). The file part is shared
