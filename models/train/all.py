@@ -48,6 +48,10 @@ EXPERIMENTS = ("detector_ft", "detector_span", "depth_fg2", "depth_span", "depth
                "detector_gpu", "depth_gpu")
 # INT8 depth: MinMax stretched 8 bits over a few outlying activations (docs/models.md, INT8)
 DEPTH_INT8 = {"method": "percentile", "percentile": 99.99, "per_channel": False, "reduce_range": True}
+# ... and calibrated on frames that look like a watched span as well as on the random scenes: every
+# bundled scenario at its own seed (no suite's, docs/evaluation.md), a few frames each
+CALIB_SCENE_SEED = 41
+CALIB_SCENE_FRAMES = 8
 DET_FT_STEPS = 3200         # the v0.3 fine-tune's schedule (steps after the base run)
 DET_FT_SCENES = "1:500,3:579"   # its scenes: the first 500 of the train seed, 579 of the focus mix
 # the span fine-tune (2026-12-22): the shipped detector on the train seed's scenes and as many of
@@ -116,6 +120,36 @@ def calib_recordings(count: int = 48) -> Path:
     return CALIB_DIR
 
 
+def scene_calibration(manifest_path: Path, seed: int = CALIB_SCENE_SEED,
+                      frames: int = CALIB_SCENE_FRAMES, size: tuple[int, int] = (640, 360)) -> list[np.ndarray]:
+    """Calibration inputs from the bundled scenarios (sim/scenarios) rendered at ``seed`` and the
+    unit's 640x360: ``frames`` evenly spaced frames of each, preprocessed as ``manifest_path``
+    says. The random training scenes alone left the depth model's INT8 ranges fitted to scenes
+    unlike a span: +0.007 AbsRel on the named scenarios where the held-out split lost +0.003."""
+    from pipeline.manifest import parse_manifest
+    from pipeline.onnx_session import preprocess
+    from sim.scenario import list_scenarios, load
+    from sim.twin import Twin
+    m = parse_manifest(Path(manifest_path).read_text(encoding="utf-8"), str(manifest_path))
+    out = []
+    for name, _ in list_scenarios():
+        tw = Twin(load(name), seed=seed, size=size)
+        for i in np.linspace(0, tw.n_frames - 1, frames).round().astype(int):
+            out.append(preprocess(tw.render(int(i)).image, m.input)[0])
+    return out
+
+
+def calibration_inputs(manifest_path: Path, scenes: bool) -> Path | list[np.ndarray]:
+    """What a model's INT8 ranges are fitted on: the training seed's random recordings, and with
+    ``scenes`` the bundled scenarios' frames besides (``scene_calibration``)."""
+    if not scenes:
+        return calib_recordings()
+    from models.quantize import calibration_tensors
+    from pipeline.manifest import parse_manifest
+    m = parse_manifest(Path(manifest_path).read_text(encoding="utf-8"), str(manifest_path))
+    return calibration_tensors(m, calib_recordings(), 48) + scene_calibration(manifest_path)
+
+
 def build_scenes(scenes: str) -> None:
     """Render (or find) the train scenes a run names as ``--scenes`` (seed:count or seed:start-stop)."""
     for seed, (start, stop) in parse_per_seed(scenes).items():
@@ -144,7 +178,8 @@ def _frame(w=640, h=360):
 
 def _bundle_image_model(module, checkpoint: str, stem: str, *, with_depth: bool, score: Callable,
                         run: Callable, score_kw: dict | None = None,
-                        export_kw: Callable | None = None, quantize_kw: dict | None = None) -> dict:
+                        export_kw: Callable | None = None, quantize_kw: dict | None = None,
+                        calib_scenes: bool = False) -> dict:
     """Export FP32, quantise INT8 on the training seed's frames, and score both through the
     pipeline's own runner: held-out and named-scenario splits, ms at 1 and 2 threads.
     ``score(runner, frames)`` evaluates one split; ``run(runner, image)`` is one inference."""
@@ -154,9 +189,13 @@ def _bundle_image_model(module, checkpoint: str, stem: str, *, with_depth: bool,
     kw = export_kw(net) if export_kw else {}
     fp32 = module.export(net, MODELS_DIR, f"{stem}.fp32", **kw)
     write_json(MODELS_DIR / f"{stem}.fp32.json", module.manifest_dict(fp32.name))
-    q = quantize(fp32, calib_recordings(), MODELS_DIR / f"{stem}.int8.onnx",
+    calib = calibration_inputs(MODELS_DIR / f"{stem}.fp32.json", calib_scenes)
+    q = quantize(fp32, calib, MODELS_DIR / f"{stem}.int8.onnx",
                  MODELS_DIR / f"{stem}.fp32.json", frames=48,
                  out_manifest=MODELS_DIR / f"{stem}.int8.json", **(quantize_kw or {}))
+    q["calibration"] = (f"48 random training-seed recordings (out/models_calib)"
+                        + (f" + {CALIB_SCENE_FRAMES} frames of each bundled scenario at seed {CALIB_SCENE_SEED} "
+                           "(models.train.all.scene_calibration)" if calib_scenes else ""))
     r = {"version": module.VERSION, "export": kw, "step": st["step"], "train_seconds": st["config"].get("train_seconds"),
          "train_frames": st["config"].get("train_frames"), "params": count_params(net),
          "config": {k: v for k, v in st["config"].items() if k != "data"}, "quantize": q,
@@ -205,7 +244,7 @@ def bundle_depth(results: dict) -> None:
     results["depth"] = _bundle_image_model(
         P, DEPTH_CKPT, DEPTH_STEM, with_depth=True,
         score=lambda dm, fs: P.evaluate_runner(lambda im: dm.predict(im).values, fs),
-        run=lambda dm, img: dm.predict(img), quantize_kw=DEPTH_INT8)
+        run=lambda dm, img: dm.predict(img), quantize_kw=DEPTH_INT8, calib_scenes=True)
 
 
 def bundle_ppcdo(results: dict) -> None:
