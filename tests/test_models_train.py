@@ -164,6 +164,26 @@ def test_map_of_perfect_and_empty_detections() -> None:
     assert evaluate_detections([[]], t)["AP50"]["mobile_crane"] == 0.0
 
 
+def test_box_edges_say_where_matched_boxes_sit_against_the_truth() -> None:
+    """Four cranes boxed with their bottoms 2 px low and one 3 px high, sides 1 px out; a person
+    boxed exactly; a false box that matches nothing counts in none of it."""
+    from models.train.detector import evaluate_detections
+    truth = np.array([[100, 50, 140, 90], [200, 60, 230, 95], [300, 40, 360, 100], [20, 20, 60, 70],
+                      [400, 80, 460, 120]], np.float32)
+    t = [{"box": np.vstack([truth, [[500, 100, 504, 112]]]), "cls": np.array([0, 0, 0, 0, 0, 6]),
+          "height": np.full(6, 10.0, np.float32), "range": np.full(6, 60.0, np.float32)}]
+    shift = [(-1, 0, 1, 2)] * 4 + [(-1, 0, 1, -3)]
+    dets = [[(tuple(b + np.array(s)), 0.9, 0, None, None) for b, s in zip(truth, shift)]
+            + [((500, 100, 504, 112), 0.8, 6, None, None), ((600, 10, 630, 40), 0.7, 0, None, None)]]
+    e = evaluate_detections(dets, t)["box_edges"]
+    crane = e["mobile_crane"]
+    assert crane["n"] == 5 and crane["bottom_px"]["median"] == pytest.approx(2.0)
+    assert crane["bottom_below_1px"] == pytest.approx(0.8) and crane["bottom_above_1px"] == pytest.approx(0.2)
+    assert crane["sides_out_px_median"] == pytest.approx(1.0) and crane["top_px_median"] == pytest.approx(0.0)
+    assert e["person"]["n"] == 1 and e["person"]["bottom_px"]["median"] == 0.0
+    assert e["all"]["n"] == 6
+
+
 def test_exports_load_in_the_pipeline_runners(tmp_path: Path, frames) -> None:
     from firmware_host.unit.models_loader import load_depth, load_detector
     from models.train import depth as P

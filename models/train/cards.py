@@ -194,8 +194,30 @@ def detector_card(r: dict, e2e: dict | None = None) -> str:
                                       ("calibration_frames", "reduce_range", "float_tail_nodes",
                                        "method", "per_channel") if k in r["quantize"]}) +
           " — calibration on 48 `towerwatch sim --dataset` recordings of the training seed.\n",
-          ] + detector_shortfalls(r) + heldout_section((e2e or {}).get("suite"))
+          ] + box_edge_section((e2e or {}).get("box_edges")) + detector_shortfalls(r) + heldout_section((e2e or {}).get("suite"))
     return "\n".join(L) + "\n"
+
+
+def box_edge_section(be: dict | None) -> list[str]:
+    """Where the matched boxes' bottoms sit against the truth's (eval.json ``detector_box_edges``):
+    the figure the unit's ground cue turns into metres, which mAP does not show."""
+    if not be:
+        return []
+    cols = [(t, s) for t in ("fp32", "int8") for s in ("heldout", "named") if s in be.get(t, {})]
+    L = [f"## Box bottoms against the truth (score threshold {be.get('score_threshold')}; "
+         f"{be.get('definition')}; renders {json.dumps(be.get('generators', {}))}, measured "
+         f"{be.get('measured_utc')})\n",
+         "| | " + " | ".join(f"{t.upper()} {s}" for t, s in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    a = [be[t][s]["all"] for t, s in cols]
+    L.append("| mAP@0.5 on these renders | " + " | ".join(f(be[t][s]["mAP50"]) for t, s in cols) + " |")
+    L.append("| matched boxes | " + " | ".join(str(x["n"]) for x in a) + " |")
+    L.append("| bottom edge, median (p10 / p90) px | " + " | ".join(
+        f"{x['bottom_px']['median']:+.2f} ({x['bottom_px']['p10']:+.1f} / {x['bottom_px']['p90']:+.1f})" for x in a) + " |")
+    L.append("| bottom > 1 px below the truth's (ground cue reads near) | " + " | ".join(pct(x["bottom_below_1px"]) for x in a) + " |")
+    L.append("| bottom > 1 px above (reads far: the unsafe side) | " + " | ".join(pct(x["bottom_above_1px"]) for x in a) + " |")
+    L.append("| sides, median outward px | " + " | ".join(f"{x['sides_out_px_median']:+.2f}" for x in a) + " |")
+    return L + ["", "A next detector is screened on these before it goes through the unit: a better mAP "
+                "that moves the bottoms changes every ground-contact range (docs/models.md).\n"]
 
 
 def anchored_section(e2e: dict | None) -> list[str]:
@@ -349,7 +371,7 @@ def main() -> int:
     r = json.loads((MODELS_DIR / "eval.json").read_text())
     # anchored depth: measured on the seed-7 named recordings (`end_to_end --anchored-depth`)
     anchored = {tag: {"anchored_depth": v.get("scenarios", {})} for tag, v in r.get("anchored_depth", {}).items()}
-    e2e = {"suite": r.get("heldout_suite"), "anchored": anchored}
+    e2e = {"suite": r.get("heldout_suite"), "anchored": anchored, "box_edges": r.get("detector_box_edges")}
     for key, fn, name in (("detector", detector_card, "twdet-s.md"),
                           ("depth", depth_card, "twdepth-s.md"),
                           ("ppcdo", ppcdo_card, "twppcdo-s.md")):

@@ -414,6 +414,7 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
     a detection matching one is neither TP nor FP. Also the height head's errors on TPs."""
     per = {c: {"scores": [], "tp": [], "n": 0} for c in range(len(CLASSES))}
     h_err, h_rel, h_cov1, h_cov2, h_ratio = [], [], [], [], []
+    edges: dict[int, list[np.ndarray]] = {}     # per class: (det - truth) of x1, y1, x2, y2, TPs only
     for dets, t in zip(dets_per_frame, targets):
         gb, gc = np.asarray(t["box"]).reshape(-1, 4), np.asarray(t["cls"])
         short = np.minimum(gb[:, 2] - gb[:, 0], gb[:, 3] - gb[:, 1]) if len(gb) else np.zeros(0)
@@ -438,6 +439,7 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
                     if ignore[gsel[j]]:
                         continue
                     per[c]["scores"].append(d[1]); per[c]["tp"].append(1)
+                    edges.setdefault(c, []).append(np.asarray(d[0], float) - gb[gsel[j]])
                     H = float(t["height"][gsel[j]])
                     if d[3] is not None and H > 0:
                         e = abs(d[3] - H)
@@ -450,7 +452,8 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
     aps = {CLASSES[c]: average_precision(v["scores"], v["tp"], v["n"]) for c, v in per.items()}
     counts = {CLASSES[c]: v["n"] for c, v in per.items()}
     valid = [a for a in aps.values() if not math.isnan(a)]
-    res = {"mAP50": float(np.mean(valid)) if valid else float("nan"), "AP50": aps, "gt": counts}
+    res = {"mAP50": float(np.mean(valid)) if valid else float("nan"), "AP50": aps, "gt": counts,
+           "box_edges": box_edge_figures(edges)}
     if h_err:
         res["height"] = {"median_abs_m": float(np.median(h_err)),
                          "median_rel": float(np.median(h_rel)),
@@ -459,6 +462,29 @@ def evaluate_detections(dets_per_frame, targets, iou_thr=0.5, range_band=None, m
                          "laplace_expected": [0.757, 0.941], "n": len(h_err),
                          "sigma_scale_for_laplace": float(np.quantile(h_ratio, LAPLACE_1SIGMA))}
     return res
+
+
+def box_edge_figures(edges: dict[int, list[np.ndarray]]) -> dict:
+    """Where a detector's matched boxes sit against the truth's, pooled and per class, in frame
+    pixels (detection − truth; y grows downwards): the bottom edge's median, p10 and p90, and the
+    shares more than a pixel below the truth's (the ground contact then reads the object nearer)
+    and above it (farther: the unsafe side); the sides' median outward growth. mAP does not show
+    these, and the unit's ground cue turns a pixel of bottom edge into metres at range."""
+    def block(rows: list[np.ndarray]) -> dict:
+        e = np.asarray(rows, float).reshape(-1, 4)
+        if not len(e):
+            return {"n": 0}
+        bottom = e[:, 3]
+        return {"n": int(len(e)),
+                "bottom_px": {"median": float(np.median(bottom)), "p10": float(np.quantile(bottom, 0.1)),
+                              "p90": float(np.quantile(bottom, 0.9))},
+                "bottom_below_1px": float(np.mean(bottom > 1.0)),
+                "bottom_above_1px": float(np.mean(bottom < -1.0)),
+                "top_px_median": float(np.median(e[:, 1])),
+                "sides_out_px_median": float(np.median(np.concatenate([-e[:, 0], e[:, 2]])))}
+    out = {"all": block([r for rows in edges.values() for r in rows])}
+    out.update({CLASSES[c]: block(rows) for c, rows in sorted(edges.items())})
+    return out
 
 
 MACHINES = ("mobile_crane", "excavator", "pump_truck", "dump_truck")
