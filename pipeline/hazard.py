@@ -24,6 +24,9 @@ from .selection import select
 
 ALARM_KINDS = ("conductor", "tower")
 
+SIGMA_STEPS = (-1.0, 1.0)
+"""The depth shifts (in σ_z) the reported σ is taken from; ``interval_steps`` always holds them."""
+
 INTERVAL_STEP_SIGMA = 0.5
 """The depth interval z ± k·σ_z of d_low is sampled at this step (in σ_z), and at ±1 σ_z for the
 reported σ. Not fitted: between two samples the object moves by about half its depth σ, so a
@@ -202,22 +205,27 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         steps = interval_steps(r.k_sigma)
         cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 * max(1.0, abs(steps[-1])) + 2.0, nearest_first=True)
         cands[i], sigmas[i] = cand, (sig, steps)
-        shifted += [scale_along_rays(cand, centres[i], max(depth_m + m * sig, 0.1 * depth_m) / depth_m)
-                    for m in steps]
+        copies = {m: scale_along_rays(cand, centres[i], max(depth_m + m * sig, 0.1 * depth_m) / depth_m)
+                  for m in steps}
+        # ±1 σ_z each on its own (the reported σ); the rest count only through their least
+        # distance (d_low), so they go as one set: the search's bound then prunes across them
+        rest = [copies[m] for m in steps if m not in SIGMA_STEPS]
+        shifted += [copies[-1.0], copies[1.0]] + ([np.vstack(rest)] if rest else [])
     order = list(cands)
     moved, nominal_d = _distances(distances, shifted, arrays), _distances(nominal, [cands[i] for i in order], arrays)
     first = 0
     for j, i in enumerate(order):
         r, steps = requests[i], sigmas[i][1]
-        at = {m: moved[first + n] for n, m in enumerate(steps)}
-        first += len(steps)
+        n_sets = 2 + any(m not in SIGMA_STEPS for m in steps)
+        near, far, *rest = moved[first:first + n_sets]
+        first += n_sets
         at_nominal = dict(zip(nominal.element_ids, nominal_d[j])) if nominal is not None else {}
         elements = base[i].elements
         d = [e.distance for e in elements]
-        lows = _interval_sigmas(d, [at[m] for m in steps], r)
+        lows = _interval_sigmas(d, [near, far, *rest], r)
         out[i] = HazardMeasurement(tuple(
             _clearance(e, s, r.k_sigma, at_nominal.get(e.element_id, float("nan")), low)
-            for e, s, low in zip(elements, _shift_sigmas(d, at[-1.0], at[1.0], r), lows)))
+            for e, s, low in zip(elements, _shift_sigmas(d, near, far, r), lows)))
     return out, extra_d
 
 
