@@ -100,6 +100,24 @@ def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> n
     return _scale_along_rays(_rows3(points), _rows3(centre).reshape(3), float(factor))
 
 
+def scale_copies(points: np.ndarray, centre: np.ndarray, factors) -> np.ndarray:
+    """``scale_along_rays`` of ``points`` by each of ``factors``, stacked in that order
+    (len(factors) × N rows), in one compiled pass."""
+    return _scale_copies(_rows3(points), _rows3(centre).reshape(3), np.asarray(factors, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _scale_copies(p, c, fs):
+    n = p.shape[0]
+    out = np.empty((fs.shape[0] * n, 3))
+    for k in range(fs.shape[0]):
+        f = fs[k]
+        for i in range(n):
+            for j in range(3):
+                out[k * n + i, j] = c[j] + (p[i, j] - c[j]) * f
+    return out
+
+
 def _rows3(a) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, 3))
 
@@ -205,12 +223,12 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
         steps = interval_steps(r.k_sigma)
         cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 * max(1.0, abs(steps[-1])) + 2.0, nearest_first=True)
         cands[i], sigmas[i] = cand, (sig, steps)
-        copies = {m: scale_along_rays(cand, centres[i], max(depth_m + m * sig, 0.1 * depth_m) / depth_m)
-                  for m in steps}
         # ±1 σ_z each on its own (the reported σ); the rest count only through their least
         # distance (d_low), so they go as one set: the search's bound then prunes across them
-        rest = [copies[m] for m in steps if m not in SIGMA_STEPS]
-        shifted += [copies[-1.0], copies[1.0]] + ([np.vstack(rest)] if rest else [])
+        order_m = [*SIGMA_STEPS, *(m for m in steps if m not in SIGMA_STEPS)]
+        copies = scale_copies(cand, centres[i], [max(depth_m + m * sig, 0.1 * depth_m) / depth_m for m in order_m])
+        n_c = len(cand)
+        shifted += [copies[:n_c], copies[n_c:2 * n_c]] + ([copies[2 * n_c:]] if len(order_m) > 2 else [])
     order = list(cands)
     moved, nominal_d = _distances(distances, shifted, arrays), _distances(nominal, [cands[i] for i in order], arrays)
     first = 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pipeline.box3d import fit_box, highest_point
-from pipeline.hazard import measure, scale_along_rays
+from pipeline.hazard import measure, scale_along_rays, scale_copies
 from pipeline.site import load_site_text
 
 from conftest import SITES_DIR
@@ -36,6 +36,17 @@ def test_box_of_too_few_points_is_none():
     assert fit_box(np.zeros((2, 3))) is None
     assert fit_box(np.full((5, 3), np.nan)) is None
     assert highest_point(np.empty((0, 3))) is None
+
+
+def test_scaled_copies_are_each_factor_s_scale_along_rays_in_order():
+    rng = np.random.default_rng(3)
+    p, c = rng.normal(50.0, 20.0, (37, 3)), np.array([1.0, -90.0, 10.0])
+    fs = [0.97, 1.03, 0.9, 1.1, 0.5]
+    got = scale_copies(p, c, fs)
+    assert got.shape == (len(fs) * 37, 3)
+    for k, f in enumerate(fs):
+        assert np.array_equal(got[k * 37:(k + 1) * 37], scale_along_rays(p, c, f))
+    assert scale_copies(np.empty((0, 3)), c, fs).shape == (0, 3)
 
 
 def test_scale_along_rays_keeps_direction():
