@@ -97,7 +97,7 @@ class HazardMeasurement:
 def scale_along_rays(points: np.ndarray, centre: np.ndarray, factor: float) -> np.ndarray:
     """Move points along their rays from the camera centre: planar depth times ``factor``
     (``centre + (points - centre) * factor``, in one compiled pass)."""
-    return _scale_along_rays(_rows3(points), _rows3(centre).reshape(3), float(factor))
+    return scale_copies(points, centre, [float(factor)])
 
 
 def scale_copies(points: np.ndarray, centre: np.ndarray, factors) -> np.ndarray:
@@ -120,15 +120,6 @@ def _scale_copies(p, c, fs):
 
 def _rows3(a) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, 3))
-
-
-@njit(cache=True, nogil=True)
-def _scale_along_rays(p, c, f):
-    out = np.empty_like(p)
-    for i in range(p.shape[0]):
-        for j in range(3):
-            out[i, j] = c[j] + (p[i, j] - c[j]) * f
-    return out
 
 
 @dataclass(frozen=True)
@@ -210,7 +201,7 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
             pts[i] = np.vstack([pts[i], pushed[i]])
             base[i] = _merge(base[i], rep, offset=len(pts[i]) - len(pushed[i]))
     out: list[HazardMeasurement | None] = [None] * len(requests)
-    shifted, cands, sigmas = [], {}, {}
+    shifted, cands, n_sets = [], {}, {}
     for i, r in enumerate(requests):
         depth_m, s = r.depth_m, r.depth_sigma_m
         if len(pts[i]) == 0 or not np.isfinite(depth_m) or depth_m <= 0:
@@ -222,21 +213,22 @@ def measure_many(distances: SiteDistances, requests: list[MeasureRequest],
             continue
         steps = interval_steps(r.k_sigma)
         cand = _candidates(pts[i], base[i], reach_m=sig * 1.5 * max(1.0, abs(steps[-1])) + 2.0, nearest_first=True)
-        cands[i], sigmas[i] = cand, (sig, steps)
+        cands[i] = cand
         # ±1 σ_z each on its own (the reported σ); the rest count only through their least
         # distance (d_low), so they go as one set: the search's bound then prunes across them
         order_m = [*SIGMA_STEPS, *(m for m in steps if m not in SIGMA_STEPS)]
         copies = scale_copies(cand, centres[i], [max(depth_m + m * sig, 0.1 * depth_m) / depth_m for m in order_m])
         n_c = len(cand)
-        shifted += [copies[:n_c], copies[n_c:2 * n_c]] + ([copies[2 * n_c:]] if len(order_m) > 2 else [])
+        sets = [copies[:n_c], copies[n_c:2 * n_c]] + ([copies[2 * n_c:]] if len(order_m) > 2 else [])
+        n_sets[i] = len(sets)
+        shifted += sets
     order = list(cands)
     moved, nominal_d = _distances(distances, shifted, arrays), _distances(nominal, [cands[i] for i in order], arrays)
     first = 0
     for j, i in enumerate(order):
-        r, steps = requests[i], sigmas[i][1]
-        n_sets = 2 + any(m not in SIGMA_STEPS for m in steps)
-        near, far, *rest = moved[first:first + n_sets]
-        first += n_sets
+        r = requests[i]
+        near, far, *rest = moved[first:first + n_sets[i]]
+        first += n_sets[i]
         at_nominal = dict(zip(nominal.element_ids, nominal_d[j])) if nominal is not None else {}
         elements = base[i].elements
         d = [e.distance for e in elements]
