@@ -46,7 +46,7 @@ def fit_box(points: np.ndarray, ground_z: float | None = None, min_size: float =
 
 def _extrude(xy: np.ndarray, z_min: float, z_max: float, ground_z: float | None, min_size: float) -> Box3D:
     """The box over the minimum-area rectangle of ``xy`` (float32), from the ground (or z_min) to z_max."""
-    (cx, cy), (a, b), angle = cv2.minAreaRect(hull_candidates(xy))
+    (cx, cy), (a, b), angle = cv2.minAreaRect(xy)
     if a < b:
         a, b, angle = b, a, angle + 90.0
     z_bottom = z_min if ground_z is None else min(float(ground_z), z_min)
@@ -117,59 +117,3 @@ def _cloud_summary(p):
             if z > z_max:
                 z_max, top = z, i
     return n, cx, cy, z_min, z_max, top
-
-
-# Directions whose extreme points span the octagon that ``hull_candidates`` tests against,
-# counter-clockwise from -y: the extreme points of directions in angular order are in
-# counter-clockwise order on the hull.
-_OCTAGON = ((0.0, -1.0), (1.0, -1.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0), (-1.0, 1.0), (-1.0, 0.0), (-1.0, -1.0))
-
-
-@njit(cache=True, nogil=True)
-def hull_candidates(xy):
-    """The rows of ``xy`` (N, 2) that can be vertices of its convex hull: all but those strictly
-    inside the octagon of its extreme points in eight directions, by a margin far above the
-    rounding of the test (Akl and Toussaint's heuristic). ``cv2.minAreaRect`` of them is that
-    of every row, as the rectangle depends on the hull alone; on an object's cloud OpenCV's hull
-    of all the rows cost more than the rest of its box (rows of pixels lift to nearly collinear
-    footprints). The rows in their order; all of them for fewer than 16."""
-    n = xy.shape[0]
-    if n < 16:
-        return xy
-    best = np.full(8, -np.inf)
-    at = np.zeros(8, dtype=np.int64)
-    for i in range(n):
-        x, y = np.float64(xy[i, 0]), np.float64(xy[i, 1])
-        for k in range(8):
-            v = _OCTAGON[k][0] * x + _OCTAGON[k][1] * y
-            if v > best[k]:
-                best[k], at[k] = v, i
-    span = max(best[2] + best[6], best[4] + best[0])       # the widths along x and y
-    eps = 1e-9 * (1.0 + span * span)
-    ax, ay, ex, ey = np.empty(8), np.empty(8), np.empty(8), np.empty(8)
-    m = 0
-    for k in range(8):
-        x0, y0 = np.float64(xy[at[k], 0]), np.float64(xy[at[k], 1])
-        j = at[(k + 1) % 8]
-        dx, dy = np.float64(xy[j, 0]) - x0, np.float64(xy[j, 1]) - y0
-        if dx != 0.0 or dy != 0.0:          # a vertex extreme in two directions: one edge fewer
-            ax[m], ay[m], ex[m], ey[m] = x0, y0, dx, dy
-            m += 1
-    if m < 3:
-        return xy
-    keep = np.zeros(n, dtype=np.bool_)
-    count = 0
-    for i in range(n):
-        x, y = np.float64(xy[i, 0]), np.float64(xy[i, 1])
-        for e in range(m):
-            if ex[e] * (y - ay[e]) - ey[e] * (x - ax[e]) <= eps:
-                keep[i] = True
-                count += 1
-                break
-    out = np.empty((count, 2), dtype=xy.dtype)
-    j = 0
-    for i in range(n):
-        if keep[i]:
-            out[j, 0], out[j, 1] = xy[i, 0], xy[i, 1]
-            j += 1
-    return out

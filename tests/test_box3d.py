@@ -71,33 +71,3 @@ def test_fit_on_ground_is_the_three_calls_it_replaces():
             if box is not None:
                 assert np.array_equal(box.center, want.center) and np.array_equal(box.size, want.size)
                 assert box.yaw_deg == want.yaw_deg
-
-
-def test_hull_candidates_keep_the_rectangle_of_every_row():
-    """``cv2.minAreaRect`` of the rows ``hull_candidates`` keeps is that of all the rows, value for
-    value: spread and thin clouds, a rotated square, an annulus (nearly every row on the hull),
-    rounded coordinates full of ties and duplicates, a line, and one point repeated. It drops rows
-    where there are interior ones, and keeps every row of a cloud under 16."""
-    import cv2
-
-    from pipeline.box3d import hull_candidates
-
-    rng = np.random.default_rng(14)
-    clouds, dropped = [], 0
-    for n in (16, 40, 600, 4096):
-        clouds.append(rng.normal([120.0, -40.0], [6.0, 0.3], (n, 2)))                 # a thin footprint
-        clouds.append(rng.uniform(-1.0, 1.0, (n, 2)) @ np.array([[3.0, 1.0], [-1.0, 3.0]]) + 500.0)
-        t = rng.uniform(0.0, 2.0 * np.pi, n)
-        clouds.append(np.column_stack([np.cos(t), np.sin(t)]) * rng.uniform(0.95, 1.0, (n, 1)) * 7.0)
-        clouds.append(np.round(rng.normal(0.0, 2.0, (n, 2)), 1))                       # ties on a 0.1 grid
-    clouds += [np.column_stack([np.linspace(0, 9, 50), np.linspace(3, 21, 50)]), np.full((30, 2), 4.25),
-               rng.normal(size=(10, 2))]
-    for c in clouds:
-        xy = c.astype(np.float32)
-        kept = hull_candidates(xy)
-        assert cv2.minAreaRect(kept) == cv2.minAreaRect(xy)
-        assert len(kept) <= len(xy)
-        dropped += len(xy) - len(kept)
-        if len(xy) < 16:
-            assert np.array_equal(kept, xy)
-    assert dropped > 0.5 * sum(len(c) for c in clouds[:8])
