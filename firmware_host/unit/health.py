@@ -33,28 +33,26 @@ def percentile(values: list[float], q: float) -> float | None:
     return s[lo] + (s[hi] - s[lo]) * (k - lo)
 
 
-def read_rss_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") -> int | None:
-    """Resident set size from the VmRSS line, in bytes."""
+def _status_bytes(status_path: str | os.PathLike[str], key: str) -> int | None:
+    """The ``key`` line of /proc/self/status (a figure in kB), in bytes; None where unreadable."""
     try:
         for line in Path(status_path).read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                parts = line.split()
-                return int(parts[1]) * 1024
+            if line.startswith(key):
+                return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+def read_rss_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") -> int | None:
+    """Resident set size from the VmRSS line, in bytes."""
+    return _status_bytes(status_path, "VmRSS:")
 
 
 def read_peak_rss_bytes(status_path: str | os.PathLike[str] = "/proc/self/status") -> int | None:
     """The resident set's high-water mark (VmHWM) in bytes: since the process began, or since
     ``reset_peak_rss``."""
-    try:
-        for line in Path(status_path).read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
+    return _status_bytes(status_path, "VmHWM:")
 
 
 def reset_peak_rss(clear_refs: str | os.PathLike[str] = "/proc/self/clear_refs") -> bool:
